@@ -1,0 +1,1 @@
+"""Flax modules of the world model (V, M) and the controller (C); no losses here."""
