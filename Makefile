@@ -1,0 +1,49 @@
+# wmjax: `make experiment` runs the default (cpu) experiment, `make test` the test suite.
+# Both create .venv and install the package (editable, with the dev extra) when it is missing
+# or older than pyproject.toml.
+
+PYTHON ?= python3
+VENV   := .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.installed-dev
+BENCH_STAMP := $(VENV)/.installed-bench
+SECTION ?=
+ARGS ?=
+
+.PHONY: install experiment smoke test bench lint format clean
+
+$(STAMP): pyproject.toml
+	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -e '.[dev]'
+	@touch $(STAMP)
+
+# The PyTorch reference of the benchmarks (CPU wheel; not needed to run or test wmjax).
+$(BENCH_STAMP): $(STAMP)
+	$(BIN)/python -m pip install --quiet -e '.[dev,bench]'
+	@touch $(BENCH_STAMP)
+
+install: $(STAMP)
+
+experiment: $(STAMP)
+	$(BIN)/python -m wmjax.run --preset cpu $(ARGS)
+
+smoke: $(STAMP)
+	$(BIN)/python -m wmjax.run --preset smoke $(ARGS)
+
+test: $(STAMP)
+	$(BIN)/python -m pytest
+
+bench: $(BENCH_STAMP)
+	$(BIN)/python -m bench $(if $(SECTION),--section $(SECTION))
+
+lint: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
+
+format: $(STAMP)
+	$(BIN)/ruff format .
+	$(BIN)/ruff check --fix .
+
+clean:
+	rm -rf $(VENV) runs/smoke data/smoke bench.json .pytest_cache .ruff_cache

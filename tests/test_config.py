@@ -1,0 +1,88 @@
+import dataclasses
+
+import pytest
+
+from wmjax.config import (
+    ALL_GAMES,
+    PRESETS,
+    ConfigError,
+    DataConfig,
+    ExperimentConfig,
+    ScheduleConfig,
+    preset,
+)
+
+
+@pytest.mark.parametrize("name", PRESETS)
+def test_presets_are_valid_and_named(name):
+    config = preset(name)
+    assert config.preset == name
+    assert config.mdn.seq_len == config.rehearsal.length
+
+
+def test_paper_preset_has_spec_numbers():
+    c = preset("paper")
+    assert c.data.rollouts_per_game == 1000 and c.data.n_train == 900
+    assert (c.data.min_len, c.data.max_len) == (100, 1000)
+    assert (c.vae.batch_size, c.vae.epoch_samples, c.vae.patience, c.vae.min_delta) == (
+        32,
+        100_000,
+        30,
+        1e-4,
+    )
+    assert (
+        c.mdn.hidden_size,
+        c.mdn.n_mixtures,
+        c.mdn.seq_len,
+        c.mdn.batch_size,
+        c.mdn.batches_per_epoch,
+    ) == (256, 5, 32, 16, 100)
+    assert (c.schedule.epochs_per_task, c.schedule.exposures_per_task, c.schedule.min_epochs) == (
+        30,
+        3,
+        3,
+    )
+    assert c.replications == 10 and c.rehearsal.n_rollouts == 1000
+    assert (c.a2c.n_envs, c.a2c.n_steps, c.a2c.frames_per_exposure, c.a2c.distill_tau) == (
+        16,
+        5,
+        1_000_000,
+        0.01,
+    )
+
+
+def test_cpu_preset_keeps_the_paper_m_schedule():
+    c = preset("cpu")
+    assert (c.schedule.epochs_per_task, c.schedule.exposures_per_task) == (30, 3)
+    assert (c.mdn.batches_per_epoch, c.mdn.batch_size) == (100, 16)
+    assert c.replications == 3
+
+
+def test_configs_are_frozen():
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        preset("cpu").seed = 3
+
+
+@pytest.mark.parametrize(
+    "make, field",
+    [
+        (lambda: DataConfig(rollouts_per_game=-1), "data.rollouts_per_game"),
+        (lambda: DataConfig(min_len=50, max_len=10), "data.max_len"),
+        (
+            lambda: ScheduleConfig(epochs_per_task=5, exposures_per_task=3, min_epochs=2),
+            "schedule.min_epochs",
+        ),
+        (lambda: ExperimentConfig(tasks=("riverraid", "zork")), "tasks"),
+        (lambda: ExperimentConfig(tasks=("pong",)), "vae_games"),
+        (lambda: ExperimentConfig(preset="huge"), "preset"),
+    ],
+)
+def test_validation_names_the_field(make, field):
+    with pytest.raises(ConfigError) as info:
+        make()
+    message = str(info.value)
+    assert message.startswith(field + "=") and "allowed" in message and "\n" not in message
+
+
+def test_game_lists():
+    assert len(ALL_GAMES) == 13 and len(set(ALL_GAMES)) == 13

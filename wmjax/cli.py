@@ -1,0 +1,102 @@
+"""Typed command lines built from the config dataclasses (tyro), with one-line user errors.
+
+A user mistake (unknown flag, bad value, a value a config's validation refuses) exits with status
+2 and one line on stderr naming the field and what is allowed; no traceback, no work started.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import re
+import sys
+from collections.abc import Sequence
+from typing import TypeVar
+
+import tyro
+
+from wmjax.config import PRESETS, ConfigError, ExperimentConfig, preset
+
+T = TypeVar("T")
+
+_BOX_CHARS = re.compile(r"[│╭╮╰╯─]+")
+
+
+def fail(message: str, status: int = 2) -> None:
+    """Print `error: message` as one line on stderr and exit with `status`."""
+    one_line = " ".join(message.split())
+    print(f"error: {one_line}", file=sys.stderr)
+    raise SystemExit(status)
+
+
+def _one_line_from_tyro(text: str) -> str:
+    """tyro prints errors in a box; keep the message, drop the frame and the help pointer."""
+    lines = []
+    for raw in text.splitlines():
+        line = _BOX_CHARS.sub(" ", raw).strip()
+        if not line or line.startswith("For full helptext") or line.startswith("usage:"):
+            continue
+        if line in (
+            "Value error",
+            "Unrecognized options",
+            "Required options",
+            "Parsing error",
+            "Invalid choice",
+        ):
+            continue
+        lines.append(line)
+    message = " ".join(lines)
+    # drop tyro's echo of the argument help after the real message
+    message = message.split(" Argument helptext:")[0]
+    unknown = re.search(r"Unrecognized options: (.*)", message)
+    if unknown:
+        return f"unknown option(s) {unknown.group(1).strip()}; --help lists the allowed fields"
+    # a config's own validation message already names the field
+    message = re.sub(r"^Error parsing [^:]+: (?=\S+=.* is invalid)", "", message)
+    return message or "invalid command line (see --help)"
+
+
+def parse(
+    cls: type[T], argv: Sequence[str], *, default: T | None = None, prog: str, description: str
+) -> T:
+    """Parse `argv` into `cls` with tyro; user errors exit 2 with one line."""
+    captured = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(captured):
+            return tyro.cli(
+                cls, args=list(argv), default=default, prog=prog, description=description
+            )
+    except SystemExit as exit_:
+        if exit_.code in (0, None):
+            sys.stderr.write(captured.getvalue())
+            raise
+        fail(_one_line_from_tyro(captured.getvalue()))
+    except ConfigError as error:
+        fail(str(error))
+    raise AssertionError("unreachable")
+
+
+def _peek_preset(argv: Sequence[str]) -> str:
+    """The value of --preset in argv (default `cpu`), validated before tyro sees the rest."""
+    name = "cpu"
+    for i, arg in enumerate(argv):
+        if arg == "--preset" and i + 1 < len(argv):
+            name = argv[i + 1]
+        elif arg.startswith("--preset="):
+            name = arg.split("=", 1)[1]
+    if name not in PRESETS:
+        fail(f"preset={name!r} is invalid: allowed {' | '.join(PRESETS)}")
+    return name
+
+
+def parse_experiment(argv: Sequence[str], *, prog: str = "python -m wmjax.run") -> ExperimentConfig:
+    """The run's config: the --preset's values, then every other flag overriding one field
+    (nested fields as --vae.batch-size 64)."""
+    name = _peek_preset(argv)
+    return parse(
+        ExperimentConfig,
+        argv,
+        default=preset(name),
+        prog=prog,
+        description="Run a wmjax experiment (presets: smoke | cpu | paper).",
+    )

@@ -1,0 +1,520 @@
+"""One config system for wmjax: frozen dataclasses with validation, and the three presets.
+
+Every number of SPEC.md is a field default of the `paper` preset; every SPEC [decision] is a field.
+Derived sizes are properties, never mutations. `preset(name)` returns a complete
+`ExperimentConfig`; the CLI (`wmjax.cli`) overrides any field of it from the command line.
+
+Presets:
+- `smoke`: CI-sized, seconds to a minute, tiny data and networks; shows the plumbing works.
+- `cpu`: the default; the paper's M schedule at reduced data size, within the hour on 2 cores.
+- `paper`: SPEC's numbers exactly, for a GPU.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Literal
+
+# SPEC §1: the main tasks, Supplement 1's six, and the 13 games the supplements' V sees.
+MAIN_GAMES: tuple[str, ...] = ("riverraid", "tutankham", "crazy_climber")
+SUPP1_GAMES: tuple[str, ...] = MAIN_GAMES + ("road_runner", "up_n_down", "jamesbond")
+ALL_GAMES: tuple[str, ...] = SUPP1_GAMES + (
+    "pong",
+    "breakout",
+    "space_invaders",
+    "seaquest",
+    "ms_pacman",
+    "beam_rider",
+    "qbert",
+)
+PRESETS: tuple[str, ...] = ("smoke", "cpu", "paper")
+EXPERIMENTS: tuple[str, ...] = ("main", "supp1", "supp2")
+
+
+class ConfigError(ValueError):
+    """A user-facing configuration mistake; its message is one line naming the field."""
+
+
+def _check(condition: bool, field_name: str, allowed: str, value: object) -> None:
+    if not condition:
+        raise ConfigError(f"{field_name}={value!r} is invalid: allowed {allowed}")
+
+
+def _check_games(field_name: str, games: tuple[str, ...]) -> None:
+    _check(len(games) > 0, field_name, "a non-empty list of games", games)
+    for game in games:
+        _check(game in ALL_GAMES, field_name, f"games from {', '.join(ALL_GAMES)}", game)
+    _check(len(set(games)) == len(games), field_name, "each game at most once", games)
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    """Atari through gymnasium + ale-py (SPEC §1)."""
+
+    frameskip: int = 4
+    """Emulator frames per agent step."""
+    repeat_action_probability: float = 0.0
+    """Sticky-action probability; 0 makes the games non-stochastic (SPEC §1)."""
+    obs_size: int = 64
+    """Side of the square RGB observation, stored as uint8."""
+    n_actions: int = 6
+    """Actions 0..5 of the full action set: NOOP, FIRE, UP, RIGHT, LEFT, DOWN."""
+
+    def __post_init__(self) -> None:
+        _check(self.frameskip >= 1, "env.frameskip", "an integer >= 1", self.frameskip)
+        _check(
+            0.0 <= self.repeat_action_probability <= 1.0,
+            "env.repeat_action_probability",
+            "a probability in [0, 1]",
+            self.repeat_action_probability,
+        )
+        _check(self.obs_size == 64, "env.obs_size", "64 (the VAE's input size)", self.obs_size)
+        _check(self.n_actions == 6, "env.n_actions", "6 (SPEC §1)", self.n_actions)
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    """The random-policy rollout dataset (SPEC §1)."""
+
+    rollouts_per_game: int = 1000
+    """Rollouts collected per game (N)."""
+    min_len: int = 100
+    """Rollouts shorter than this many steps are dropped and replaced."""
+    max_len: int = 1000
+    """Tmax: rollouts are truncated at this many steps (last done 0)."""
+    train_fraction: float = 0.9
+    """The first fraction of each game's rollouts is `train`, the rest `test`."""
+    repeat_prob: float = 0.5
+    """Random data policy: probability of repeating the previous action."""
+    n_envs: int = 8
+    """Emulators stepped in parallel by the collector."""
+    rollouts_per_shard: int = 50
+    """Rollouts per on-disk shard (the unit of atomic writes and of resume)."""
+
+    def __post_init__(self) -> None:
+        _check(
+            self.rollouts_per_game >= 2,
+            "data.rollouts_per_game",
+            "an integer >= 2",
+            self.rollouts_per_game,
+        )
+        _check(self.min_len >= 2, "data.min_len", "an integer >= 2", self.min_len)
+        _check(
+            self.max_len >= self.min_len,
+            "data.max_len",
+            f"an integer >= data.min_len ({self.min_len})",
+            self.max_len,
+        )
+        _check(
+            0.0 < self.train_fraction < 1.0,
+            "data.train_fraction",
+            "a number in (0, 1)",
+            self.train_fraction,
+        )
+        _check(
+            1 <= self.n_train < self.rollouts_per_game,
+            "data.train_fraction",
+            "a split leaving >= 1 train and >= 1 test rollout",
+            self.train_fraction,
+        )
+        _check(
+            0.0 <= self.repeat_prob <= 1.0,
+            "data.repeat_prob",
+            "a probability in [0, 1]",
+            self.repeat_prob,
+        )
+        _check(self.n_envs >= 1, "data.n_envs", "an integer >= 1", self.n_envs)
+        _check(
+            self.rollouts_per_shard >= 1,
+            "data.rollouts_per_shard",
+            "an integer >= 1",
+            self.rollouts_per_shard,
+        )
+
+    @property
+    def n_train(self) -> int:
+        """Number of training rollouts per game (the rest are test rollouts)."""
+        return int(self.rollouts_per_game * self.train_fraction + 1e-9)
+
+
+@dataclass(frozen=True)
+class VAEConfig:
+    """V: the convolutional VAE and its training (SPEC §2)."""
+
+    latent_dim: int = 32
+    """L: size of the latent z."""
+    batch_size: int = 32
+    """Frames per V training batch."""
+    learning_rate: float = 1e-4
+    """Adam learning rate [decision]."""
+    epoch_samples: int = 100_000
+    """Samples per V epoch."""
+    patience: int = 30
+    """Stop after this many epochs in a row without a test-loss decrease > min_delta."""
+    min_delta: float = 1e-4
+    """Smallest test-loss decrease that counts as progress."""
+    max_epochs: int = 1000
+    """Hard cap on V epochs."""
+    kl_tolerance: bool = True
+    """Ha's KL tolerance: floor the KL at kl_tolerance_per_dim * latent_dim [decision]."""
+    kl_tolerance_per_dim: float = 0.5
+    """KL floor per latent dim when kl_tolerance is on."""
+    formulation: Literal["fast", "plain"] = "fast"
+    """Conv formulation: `fast` (space-to-depth / phase convs, same parameters) or `plain` flax."""
+    test_samples: int = 10_000
+    """Test frames scored after every V epoch (a fixed subset)."""
+    encode_batch: int = 256
+    """Frames per batch when encoding the dataset to mu, logvar."""
+
+    def __post_init__(self) -> None:
+        _check(self.latent_dim >= 1, "vae.latent_dim", "an integer >= 1", self.latent_dim)
+        _check(self.batch_size >= 1, "vae.batch_size", "an integer >= 1", self.batch_size)
+        _check(self.learning_rate > 0, "vae.learning_rate", "a number > 0", self.learning_rate)
+        _check(
+            self.epoch_samples >= self.batch_size,
+            "vae.epoch_samples",
+            f"an integer >= vae.batch_size ({self.batch_size})",
+            self.epoch_samples,
+        )
+        _check(self.patience >= 1, "vae.patience", "an integer >= 1", self.patience)
+        _check(self.min_delta >= 0, "vae.min_delta", "a number >= 0", self.min_delta)
+        _check(self.max_epochs >= 1, "vae.max_epochs", "an integer >= 1", self.max_epochs)
+        _check(
+            self.kl_tolerance_per_dim >= 0,
+            "vae.kl_tolerance_per_dim",
+            "a number >= 0",
+            self.kl_tolerance_per_dim,
+        )
+        _check(
+            self.formulation in ("fast", "plain"),
+            "vae.formulation",
+            "'fast' or 'plain'",
+            self.formulation,
+        )
+        _check(self.test_samples >= 1, "vae.test_samples", "an integer >= 1", self.test_samples)
+        _check(self.encode_batch >= 1, "vae.encode_batch", "an integer >= 1", self.encode_batch)
+
+
+@dataclass(frozen=True)
+class MDNConfig:
+    """M: the LSTM mixture-density network and its training (SPEC §3)."""
+
+    hidden_size: int = 256
+    """H: LSTM units [decision]."""
+    n_mixtures: int = 5
+    """G: Gaussian mixtures per latent dim [decision]."""
+    seq_len: int = 32
+    """Steps per training segment (h = 0 at its start)."""
+    batch_size: int = 16
+    """Real segments per M training batch."""
+    batches_per_epoch: int = 100
+    """M training batches per epoch."""
+    learning_rate: float = 1e-3
+    """Adam learning rate [decision]."""
+    grad_clip: float = 1.0
+    """Global-norm gradient clip [decision]."""
+    eval_segments: int = 1024
+    """Fixed test segments per task scored after every epoch (up to this many) [decision]."""
+    eval_seed: int = 1234
+    """Seed of the fixed test segments and of their one fixed z draw [decision]."""
+
+    def __post_init__(self) -> None:
+        _check(self.hidden_size >= 1, "mdn.hidden_size", "an integer >= 1", self.hidden_size)
+        _check(self.n_mixtures >= 1, "mdn.n_mixtures", "an integer >= 1", self.n_mixtures)
+        _check(self.seq_len >= 2, "mdn.seq_len", "an integer >= 2", self.seq_len)
+        _check(self.batch_size >= 1, "mdn.batch_size", "an integer >= 1", self.batch_size)
+        _check(
+            self.batches_per_epoch >= 1,
+            "mdn.batches_per_epoch",
+            "an integer >= 1",
+            self.batches_per_epoch,
+        )
+        _check(self.learning_rate > 0, "mdn.learning_rate", "a number > 0", self.learning_rate)
+        _check(self.grad_clip > 0, "mdn.grad_clip", "a number > 0", self.grad_clip)
+        _check(self.eval_segments >= 1, "mdn.eval_segments", "an integer >= 1", self.eval_segments)
+
+
+@dataclass(frozen=True)
+class A2CConfig:
+    """C: the A2C controller on [z, h] and its distillation from C* (SPEC §4)."""
+
+    enabled: bool = True
+    """Train C after M in every exposure; off gives the M-only experiment."""
+    hidden_size: int = 512
+    """Units of C's one hidden layer."""
+    n_envs: int = 16
+    """Parallel environments [decision]."""
+    n_steps: int = 5
+    """Steps per A2C rollout [decision]."""
+    gamma: float = 0.99
+    """Discount [decision]."""
+    entropy_weight: float = 0.01
+    """Entropy bonus weight [decision]."""
+    value_weight: float = 0.5
+    """Value-loss weight [decision]."""
+    learning_rate: float = 1e-4
+    """RMSprop learning rate [decision]."""
+    rms_decay: float = 0.99
+    """RMSprop alpha [decision]."""
+    rms_eps: float = 1e-5
+    """RMSprop epsilon [decision]."""
+    grad_clip: float = 5.0
+    """Global-norm gradient clip [decision]."""
+    frames_per_exposure: int = 1_000_000
+    """Real frames (agent steps) of the current task per exposure."""
+    distill_every: int = 30_000
+    """Real frames between distillation phases when rehearsing."""
+    distill_frames: int = 30_000
+    """Simulated frames trained with the distillation loss per phase."""
+    distill_tau: float = 0.01
+    """Softmax temperature of the distillation loss."""
+    reward_window: int = 30_000
+    """Frames per window of the median-episode-reward metric."""
+
+    def __post_init__(self) -> None:
+        for name in (
+            "hidden_size",
+            "n_envs",
+            "n_steps",
+            "frames_per_exposure",
+            "distill_every",
+            "distill_frames",
+            "reward_window",
+        ):
+            value = getattr(self, name)
+            _check(value >= 1, f"a2c.{name}", "an integer >= 1", value)
+        _check(0.0 <= self.gamma <= 1.0, "a2c.gamma", "a number in [0, 1]", self.gamma)
+        for name in ("entropy_weight", "value_weight"):
+            value = getattr(self, name)
+            _check(value >= 0, f"a2c.{name}", "a number >= 0", value)
+        for name in ("learning_rate", "rms_eps", "grad_clip", "distill_tau"):
+            value = getattr(self, name)
+            _check(value > 0, f"a2c.{name}", "a number > 0", value)
+        _check(0.0 < self.rms_decay < 1.0, "a2c.rms_decay", "a number in (0, 1)", self.rms_decay)
+
+
+@dataclass(frozen=True)
+class RehearsalConfig:
+    """Pseudo-rehearsal from the frozen M*/C* (SPEC §5)."""
+
+    n_rollouts: int = 1000
+    """Simulated rollouts generated at the start of each exposure."""
+    length: int = 32
+    """Steps per simulated rollout [decision]."""
+    temperature: float = 1.0
+    """Sampling temperature of M*'s mixture [decision]."""
+    real_per_batch: int = 16
+    """Real segments per rehearsal batch [decision]."""
+    sim_per_batch: int = 16
+    """Simulated rollouts per rehearsal batch [decision]."""
+    generation: Literal["stored", "on_demand"] = "stored"
+    """`stored`: generate n_rollouts once per exposure and keep them; `on_demand`: per batch."""
+    data_mode: Literal["random", "agent"] = "random"
+    """Real M data: the stored random rollouts, or new ones collected by M*/C* acting [decision]."""
+
+    def __post_init__(self) -> None:
+        _check(self.n_rollouts >= 1, "rehearsal.n_rollouts", "an integer >= 1", self.n_rollouts)
+        _check(self.length >= 2, "rehearsal.length", "an integer >= 2", self.length)
+        _check(self.temperature > 0, "rehearsal.temperature", "a number > 0", self.temperature)
+        _check(
+            self.real_per_batch >= 1,
+            "rehearsal.real_per_batch",
+            "an integer >= 1",
+            self.real_per_batch,
+        )
+        _check(
+            self.sim_per_batch >= 1,
+            "rehearsal.sim_per_batch",
+            "an integer >= 1",
+            self.sim_per_batch,
+        )
+        _check(
+            self.generation in ("stored", "on_demand"),
+            "rehearsal.generation",
+            "'stored' or 'on_demand'",
+            self.generation,
+        )
+        _check(
+            self.data_mode in ("random", "agent"),
+            "rehearsal.data_mode",
+            "'random' or 'agent'",
+            self.data_mode,
+        )
+
+
+@dataclass(frozen=True)
+class ScheduleConfig:
+    """The task-exposure schedule (SPEC §6)."""
+
+    epochs_per_task: int = 30
+    """M epochs per task over all its exposures."""
+    exposures_per_task: int = 3
+    """Exposures each task's epochs are split into."""
+    min_epochs: int = 3
+    """Shortest exposure, in epochs."""
+
+    def __post_init__(self) -> None:
+        _check(
+            self.epochs_per_task >= 1,
+            "schedule.epochs_per_task",
+            "an integer >= 1",
+            self.epochs_per_task,
+        )
+        _check(
+            self.exposures_per_task >= 1,
+            "schedule.exposures_per_task",
+            "an integer >= 1",
+            self.exposures_per_task,
+        )
+        _check(self.min_epochs >= 1, "schedule.min_epochs", "an integer >= 1", self.min_epochs)
+        _check(
+            self.exposures_per_task * self.min_epochs <= self.epochs_per_task,
+            "schedule.min_epochs",
+            f"exposures_per_task * min_epochs <= epochs_per_task ({self.exposures_per_task} * {self.min_epochs} > {self.epochs_per_task})",
+            self.min_epochs,
+        )
+
+
+@dataclass(frozen=True)
+class ExperimentConfig:
+    """A whole run: which experiment, its tasks, the stage configs, and where outputs go."""
+
+    preset: Literal["smoke", "cpu", "paper"] = "cpu"
+    """The preset these values started from (recorded in the run directory)."""
+    experiment: Literal["main", "supp1", "supp2"] = "main"
+    """The paper's main experiment, or supplementary experiment 1 or 2 (SPEC §8)."""
+    seed: int = 0
+    """Master seed: data, V, schedules and every replication derive from it."""
+    out: str = "runs/cpu"
+    """Run directory: config, checkpoints, metrics, figures, report."""
+    data_dir: str = "data/cpu"
+    """Dataset directory (shared between runs with the same data settings)."""
+    tasks: tuple[str, ...] = MAIN_GAMES
+    """Games M (and C) learn in sequence."""
+    vae_games: tuple[str, ...] = MAIN_GAMES
+    """Games whose training frames V learns (the supplements use all 13)."""
+    replications: int = 10
+    """Independent replications, each with its own exposure order."""
+    vmap_replications: bool = False
+    """Run replications and conditions as one vmapped program instead of in sequence."""
+    env: EnvConfig = field(default_factory=EnvConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+    vae: VAEConfig = field(default_factory=VAEConfig)
+    mdn: MDNConfig = field(default_factory=MDNConfig)
+    a2c: A2CConfig = field(default_factory=A2CConfig)
+    rehearsal: RehearsalConfig = field(default_factory=RehearsalConfig)
+    schedule: ScheduleConfig = field(default_factory=ScheduleConfig)
+
+    def __post_init__(self) -> None:
+        _check(self.preset in PRESETS, "preset", " | ".join(PRESETS), self.preset)
+        _check(
+            self.experiment in EXPERIMENTS, "experiment", " | ".join(EXPERIMENTS), self.experiment
+        )
+        _check(self.seed >= 0, "seed", "an integer >= 0", self.seed)
+        _check(bool(self.out), "out", "a non-empty path", self.out)
+        _check(bool(self.data_dir), "data_dir", "a non-empty path", self.data_dir)
+        _check_games("tasks", self.tasks)
+        _check_games("vae_games", self.vae_games)
+        missing = [g for g in self.tasks if g not in self.vae_games]
+        _check(
+            not missing,
+            "vae_games",
+            f"a superset of tasks (missing {', '.join(missing)})",
+            self.vae_games,
+        )
+        _check(self.replications >= 1, "replications", "an integer >= 1", self.replications)
+        _check(
+            self.mdn.seq_len == self.rehearsal.length,
+            "rehearsal.length",
+            f"equal to mdn.seq_len ({self.mdn.seq_len}) so real and simulated segments share a batch",
+            self.rehearsal.length,
+        )
+
+    def to_dict(self) -> dict:
+        """A JSON-ready dict of every field (tuples become lists)."""
+        return dataclasses.asdict(self)
+
+
+def _replace(config, **changes):
+    return dataclasses.replace(config, **changes)
+
+
+def preset(name: str) -> ExperimentConfig:
+    """The complete config of preset `name` (smoke | cpu | paper)."""
+    if name == "paper":
+        return ExperimentConfig(preset="paper", out="runs/paper", data_dir="data/paper")
+    if name == "cpu":
+        base = ExperimentConfig()
+        return _replace(
+            base,
+            preset="cpu",
+            out="runs/cpu",
+            data_dir="data/cpu",
+            replications=3,
+            data=_replace(
+                base.data, rollouts_per_game=100, min_len=100, max_len=400, rollouts_per_shard=25
+            ),
+            vae=_replace(
+                base.vae, epoch_samples=10_000, patience=3, max_epochs=8, test_samples=2_000
+            ),
+            mdn=_replace(base.mdn, eval_segments=256),
+            a2c=_replace(
+                base.a2c,
+                enabled=False,
+                frames_per_exposure=20_000,
+                distill_every=5_000,
+                distill_frames=5_000,
+                reward_window=5_000,
+            ),
+            rehearsal=_replace(base.rehearsal, n_rollouts=200),
+        )
+    if name == "smoke":
+        base = ExperimentConfig()
+        return _replace(
+            base,
+            preset="smoke",
+            out="runs/smoke",
+            data_dir="data/smoke",
+            replications=2,
+            data=_replace(
+                base.data,
+                rollouts_per_game=4,
+                min_len=20,
+                max_len=40,
+                n_envs=2,
+                rollouts_per_shard=2,
+            ),
+            vae=_replace(
+                base.vae,
+                epoch_samples=64,
+                patience=1,
+                max_epochs=2,
+                test_samples=32,
+                encode_batch=64,
+            ),
+            mdn=_replace(
+                base.mdn,
+                hidden_size=32,
+                n_mixtures=2,
+                seq_len=8,
+                batch_size=4,
+                batches_per_epoch=2,
+                eval_segments=8,
+            ),
+            a2c=_replace(
+                base.a2c,
+                enabled=False,
+                hidden_size=32,
+                n_envs=2,
+                frames_per_exposure=200,
+                distill_every=100,
+                distill_frames=100,
+                reward_window=100,
+            ),
+            rehearsal=_replace(
+                base.rehearsal, n_rollouts=8, length=8, real_per_batch=4, sim_per_batch=4
+            ),
+            schedule=_replace(base.schedule, epochs_per_task=3, exposures_per_task=3, min_epochs=1),
+        )
+    raise ConfigError(f"preset={name!r} is invalid: allowed {' | '.join(PRESETS)}")

@@ -1,0 +1,200 @@
+"""Atari on the host (SPEC §1): ALE v5 games through gymnasium + ale-py, the 6-action map and the
+random data policy.
+
+Every game uses the full action set restricted to its first six actions (NOOP, FIRE, UP, RIGHT,
+LEFT, DOWN), frameskip 4, no sticky actions, 64x64x3 uint8 RGB, rewards clipped to their sign
+(the raw reward is kept too), terminal = game over (not life loss) and truncation at Tmax steps.
+
+Vectorized stepping uses ale-py's C++ `AtariVectorEnv`, whose defaults are not ours (84x84,
+grayscale, frame stack 4, max-pool, noop starts, fire reset, reward clipping); `make_vector_env`
+sets every one explicitly. Its autoreset is "next step": the step after a terminal returns the
+reset frame and ignores the action. `VectorAtari.step` flags those steps (`is_reset_step`) so
+that no collector records them as transitions.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import NamedTuple
+
+import gymnasium as gym
+import numpy as np
+
+from wmjax.config import ALL_GAMES, ConfigError, EnvConfig
+
+ACTION_MEANINGS: tuple[str, ...] = ("NOOP", "FIRE", "UP", "RIGHT", "LEFT", "DOWN")
+
+# snake_case ROM name -> ALE v5 id (gymnasium registration by ale-py).
+GAME_IDS: dict[str, str] = {
+    "riverraid": "ALE/Riverraid-v5",
+    "tutankham": "ALE/Tutankham-v5",
+    "crazy_climber": "ALE/CrazyClimber-v5",
+    "road_runner": "ALE/RoadRunner-v5",
+    "up_n_down": "ALE/UpNDown-v5",
+    "jamesbond": "ALE/Jamesbond-v5",
+    "pong": "ALE/Pong-v5",
+    "breakout": "ALE/Breakout-v5",
+    "space_invaders": "ALE/SpaceInvaders-v5",
+    "seaquest": "ALE/Seaquest-v5",
+    "ms_pacman": "ALE/MsPacman-v5",
+    "beam_rider": "ALE/BeamRider-v5",
+    "qbert": "ALE/Qbert-v5",
+}
+assert set(GAME_IDS) == set(ALL_GAMES)
+
+
+def check_game(game: str) -> str:
+    """Return `game` if it is a known game, else raise a one-line ConfigError."""
+    if game not in GAME_IDS:
+        raise ConfigError(f"game={game!r} is invalid: allowed {', '.join(GAME_IDS)}")
+    return game
+
+
+def clip_reward(raw_reward: np.ndarray) -> np.ndarray:
+    """SPEC §1: rewards clipped to their sign (-1, 0, 1), as float32."""
+    return np.sign(raw_reward).astype(np.float32)
+
+
+def random_policy_actions(
+    rng: np.random.Generator,
+    previous: np.ndarray,
+    repeat_prob: float,
+    n_actions: int = 6,
+) -> np.ndarray:
+    """The random data policy, vectorized over envs: with probability `repeat_prob` repeat the
+    previous action, else draw one of `n_actions` uniformly. `previous` < 0 marks a rollout start
+    (always a fresh draw). Returns int32 actions shaped like `previous`.
+
+    A fresh uniform draw equals the previous action with probability 1/n_actions, so the rate of
+    a_t == a_{t-1} is repeat_prob + (1 - repeat_prob) / n_actions (0.583 for 0.5 and 6)."""
+    repeat = rng.random(previous.shape) < repeat_prob
+    fresh = rng.integers(0, n_actions, size=previous.shape, dtype=np.int32)
+    return np.where(repeat & (previous >= 0), previous, fresh).astype(np.int32)
+
+
+def _check_action_set(action_set, game: str) -> None:
+    names = tuple(str(a).split(".")[-1] for a in list(action_set)[:6])
+    if names != ACTION_MEANINGS:
+        raise RuntimeError(f"{game}: the first six actions are {names}, expected {ACTION_MEANINGS}")
+
+
+class StepResult(NamedTuple):
+    """One vectorized step. Arrays are shaped (N, ...) for N envs."""
+
+    obs: np.ndarray  # (N, 64, 64, 3) uint8, the observation after the step
+    raw_reward: np.ndarray  # (N,) float32, unclipped
+    reward: np.ndarray  # (N,) float32, clipped to sign
+    terminated: np.ndarray  # (N,) bool, game over
+    truncated: np.ndarray  # (N,) bool, reached the step limit without game over
+    lives: np.ndarray  # (N,) int32
+    is_reset_step: np.ndarray  # (N,) bool: this step only reset the env (no transition)
+
+
+class VectorAtari:
+    """N emulators of one game stepped together in C++ threads, with our settings (SPEC §1).
+
+    `max_steps` agent steps end an episode with `truncated` (ALE counts emulator frames, so the
+    limit is passed as max_steps * frameskip)."""
+
+    def __init__(
+        self,
+        game: str,
+        n_envs: int,
+        *,
+        env_config: EnvConfig = EnvConfig(),
+        max_steps: int = 1000,
+        num_threads: int | None = None,
+    ) -> None:
+        from ale_py.vector_env import AtariVectorEnv
+
+        check_game(game)
+        self.game = game
+        self.n_envs = n_envs
+        self.max_steps = max_steps
+        self.config = env_config
+        threads = num_threads if num_threads is not None else min(n_envs, os.cpu_count() or 1)
+        self._env = AtariVectorEnv(
+            game,
+            n_envs,
+            num_threads=threads,
+            batch_size=0,
+            max_num_frames_per_episode=max_steps * env_config.frameskip,
+            repeat_action_probability=env_config.repeat_action_probability,
+            full_action_space=True,
+            continuous=False,
+            autoreset_mode="NextStep",
+            img_height=env_config.obs_size,
+            img_width=env_config.obs_size,
+            grayscale=False,
+            stack_num=1,
+            frameskip=env_config.frameskip,
+            maxpool=False,
+            noop_max=0,
+            episodic_life=False,
+            life_loss_info=False,
+            reward_clipping=False,
+            use_fire_reset=False,
+        )
+        _check_action_set(self._env.ale.get_action_set(), game)
+        self._was_done = np.zeros(n_envs, dtype=bool)
+
+    def reset(self, seeds: np.ndarray) -> np.ndarray:
+        """Reset all envs with one seed each; returns (N, 64, 64, 3) uint8 observations."""
+        obs, _ = self._env.reset(seed=np.asarray(seeds, dtype=np.int64))
+        self._was_done[:] = False
+        return obs[:, 0]
+
+    def step(self, actions: np.ndarray) -> StepResult:
+        """Step every env with actions in 0..5; envs that ended last step reset instead."""
+        actions = np.asarray(actions, dtype=np.int32)
+        if (
+            actions.shape != (self.n_envs,)
+            or actions.min() < 0
+            or actions.max() >= self.config.n_actions
+        ):
+            raise ValueError(
+                f"actions must be ({self.n_envs},) ints in 0..{self.config.n_actions - 1}"
+            )
+        obs, raw_reward, terminated, truncated, info = self._env.step(actions)
+        is_reset_step = self._was_done.copy()
+        terminated = terminated.astype(bool) & ~is_reset_step
+        truncated = truncated.astype(bool) & ~is_reset_step & ~terminated
+        self._was_done = terminated | truncated
+        raw_reward = np.where(is_reset_step, 0.0, raw_reward).astype(np.float32)
+        return StepResult(
+            obs=obs[:, 0],
+            raw_reward=raw_reward,
+            reward=clip_reward(raw_reward),
+            terminated=terminated,
+            truncated=truncated,
+            lives=np.asarray(info["lives"], dtype=np.int32),
+            is_reset_step=is_reset_step,
+        )
+
+    def close(self) -> None:
+        self._env.close()
+
+    def __enter__(self) -> VectorAtari:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def make_gym_env(game: str, env_config: EnvConfig = EnvConfig(), **kwargs) -> gym.Env:
+    """One gymnasium ALE v5 env with SPEC §1's emulator settings (native 210x160 RGB frames).
+
+    Used by the plain-loop benchmark baseline and by the env-settings tests."""
+    import ale_py
+
+    gym.register_envs(ale_py)
+    env = gym.make(
+        GAME_IDS[check_game(game)],
+        frameskip=env_config.frameskip,
+        repeat_action_probability=env_config.repeat_action_probability,
+        full_action_space=True,
+        obs_type="rgb",
+        **kwargs,
+    )
+    _check_action_set(env.unwrapped._action_set, game)
+    return env
