@@ -183,3 +183,8 @@ def test_collect_cli_errors_are_one_line():
         assert len(lines) == 1 and lines[0].startswith("error:"), (argv, result.stderr)
         assert "Traceback" not in result.stderr
     assert not Path("/tmp/x").exists()
+
+
+def test_bytes_do_not_depend_on_the_number_of_envs(tiny_dataset, tmp_path):
+    collect("riverraid", 5, tmp_path, **dict(TINY, n_envs=3))
+    assert tree_digest(tiny_dataset / "riverraid") == tree_digest(tmp_path / "riverraid")

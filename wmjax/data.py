@@ -11,8 +11,11 @@ Layout of `out_dir/<game>/`:
 - `manifest.json`: the settings, and every shard's name, SHA-256, rollout ids and lengths; it is
   written last (after all shards), so its presence means the game is complete.
 
-Every shard's randomness comes from (seed, game, shard index) alone, so a collection killed at any
-point continues by regenerating the missing shards and ends byte-identical to an uninterrupted one.
+Rollout attempt j of a game follows an action plan drawn from (seed, game, j) alone and starts
+from the game's reset state (the ALE is deterministic here: no sticky actions, no noop starts);
+rollout i is the i-th attempt that reaches min_len. So the bytes depend on neither the number of
+parallel envs nor timing, and a collection killed at any point continues from the last intact
+shard's recorded attempt and ends byte-identical to an uninterrupted one.
 Loading memory-maps the arrays: nothing is read until a frame is indexed.
 """
 
@@ -73,9 +76,17 @@ class CollectSettings:
         return dict(self.__dict__)
 
 
-def _shard_seed(settings: CollectSettings, shard: int) -> np.random.SeedSequence:
-    # crc32 of the name, not hash(): Python salts str hashes per process.
-    return np.random.SeedSequence([settings.seed, zlib.crc32(settings.game.encode()), shard])
+def attempt_actions(settings: CollectSettings, attempt: int) -> np.ndarray:
+    """The random data policy's actions for rollout attempt `attempt` of a game: (max_len,) int32,
+    a function of (seed, game, attempt) alone (crc32 of the name: Python salts str hashes)."""
+    seed = np.random.SeedSequence([settings.seed, zlib.crc32(settings.game.encode()), attempt])
+    rng = np.random.default_rng(seed)
+    actions = np.empty(settings.max_len, dtype=np.int32)
+    previous = np.full(1, -1, dtype=np.int32)
+    for t in range(settings.max_len):
+        previous = random_policy_actions(rng, previous, settings.repeat_prob)
+        actions[t] = previous[0]
+    return actions
 
 
 def _fsync_write_json(path: Path, payload: dict) -> None:
@@ -103,80 +114,73 @@ def _hash_files(folder: Path) -> str:
     return digest.hexdigest()
 
 
-def _run_shard(
-    settings: CollectSettings, shard: int, n_envs: int, env_config: EnvConfig, progress
-) -> dict:
-    """Collect one shard's rollouts in memory: accepted rollouts in order of completion (ties by
-    env index), each of min_len..max_len steps. Returns the arrays to store."""
-    seed_seq = _shard_seed(settings, shard)
-    env_seed_seq, policy_seed_seq = seed_seq.spawn(2)
-    rng = np.random.default_rng(policy_seed_seq)
-    n_wanted = len(settings.shard_ids(shard))
-    n_envs = max(1, min(n_envs, n_wanted))
-    max_len = settings.max_len
+def _accepted_rollouts(env: VectorAtari, settings: CollectSettings, first_attempt: int, progress):
+    """Yield (attempt, rollout arrays) for every attempt >= first_attempt that reaches min_len
+    steps, in attempt order. Each attempt starts from the game's reset state and follows its own
+    action plan, so what is yielded does not depend on the number of envs or on timing; an env
+    that ends an episode takes the next attempt (the ALE resets it on the following step)."""
+    n_envs, max_len = env.n_envs, settings.max_len
+    rows_all = np.arange(n_envs)
+    obs = env.reset(rows_all)
+    attempt = np.arange(first_attempt, first_attempt + n_envs)
+    next_attempt = first_attempt + n_envs
+    plans = np.stack([attempt_actions(settings, a) for a in attempt])
     frames_buf = np.empty((n_envs, max_len, 64, 64, 3), dtype=np.uint8)
-    actions_buf = np.empty((n_envs, max_len), dtype=np.int32)
     rewards_buf = np.empty((n_envs, max_len), dtype=np.float32)
     dones_buf = np.zeros((n_envs, max_len), dtype=np.float32)
     score = np.zeros(n_envs, dtype=np.float64)
     length = np.zeros(n_envs, dtype=np.int64)
-    accepted: list[tuple[np.ndarray, ...]] = []
-    max_attempts = 50 * n_wanted + 100
-    attempts = 0
-
-    with VectorAtari(settings.game, n_envs, env_config=env_config, max_steps=max_len) as env:
-        reset_seeds = env_seed_seq.generate_state(n_envs, dtype=np.uint32).astype(np.int64)
-        obs = env.reset(reset_seeds % (2**31 - 1))
-        previous = np.full(n_envs, -1, dtype=np.int32)
-        while len(accepted) < n_wanted:
-            actions = random_policy_actions(rng, previous, settings.repeat_prob)
-            step = env.step(actions)
-            live = ~step.is_reset_step
-            rows = np.nonzero(live)[0]
-            t = length[rows]
-            frames_buf[rows, t] = obs[rows]
-            actions_buf[rows, t] = actions[rows]
-            rewards_buf[rows, t] = step.reward[rows]
-            dones_buf[rows, t] = step.terminated[rows].astype(np.float32)
-            score[rows] += step.raw_reward[rows]
-            length[rows] += 1
-            progress.update_frames(len(rows))
-            ended = np.nonzero(live & (step.terminated | step.truncated))[0]
-            for i in ended:  # ascending env index: a deterministic order
-                attempts += 1
-                n = int(length[i])
-                if n >= settings.min_len and len(accepted) < n_wanted:
-                    accepted.append(
-                        (
-                            frames_buf[i, :n].copy(),
-                            actions_buf[i, :n].copy(),
-                            rewards_buf[i, :n].copy(),
-                            dones_buf[i, :n].copy(),
-                            float(score[i]),
-                        )
-                    )
-                    progress.update_rollouts(1)
-                length[i] = 0
-                score[i] = 0.0
-                dones_buf[i] = 0.0
-            if attempts > max_attempts:
-                raise DatasetError(
-                    f"{settings.game}: only {len(accepted)} of {attempts} random rollouts reached "
-                    f"min_len={settings.min_len} steps; lower --min-len"
+    finished: dict[int, tuple | None] = {}
+    cursor, rejected = first_attempt, 0
+    while True:
+        actions = plans[rows_all, np.minimum(length, max_len - 1)]
+        step = env.step(actions)
+        rows = np.nonzero(~step.is_reset_step)[0]
+        t = length[rows]
+        frames_buf[rows, t] = obs[rows]
+        rewards_buf[rows, t] = step.reward[rows]
+        dones_buf[rows, t] = step.terminated[rows]
+        score[rows] += step.raw_reward[rows]
+        length[rows] += 1
+        progress.update_frames(len(rows))
+        for i in np.nonzero(~step.is_reset_step & (step.terminated | step.truncated))[0]:
+            n = int(length[i])
+            if n >= settings.min_len:
+                finished[int(attempt[i])] = (
+                    frames_buf[i, :n].copy(),
+                    plans[i, :n].copy(),
+                    rewards_buf[i, :n].copy(),
+                    dones_buf[i, :n].copy(),
+                    float(score[i]),
                 )
-            previous = np.where(
-                step.is_reset_step | (step.terminated | step.truncated), -1, actions
-            ).astype(np.int32)
-            obs = step.obs
+            else:
+                finished[int(attempt[i])] = None
+                rejected += 1
+                if rejected > 50 * settings.n_rollouts + 100:
+                    raise DatasetError(
+                        f"{settings.game}: {rejected} random rollouts ended before min_len={settings.min_len} steps; lower --min-len"
+                    )
+            attempt[i], next_attempt = next_attempt, next_attempt + 1
+            plans[i] = attempt_actions(settings, int(attempt[i]))
+            length[i], score[i], dones_buf[i] = 0, 0.0, 0.0
+        obs = step.obs
+        while cursor in finished:
+            rollout = finished.pop(cursor)
+            if rollout is not None:
+                progress.update_rollouts(1)
+                yield cursor, rollout
+            cursor += 1
 
-    lengths = np.array([len(r[1]) for r in accepted], dtype=np.int64)
+
+def _shard_arrays(rollouts: list[tuple]) -> dict:
+    lengths = np.array([len(r[1]) for r in rollouts], dtype=np.int64)
     return {
-        "frames": np.concatenate([r[0] for r in accepted]),
-        "actions": np.concatenate([r[1] for r in accepted]),
-        "rewards": np.concatenate([r[2] for r in accepted]),
-        "dones": np.concatenate([r[3] for r in accepted]),
+        "frames": np.concatenate([r[0] for r in rollouts]),
+        "actions": np.concatenate([r[1] for r in rollouts]),
+        "rewards": np.concatenate([r[2] for r in rollouts]),
+        "dones": np.concatenate([r[3] for r in rollouts]),
         "offsets": np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64),
-        "scores": np.array([r[4] for r in accepted], dtype=np.float64),
+        "scores": np.array([r[4] for r in rollouts], dtype=np.float64),
     }
 
 
@@ -311,20 +315,39 @@ def collect(
     todo = [k for k, name in enumerate(shard_names) if _shard_problem(game_dir / name) is not None]
     done_rollouts = n_rollouts - sum(len(settings.shard_ids(k)) for k in todo)
     bar = _TqdmProgress(game, n_rollouts, done_rollouts) if progress and todo else _NoProgress()
+    env = (
+        VectorAtari(game, max(1, min(n_envs, n_rollouts)), env_config=env_config, max_steps=max_len)
+        if todo
+        else None
+    )
     try:
-        for k in todo:
-            arrays = _run_shard(settings, k, n_envs, env_config, bar)
+        stream, first_attempt = None, 0
+        for k, name in enumerate(shard_names):
+            if k not in todo:  # intact: the next shard starts after its last attempt
+                first_attempt = json.loads((game_dir / name / SHARD_META).read_text())["attempts"][
+                    1
+                ]
+                stream = None
+                continue
+            if stream is None:
+                stream = _accepted_rollouts(env, settings, first_attempt, bar)
             ids = settings.shard_ids(k)
+            taken = [next(stream) for _ in ids]
+            arrays = _shard_arrays([rollout for _, rollout in taken])
             meta = {
                 "format_version": FORMAT_VERSION,
                 "settings": settings.as_dict(),
                 "shard": k,
                 "rollout_ids": [ids.start, ids.stop],
+                "attempts": [first_attempt, taken[-1][0] + 1],
                 "lengths": np.diff(arrays["offsets"]).tolist(),
             }
-            _write_shard(game_dir, shard_names[k], arrays, meta)
+            _write_shard(game_dir, name, arrays, meta)
+            first_attempt = taken[-1][0] + 1
     finally:
         bar.close()
+        if env is not None:
+            env.close()
 
     shards = []
     for name in shard_names:
