@@ -1,0 +1,62 @@
+import math
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from wmjax.metrics import integrate, paired_difference, percent_shares, percent_summary, window
+from wmjax.schedule import Exposure
+
+
+def test_integral_and_shares_by_hand():
+    assert integrate([1.0, 2.0, 3.0]) == 6.0
+    assert integrate([1.0, 2.0, 3.0], 1) == 5.0
+    share_with, share_without = percent_shares([1.0, 1.0], [2.0, 4.0])
+    assert share_with == pytest.approx(2 / 8) and share_without == pytest.approx(6 / 8)
+    assert share_with + share_without == pytest.approx(1.0)
+    assert all(math.isnan(v) for v in percent_shares([1.0], [1.0], 0, 0))
+
+
+def test_paired_ci_by_hand():
+    with_values = [0.40, 0.45, 0.35, 0.42]
+    without_values = [0.60, 0.55, 0.65, 0.58]
+    d = np.array(with_values) - np.array(without_values)  # -0.2, -0.1, -0.3, -0.16
+    mean = d.mean()
+    sd = math.sqrt(sum((x - mean) ** 2 for x in d) / 3)
+    half = 3.182446305284263 * sd / 2  # t(0.975, 3) = 3.1824...
+    result = paired_difference(with_values, without_values)
+    assert result["mean"] == pytest.approx(-0.19)
+    assert result["ci95"] == pytest.approx([mean - half, mean + half])
+    assert stats.t.ppf(0.975, 3) == pytest.approx(3.182446305284263)
+
+
+def test_windows():
+    schedule = [Exposure("a", 3), Exposure("b", 2), Exposure("a", 4), Exposure("b", 1)]
+    assert window(schedule, "b", "total") == (0, None)
+    assert window(schedule, "b", "transfer") == (0, 3)
+    assert window(schedule, "b", "preservation") == (3, None)
+    assert window(schedule, "b", "reconsolidation") == (9, None)
+    assert window(schedule, "a", "transfer") == (0, 0)
+
+
+def test_percent_summary_structure_and_sum_to_one():
+    rng = np.random.default_rng(0)
+    reps = []
+    for _ in range(3):
+        curves = {
+            c: rng.uniform(1, 2, size=(10, 2)).tolist()
+            for c in ("with_rehearsal", "without_rehearsal")
+        }
+        reps.append(
+            {
+                "schedule": [{"task": "a", "epochs": 5}, {"task": "b", "epochs": 5}],
+                "test_loss": curves,
+            }
+        )
+    summary = percent_summary(reps, ["a", "b"])
+    for task in ("a", "b"):
+        s = summary[task]
+        assert s["with_rehearsal"]["mean"] + s["without_rehearsal"]["mean"] == pytest.approx(1.0)
+        assert (
+            s["paired_diff"]["ci95"][0] <= s["paired_diff"]["mean"] <= s["paired_diff"]["ci95"][1]
+        )

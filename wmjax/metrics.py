@@ -1,0 +1,117 @@
+"""Metrics of the continual experiment (SPEC §7): percent integrated loss (or reward) with and
+without rehearsal, mean and SEM over replications, the paired difference with a Student-t 95%
+CI, and the Supplement-2 decompositions (transfer, preservation, reconsolidation).
+
+A curve is one value per epoch (loss of one task on its test segments after each epoch); its
+integral over an epoch range is the sum of its values there (unit-width epochs).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+from scipy import stats
+
+from wmjax.schedule import Exposure, exposure_spans
+
+CONDITIONS = ("with_rehearsal", "without_rehearsal")
+WINDOWS = ("total", "transfer", "preservation", "reconsolidation")
+
+
+def integrate(curve: Sequence[float], start: int = 0, stop: int | None = None) -> float:
+    """Area under `curve` over epochs [start, stop): the sum of its values there."""
+    return float(np.sum(np.asarray(curve, dtype=np.float64)[start:stop]))
+
+
+def percent_shares(
+    with_curve: Sequence[float],
+    without_curve: Sequence[float],
+    start: int = 0,
+    stop: int | None = None,
+) -> tuple[float, float]:
+    """(with, without) shares of the summed area over [start, stop); they sum to 1 (NaN when the
+    window is empty or both areas are 0)."""
+    area_with, area_without = (
+        integrate(with_curve, start, stop),
+        integrate(without_curve, start, stop),
+    )
+    total = area_with + area_without
+    if total == 0 or (stop is not None and stop <= start):
+        return math.nan, math.nan
+    return area_with / total, area_without / total
+
+
+def window(schedule: Sequence[Exposure], task: str, name: str) -> tuple[int, int | None]:
+    """Epoch range [start, stop) of a decomposition window for `task` (SPEC §7):
+    total = all epochs; transfer = before the task's first exposure; preservation = from its
+    first exposure to the end; reconsolidation = from its last exposure to the end."""
+    starts = [start for t, start, _ in exposure_spans(schedule) if t == task]
+    if name == "total":
+        return 0, None
+    if name == "transfer":
+        return 0, starts[0]
+    if name == "preservation":
+        return starts[0], None
+    if name == "reconsolidation":
+        return starts[-1], None
+    raise ValueError(f"window={name!r} is invalid: allowed {' | '.join(WINDOWS)}")
+
+
+def mean_sem(values: Sequence[float]) -> dict:
+    """Mean and standard error of the mean (ddof 1) over the finite values."""
+    x = np.asarray(values, dtype=np.float64)
+    x = x[np.isfinite(x)]
+    if len(x) == 0:
+        return {"mean": math.nan, "sem": math.nan}
+    sem = float(np.std(x, ddof=1) / np.sqrt(len(x))) if len(x) > 1 else math.nan
+    return {"mean": float(np.mean(x)), "sem": sem}
+
+
+def paired_difference(with_values: Sequence[float], without_values: Sequence[float]) -> dict:
+    """Mean of (with - without) over replications and its two-sided 95% CI from Student's t
+    with n - 1 degrees of freedom (NaN bounds for a single replication)."""
+    d = np.asarray(with_values, dtype=np.float64) - np.asarray(without_values, dtype=np.float64)
+    d = d[np.isfinite(d)]
+    if len(d) == 0:
+        return {"mean": math.nan, "ci95": [math.nan, math.nan]}
+    mean = float(np.mean(d))
+    if len(d) < 2:
+        return {"mean": mean, "ci95": [math.nan, math.nan]}
+    half = float(stats.t.ppf(0.975, len(d) - 1) * np.std(d, ddof=1) / np.sqrt(len(d)))
+    return {"mean": mean, "ci95": [mean - half, mean + half]}
+
+
+def summarize_shares(shares: Sequence[tuple[float, float]]) -> dict:
+    """{with_rehearsal: {mean, sem}, without_rehearsal: {mean, sem}, paired_diff: {mean, ci95}}
+    from per-replication (with, without) shares."""
+    with_values = [s[0] for s in shares]
+    without_values = [s[1] for s in shares]
+    return {
+        "with_rehearsal": mean_sem(with_values),
+        "without_rehearsal": mean_sem(without_values),
+        "paired_diff": paired_difference(with_values, without_values),
+    }
+
+
+def percent_summary(
+    replications: Sequence[dict],
+    tasks: Sequence[str],
+    *,
+    key: str = "test_loss",
+    window_name: str = "total",
+) -> dict:
+    """Per task, the summary of percent integrated `key` over replications. Each replication is
+    {schedule: [{task, epochs}], key: {condition: [[value of task j after epoch i] ...]}}."""
+    summary = {}
+    for j, task in enumerate(tasks):
+        shares = []
+        for rep in replications:
+            schedule = [Exposure(e["task"], e["epochs"]) for e in rep["schedule"]]
+            start, stop = window(schedule, task, window_name)
+            curve_with = [row[j] for row in rep[key]["with_rehearsal"]]
+            curve_without = [row[j] for row in rep[key]["without_rehearsal"]]
+            shares.append(percent_shares(curve_with, curve_without, start, stop))
+        summary[task] = summarize_shares(shares)
+    return summary

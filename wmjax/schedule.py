@@ -1,0 +1,120 @@
+"""The task-exposure schedule of the continual experiment (SPEC §6).
+
+Each task gets `epochs_per_task` M-epochs split into `exposures_per_task` exposures: exposure k
+(of the n the task has left) lasts a uniform integer in [min_epochs, floor(epochs_left / n)],
+the last one takes the rest. All exposures are shuffled, except the first, which is the same task
+and duration for every seed of a run.
+"""
+
+from __future__ import annotations
+
+import zlib
+from collections.abc import Sequence
+from typing import NamedTuple
+
+import numpy as np
+
+from wmjax.config import ConfigError
+
+
+class Exposure(NamedTuple):
+    """One stretch of training on one task."""
+
+    task: str
+    epochs: int
+
+
+def _check(
+    tasks: Sequence[str], epochs_per_task: int, exposures_per_task: int, min_epochs: int
+) -> None:
+    if not tasks:
+        raise ConfigError("tasks=() is invalid: allowed a non-empty list of games")
+    if len(set(tasks)) != len(tasks):
+        raise ConfigError(f"tasks={tuple(tasks)!r} is invalid: allowed each game at most once")
+    if exposures_per_task < 1 or min_epochs < 1:
+        raise ConfigError(
+            "schedule.exposures_per_task and schedule.min_epochs are invalid: allowed integers >= 1"
+        )
+    if exposures_per_task * min_epochs > epochs_per_task:
+        raise ConfigError(
+            f"schedule.min_epochs={min_epochs} is invalid: allowed exposures_per_task * min_epochs <= "
+            f"epochs_per_task ({exposures_per_task} * {min_epochs} > {epochs_per_task})"
+        )
+
+
+def _durations(
+    rng: np.random.Generator, total: int, n: int, min_epochs: int, first: int | None = None
+) -> list[int]:
+    durations, left = [], total
+    for k in range(n - 1):
+        high = left // (n - k)
+        d = first if (k == 0 and first is not None) else int(rng.integers(min_epochs, high + 1))
+        durations.append(d)
+        left -= d
+    durations.append(left if n > 1 or first is None else first)
+    return durations
+
+
+def default_first(
+    tasks: Sequence[str],
+    *,
+    epochs_per_task: int = 30,
+    exposures_per_task: int = 3,
+    min_epochs: int = 3,
+) -> Exposure:
+    """The fixed first exposure when none is given: the first task, for a duration drawn from a
+    stream that depends on the tasks and schedule sizes only (never on a replication's seed)."""
+    _check(tasks, epochs_per_task, exposures_per_task, min_epochs)
+    key = zlib.crc32(",".join(tasks).encode())
+    rng = np.random.default_rng([key, epochs_per_task, exposures_per_task, min_epochs])
+    return Exposure(tasks[0], _durations(rng, epochs_per_task, exposures_per_task, min_epochs)[0])
+
+
+def make_schedule(
+    tasks: Sequence[str],
+    *,
+    epochs_per_task: int = 30,
+    exposures_per_task: int = 3,
+    min_epochs: int = 3,
+    seed: int,
+    first: Exposure | tuple[str, int] | None = None,
+) -> list[Exposure]:
+    """The exposure order of one replication: `len(tasks) * exposures_per_task` exposures whose
+    durations per task sum to `epochs_per_task`. `first` (task, epochs) fixes the first exposure;
+    by default it is `default_first(tasks, ...)`, the same for every seed."""
+    _check(tasks, epochs_per_task, exposures_per_task, min_epochs)
+    if first is None:
+        first = default_first(
+            tasks,
+            epochs_per_task=epochs_per_task,
+            exposures_per_task=exposures_per_task,
+            min_epochs=min_epochs,
+        )
+    first = Exposure(*first)
+    if first.task not in tasks:
+        raise ConfigError(
+            f"first task {first.task!r} is invalid: allowed one of {', '.join(tasks)}"
+        )
+    high = epochs_per_task // exposures_per_task if exposures_per_task > 1 else epochs_per_task
+    low = min_epochs if exposures_per_task > 1 else epochs_per_task
+    if not low <= first.epochs <= high:
+        raise ConfigError(f"first exposure epochs={first.epochs} is invalid: allowed {low}..{high}")
+
+    rng = np.random.default_rng(seed)
+    rest: list[Exposure] = []
+    for task in tasks:
+        fixed = first.epochs if task == first.task else None
+        durations = _durations(rng, epochs_per_task, exposures_per_task, min_epochs, first=fixed)
+        start = 1 if task == first.task else 0
+        rest.extend(Exposure(task, d) for d in durations[start:])
+    order = rng.permutation(len(rest))
+    return [first] + [rest[i] for i in order]
+
+
+def exposure_spans(schedule: Sequence[Exposure]) -> list[tuple[str, int, int]]:
+    """(task, first epoch, end epoch) of each exposure, epochs counted from 0 over the run."""
+    spans, start = [], 0
+    for task, epochs in schedule:
+        spans.append((task, start, start + epochs))
+        start += epochs
+    return spans
