@@ -582,6 +582,8 @@ class FrameIndex:
             out[k] = self._rollouts[r].frames[t]
         return out
 
+    __getitem__ = get  # the frame-source protocol of V's trainer
+
     def sample(self, rng: np.random.Generator, batch_size: int) -> np.ndarray:
         """A batch of uniformly drawn frames: (B, 64, 64, 3) uint8."""
         return self.get(rng.integers(0, self.n_frames, size=batch_size))

@@ -1,0 +1,125 @@
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+from wmjax.config import preset
+from wmjax.continual import (
+    ContinualRunner,
+    Position,
+    fixed_test_segments,
+    member_groups,
+    position,
+    real_epoch_batches,
+    schedules_for,
+)
+from wmjax.latents import Latents
+
+
+def fake_latents(rng, offset, n_rollouts=5, length=24):
+    lengths = np.full(n_rollouts, length)
+    frames = int(lengths.sum())
+    return Latents(
+        mu=(rng.standard_normal((frames, 32)) * 0.3 + offset).astype(np.float16),
+        logvar=np.full((frames, 32), -3.0, np.float16),
+        actions=rng.integers(0, 6, frames).astype(np.int32),
+        rewards=rng.choice([0.0, 1.0], frames).astype(np.float32),
+        dones=np.zeros(frames, np.float32),
+        offsets=np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64),
+    )
+
+
+@pytest.fixture(scope="module")
+def setup():
+    config = preset("smoke")
+    rng = np.random.default_rng(0)
+    train = {t: fake_latents(rng, i) for i, t in enumerate(config.tasks)}
+    test = {t: fake_latents(rng, i, 2) for i, t in enumerate(config.tasks)}
+    return config, train, test
+
+
+def run(config, train, test, out):
+    return ContinualRunner(config, train, test, out, progress=False, log=lambda _: None).run()
+
+
+def test_position_and_groups(setup):
+    config, _, _ = setup
+    schedule = schedules_for(config)[0]
+    assert position(schedule, 0) == Position(0, 0, schedule[0].task)
+    assert len(member_groups(config)) == config.replications
+    assert len(member_groups(dataclasses.replace(config, vmap_replications=True))) == 1
+
+
+def test_real_batches_depend_only_on_indices(setup):
+    config, train, _ = setup
+    pos = Position(2, 1, "riverraid")
+    a = real_epoch_batches(
+        train["riverraid"], seed=0, replication=1, position=pos, n_steps=3, batch_size=4, seq_len=8
+    )
+    b = real_epoch_batches(
+        train["riverraid"], seed=0, replication=1, position=pos, n_steps=3, batch_size=4, seq_len=8
+    )
+    c = real_epoch_batches(
+        train["riverraid"], seed=0, replication=2, position=pos, n_steps=3, batch_size=4, seq_len=8
+    )
+    assert a.mu.shape == (3, 4, 8, 32)
+    np.testing.assert_array_equal(a.mu, b.mu)
+    assert not np.array_equal(a.mu, c.mu)
+
+
+def test_fixed_test_segments_are_padded_and_fixed(setup):
+    _, _, test = setup
+    segments = fixed_test_segments(test["riverraid"], 64, 8, seed=3)
+    assert segments.mu.shape == (64, 8, 32)
+    n_windows = 2 * (24 - 8 + 1)
+    assert segments.mask.sum() == n_windows * 8 and segments.mask[n_windows:].sum() == 0
+    again = fixed_test_segments(test["riverraid"], 64, 8, seed=3)
+    np.testing.assert_array_equal(segments.mu, again.mu)
+
+
+def test_paired_conditions_deterministic_and_vmapped_equal(setup, tmp_path):
+    config, train, test = setup
+    results = run(config, train, test, tmp_path / "a")
+    again = run(config, train, test, tmp_path / "b")
+    vmapped = run(dataclasses.replace(config, vmap_replications=True), train, test, tmp_path / "c")
+    first_epochs = schedules_for(config)[0][0].epochs
+    for rep, rep_again, rep_vmapped in zip(results, again, vmapped, strict=True):
+        with_curve = np.array(rep["test_loss"]["with_rehearsal"])
+        without_curve = np.array(rep["test_loss"]["without_rehearsal"])
+        assert with_curve.shape == (9, 3)
+        # the first exposure never rehearses: both conditions are identical there
+        np.testing.assert_array_equal(with_curve[:first_epochs], without_curve[:first_epochs])
+        assert not np.array_equal(with_curve, without_curve)
+        assert rep == rep_again
+        np.testing.assert_allclose(
+            np.array(rep_vmapped["test_loss"]["with_rehearsal"]), with_curve, rtol=1e-4
+        )
+    log_lines = (tmp_path / "a" / "log.jsonl").read_text().splitlines()
+    assert len(log_lines) == 9 * config.replications
+    assert {json.loads(line)["members"][0]["condition"] for line in log_lines} == {"with_rehearsal"}
+
+
+@pytest.mark.parametrize("crash_at", [3, 8, 14])
+def test_resume_after_a_crash_repeats_exactly(setup, tmp_path, monkeypatch, crash_at):
+    import wmjax.continual as continual
+
+    config, train, test = setup
+    reference = run(config, train, test, tmp_path / "ref")
+    real_save = continual.save_checkpoint
+    calls = {"n": 0}
+
+    def crashing_save(*args, **kwargs):
+        real_save(*args, **kwargs)
+        calls["n"] += 1
+        if calls["n"] == crash_at:
+            raise KeyboardInterrupt  # killed right after a save, mid-run
+
+    out = tmp_path / "resumed"
+    monkeypatch.setattr(continual, "save_checkpoint", crashing_save)
+    with pytest.raises(KeyboardInterrupt):
+        run(config, train, test, out)
+    monkeypatch.setattr(continual, "save_checkpoint", real_save)
+    with open(out / "log.jsonl", "a") as handle:
+        handle.write('{"torn')  # a line cut by the kill
+    assert run(config, train, test, out) == reference

@@ -1,0 +1,541 @@
+"""The continual-learning loop for M (SPEC §5, §6): exposures, paired conditions, replications.
+
+A *member* is one (replication, condition) pair. Members train in lockstep over the run's global
+epochs: every replication has the same number of epochs, so any set of members can run as one
+`jax.vmap`-ed program over stacked parameters (`vmap_replications`: all members in one group;
+otherwise one group per replication, its two conditions vmapped). Per global epoch and member:
+
+1. At the start of an exposure after the first, freeze the current parameters as M* and, for
+   the `with_rehearsal` member, generate the exposure's simulated rollouts from M*.
+2. Train `batches_per_epoch` steps (one jitted `lax.scan`). Every batch holds the task's real
+   segments followed by simulated rollouts; without rehearsal (and in the first exposure) the
+   simulated part is masked out, so both conditions run the same compiled program on the same
+   real batches, z draws and initial parameters.
+3. Score M on the fixed test segments of every task.
+4. Append the epoch's metrics to `log.jsonl` and checkpoint the group (parameters, optimizer
+   state, M* snapshots, epoch index); every random draw derives from (seed, replication,
+   exposure, epoch, step), so a resumed run repeats exactly what the killed one would have done.
+
+The controller C is not part of this loop yet: this is the M-only experiment.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from wmjax.checkpoint import latest_step, restore_checkpoint, save_checkpoint
+from wmjax.config import ExperimentConfig
+from wmjax.latents import Latents
+from wmjax.metrics import CONDITIONS
+from wmjax.models.mdn_rnn import MDNRNN
+from wmjax.rehearsal import Rollouts, Snapshot, make_generator, make_rehearsal_batch
+from wmjax.schedule import Exposure, default_first, make_schedule
+from wmjax.train_mdn import (
+    MDNBatch,
+    MDNTrainState,
+    exact_batch,
+    init_mdn_state,
+    make_mdn_evaluator,
+    make_mdn_optimizer,
+    make_mdn_train_step,
+)
+
+
+@dataclass(frozen=True)
+class Member:
+    """One (replication, condition) of the experiment."""
+
+    replication: int
+    condition: str
+
+    @property
+    def rehearses(self) -> bool:
+        return self.condition == "with_rehearsal"
+
+    @property
+    def name(self) -> str:
+        return f"rep{self.replication}.{self.condition}"
+
+
+class Position(NamedTuple):
+    """Where a global epoch falls in a schedule."""
+
+    exposure: int
+    epoch_in_exposure: int
+    task: str
+
+
+def replication_seed(seed: int, replication: int) -> int:
+    """The seed of replication r of a run with master seed `seed` (its schedule and init)."""
+    return int(np.random.SeedSequence([seed, replication]).generate_state(1)[0])
+
+
+def schedules_for(config: ExperimentConfig) -> list[list[Exposure]]:
+    """Every replication's exposure order; the first exposure is shared by all of them."""
+    sizes = dict(
+        epochs_per_task=config.schedule.epochs_per_task,
+        exposures_per_task=config.schedule.exposures_per_task,
+        min_epochs=config.schedule.min_epochs,
+    )
+    first = default_first(config.tasks, **sizes)
+    return [
+        make_schedule(config.tasks, seed=replication_seed(config.seed, r), first=first, **sizes)
+        for r in range(config.replications)
+    ]
+
+
+def position(schedule: Sequence[Exposure], epoch: int) -> Position:
+    start = 0
+    for index, (task, epochs) in enumerate(schedule):
+        if epoch < start + epochs:
+            return Position(index, epoch - start, task)
+        start += epochs
+    raise IndexError(f"epoch {epoch} is past the schedule's {start} epochs")
+
+
+def member_groups(config: ExperimentConfig) -> list[list[Member]]:
+    """Members that train together as one vmapped program."""
+    members = [[Member(r, c) for c in CONDITIONS] for r in range(config.replications)]
+    if config.vmap_replications:
+        return [[m for group in members for m in group]]
+    return members
+
+
+def fixed_test_segments(latents: Latents, n_segments: int, seq_len: int, seed: int) -> MDNBatch:
+    """SPEC §6 [decision]: all `seq_len` windows of the test rollouts, or a fixed sample of
+    `n_segments` of them, with one fixed z draw per frame; padded with masked windows to exactly
+    `n_segments` so every task's set has one shape."""
+    from wmjax.data import all_segment_starts
+
+    rng = np.random.default_rng(seed)
+    rollout, start = all_segment_starts(latents.lengths, seq_len)
+    if len(rollout) > n_segments:
+        keep = np.sort(rng.choice(len(rollout), n_segments, replace=False))
+        rollout, start = rollout[keep], start[keep]
+    windows = latents.windows(rollout, start, seq_len)
+    mu, logvar = windows["mu"].astype(np.float32), windows["logvar"].astype(np.float32)
+    z = mu + np.exp(0.5 * logvar) * rng.standard_normal(mu.shape).astype(np.float32)
+    pad = n_segments - len(rollout)
+
+    def padded(x: np.ndarray) -> np.ndarray:
+        return np.concatenate([x, np.zeros((pad, *x.shape[1:]), x.dtype)]) if pad else x
+
+    mask = padded(np.ones((len(rollout), seq_len), np.float32))
+    actions = padded(windows["actions"].astype(np.int32))
+    return exact_batch(
+        padded(z), actions, padded(windows["rewards"]), padded(windows["dones"]), mask
+    )
+
+
+def real_epoch_batches(
+    latents: Latents,
+    *,
+    seed: int,
+    replication: int,
+    position: Position,
+    n_steps: int,
+    batch_size: int,
+    seq_len: int,
+) -> MDNBatch:
+    """The epoch's real segments (S, B, T, ...) for one replication: step s draws from
+    rng(seed, replication, exposure, epoch, s) alone, so both conditions see the same batches."""
+    batches = []
+    for step in range(n_steps):
+        rng = np.random.default_rng(
+            [seed, replication, position.exposure, position.epoch_in_exposure, step]
+        )
+        batches.append(latents.sample(rng, batch_size, seq_len))
+    stacked = {k: np.stack([b[k] for b in batches]) for k in batches[0]}
+    return MDNBatch(
+        mu=stacked["mu"],
+        logvar=stacked["logvar"],
+        actions=stacked["actions"],
+        rewards=stacked["rewards"],
+        dones=stacked["dones"],
+        mask=np.ones(stacked["actions"].shape, np.float32),
+    )
+
+
+def epoch_key(seed: int, replication: int, position: Position, purpose: int) -> jax.Array:
+    """A raw PRNG key from (seed, replication, exposure, epoch, purpose) alone."""
+    key = jax.random.PRNGKey(seed)
+    for value in (replication, position.exposure, position.epoch_in_exposure, purpose):
+        key = jax.random.fold_in(key, value)
+    return key
+
+
+def _slim(rollouts: Rollouts) -> Rollouts:
+    """The fields M's rehearsal batches use (h and π are for C's distillation)."""
+    n, t = rollouts.actions.shape
+    empty = jnp.zeros((n, t, 0), jnp.float32)
+    return rollouts._replace(h=empty, policy_logits=empty)
+
+
+def _stack(trees: Sequence[Any]) -> Any:
+    return jax.tree.map(lambda *xs: jnp.stack(xs), *trees)
+
+
+def _set_member(stacked: Any, index: int, tree: Any) -> Any:
+    return jax.tree.map(lambda s, x: s.at[index].set(x), stacked, tree)
+
+
+def _member(stacked: Any, index: int) -> Any:
+    return jax.tree.map(lambda s: s[index], stacked)
+
+
+class GroupState(NamedTuple):
+    """A group's checkpointed state; every leaf has a leading member axis."""
+
+    train: MDNTrainState
+    snapshot: Any  # M* parameters: the frozen copy from the last exposure boundary
+
+
+class ContinualRunner:
+    """Builds the jitted programs once and runs member groups through the whole schedule."""
+
+    def __init__(
+        self,
+        config: ExperimentConfig,
+        train_latents: dict[str, Latents],
+        test_latents: dict[str, Latents],
+        out_dir: str | os.PathLike,
+        *,
+        progress: bool = True,
+        log: Callable[[str], None] = print,
+    ) -> None:
+        self.config = config
+        self.out = Path(out_dir).absolute()
+        self.train_latents = train_latents
+        self.progress = progress
+        self.log = log
+        self.schedules = schedules_for(config)
+        self.total_epochs = sum(e.epochs for e in self.schedules[0])
+        mdn = config.mdn
+        self.model = MDNRNN(
+            latent_dim=config.vae.latent_dim, hidden_size=mdn.hidden_size, n_mixtures=mdn.n_mixtures
+        )
+        self.optimizer = make_mdn_optimizer(mdn.learning_rate, mdn.grad_clip)
+        self.generate = make_generator(self.model)
+        self.test_segments = _stack(
+            [
+                fixed_test_segments(
+                    test_latents[t], mdn.eval_segments, mdn.seq_len, mdn.eval_seed + j
+                )
+                for j, t in enumerate(config.tasks)
+            ]
+        )
+        self._epoch_fn = self._make_epoch_fn()
+        self._eval_fn = self._make_eval_fn()
+
+    # ---- compiled programs ----
+
+    def _make_epoch_fn(self):
+        train_step = make_mdn_train_step(self.model, self.optimizer)
+        n_real = self.config.rehearsal.real_per_batch
+        n_sim = self.config.rehearsal.sim_per_batch
+
+        def member_epoch(
+            state: MDNTrainState, real: MDNBatch, pool: Rollouts, use_sim: jax.Array, key: jax.Array
+        ):
+            def body(state, inputs):
+                real_step, step_key = inputs
+                pick_key, z_key = jax.random.split(step_key)
+                batch = make_rehearsal_batch(real_step, pool, pick_key, n_sim=n_sim)
+                batch = batch._replace(mask=batch.mask.at[n_real:].multiply(use_sim))
+                state, metrics = train_step(state, batch, z_key)
+                return state, metrics["loss"]
+
+            keys = jax.random.split(key, real.actions.shape[0])
+            return jax.lax.scan(body, state, (real, keys))
+
+        return jax.jit(jax.vmap(member_epoch))
+
+    def _make_eval_fn(self):
+        evaluate = make_mdn_evaluator(
+            self.model, chunk_size=min(128, self.config.mdn.eval_segments)
+        )
+
+        def per_member(params, segments):
+            return jax.vmap(lambda seg: evaluate(params, seg))(segments)
+
+        return jax.jit(jax.vmap(per_member, in_axes=(0, None)))
+
+    # ---- pieces ----
+
+    def _initial_state(self, members: Sequence[Member]) -> GroupState:
+        states = []
+        for member in members:  # both conditions of a replication start from the same params
+            key = jax.random.PRNGKey(replication_seed(self.config.seed, member.replication))
+            states.append(init_mdn_state(self.model, self.optimizer, key, self.config.mdn.seq_len))
+        train = _stack(states)
+        return GroupState(train=train, snapshot=train.params)
+
+    def param_template(self) -> Any:
+        """A pytree shaped like one member's M parameters (to restore saved parameters into)."""
+        return init_mdn_state(
+            self.model, self.optimizer, jax.random.PRNGKey(0), self.config.mdn.seq_len
+        ).params
+
+    def _empty_pool(self) -> Rollouts:
+        n, t, latent = (
+            self.config.rehearsal.n_rollouts,
+            self.config.rehearsal.length,
+            self.config.vae.latent_dim,
+        )
+        zeros = jnp.zeros((n, t), jnp.float32)
+        return Rollouts(
+            z=jnp.zeros((n, t, latent), jnp.float32),
+            actions=jnp.zeros((n, t), jnp.int32),
+            rewards=zeros,
+            dones=zeros,
+            policy_logits=jnp.zeros((n, t, 0), jnp.float32),
+            h=jnp.zeros((n, t, 0), jnp.float32),
+            mask=zeros,
+        )
+
+    def pseudo_samples(self, snapshot_params: Any, replication: int, exposure: int) -> Rollouts:
+        """The simulated rollouts M* generates at the start of `exposure` (deterministic)."""
+        key = epoch_key(self.config.seed, replication, Position(exposure, 0, ""), purpose=1)
+        rehearsal = self.config.rehearsal
+        return self.generate(
+            Snapshot(snapshot_params),
+            key,
+            rehearsal.n_rollouts,
+            rehearsal.length,
+            temperature=rehearsal.temperature,
+        )
+
+    def _positions(self, members: Sequence[Member], epoch: int) -> list[Position]:
+        return [position(self.schedules[m.replication], epoch) for m in members]
+
+    # ---- the loop ----
+
+    def run_group(self, group_index: int, members: Sequence[Member]) -> None:
+        """Train `members` through every epoch, resuming from the group's last checkpoint."""
+        from tqdm.auto import tqdm
+
+        ckpt_dir = self.out / "checkpoints" / f"group{group_index}"
+        state = self._initial_state(members)
+        start_epoch = 0
+        restored = (
+            restore_checkpoint(ckpt_dir, state) if latest_step(ckpt_dir) is not None else None
+        )
+        if restored is not None:
+            start_epoch, state, _ = restored
+        if start_epoch >= self.total_epochs:
+            return
+
+        pools = _stack([self._empty_pool() for _ in members])
+        if start_epoch > 0:  # rebuild the pools of members in mid-exposure from their M*
+            for i, (member, pos) in enumerate(
+                zip(members, self._positions(members, start_epoch), strict=True)
+            ):
+                if member.rehearses and pos.exposure >= 1 and pos.epoch_in_exposure > 0:
+                    pool = self.pseudo_samples(
+                        _member(state.snapshot, i), member.replication, pos.exposure
+                    )
+                    pools = _set_member(pools, i, _slim(pool))
+
+        rehearsal = self.config.rehearsal
+        mdn = self.config.mdn
+        bar = tqdm(
+            total=self.total_epochs,
+            initial=start_epoch,
+            desc=f"M group {group_index + 1}/{len(member_groups(self.config))}",
+            unit="epoch",
+            disable=not self.progress,
+            dynamic_ncols=True,
+        )
+        for epoch in range(start_epoch, self.total_epochs):
+            positions = self._positions(members, epoch)
+            snapshot, train = state.snapshot, state.train
+            for i, (member, pos) in enumerate(zip(members, positions, strict=True)):
+                if pos.epoch_in_exposure == 0 and pos.exposure >= 1:  # freeze M*
+                    params = _member(train.params, i)
+                    snapshot = _set_member(snapshot, i, params)
+                    self._save_exposure_params(member, pos.exposure - 1, params)
+                    if member.rehearses:
+                        pools = _set_member(
+                            pools,
+                            i,
+                            _slim(self.pseudo_samples(params, member.replication, pos.exposure)),
+                        )
+            real_by_rep: dict[int, MDNBatch] = {}
+            for member, pos in zip(members, positions, strict=True):
+                if member.replication not in real_by_rep:
+                    real_by_rep[member.replication] = real_epoch_batches(
+                        self.train_latents[pos.task],
+                        seed=self.config.seed,
+                        replication=member.replication,
+                        position=pos,
+                        n_steps=mdn.batches_per_epoch,
+                        batch_size=rehearsal.real_per_batch,
+                        seq_len=mdn.seq_len,
+                    )
+            real = _stack([real_by_rep[m.replication] for m in members])
+            use_sim = jnp.array(
+                [
+                    float(m.rehearses and p.exposure >= 1)
+                    for m, p in zip(members, positions, strict=True)
+                ]
+            )
+            keys = jnp.stack(
+                [
+                    epoch_key(self.config.seed, m.replication, p, purpose=0)
+                    for m, p in zip(members, positions, strict=True)
+                ]
+            )
+            train, train_losses = self._epoch_fn(train, real, pools, use_sim, keys)
+            scores = jax.device_get(self._eval_fn(train.params, self.test_segments))
+            state = GroupState(train=train, snapshot=snapshot)
+
+            record = {
+                "group": group_index,
+                "epoch": epoch,
+                "members": [
+                    {
+                        "replication": m.replication,
+                        "condition": m.condition,
+                        "task": p.task,
+                        "exposure": p.exposure,
+                        "train_loss": float(np.mean(np.asarray(train_losses[i]))),
+                        "test_loss": [float(x) for x in scores["loss"][i]],
+                        "test_terms": {
+                            k: [float(x) for x in scores[k][i]] for k in ("gmm", "reward", "done")
+                        },
+                    }
+                    for i, (m, p) in enumerate(zip(members, positions, strict=True))
+                ],
+            }
+            self._append_log(record)
+            save_checkpoint(
+                ckpt_dir,
+                epoch + 1,
+                state,
+                {"epoch": epoch + 1, "members": [m.name for m in members]},
+                max_to_keep=2,
+            )
+            bar.update(1)
+            bar.set_postfix(loss=f"{record['members'][0]['train_loss']:.3f}")
+            self._summarize_exposure(members, positions, epoch, record)
+        bar.close()
+        for i, member in enumerate(members):  # the final parameters, for the figures
+            self._save_exposure_params(
+                member, len(self.schedules[member.replication]) - 1, _member(state.train.params, i)
+            )
+
+    def _summarize_exposure(self, members, positions, epoch, record) -> None:
+        for rep in sorted({m.replication for m in members}):
+            schedule = self.schedules[rep]
+            pos = next(p for m, p in zip(members, positions, strict=True) if m.replication == rep)
+            if pos.epoch_in_exposure != schedule[pos.exposure].epochs - 1:
+                continue
+            rows = {
+                r["condition"]: r["test_loss"] for r in record["members"] if r["replication"] == rep
+            }
+            losses = ", ".join(
+                f"{task} {rows.get('with_rehearsal', [np.nan] * 99)[j]:.3f}/{rows.get('without_rehearsal', [np.nan] * 99)[j]:.3f}"
+                for j, task in enumerate(self.config.tasks)
+            )
+            self.log(
+                f"[M] rep {rep} exposure {pos.exposure + 1}/{len(schedule)} {pos.task} "
+                f"({schedule[pos.exposure].epochs} epochs, through epoch {epoch + 1}): "
+                f"test loss with/without: {losses}"
+            )
+
+    def _save_exposure_params(self, member: Member, exposure: int, params: Any) -> None:
+        """M's parameters at the end of each exposure (for the reconstruction grids and GIFs);
+        only replication 0 is kept."""
+        if member.replication != 0:
+            return
+        try:
+            save_checkpoint(
+                self.out / "exposure_params" / member.condition,
+                exposure,
+                params,
+                {"exposure": exposure},
+            )
+        except FileExistsError:  # saved before the run was interrupted
+            pass
+
+    def _append_log(self, record: dict) -> None:
+        with open(self.out / "log.jsonl", "a") as handle:
+            handle.write(json.dumps(record, sort_keys=True) + "\n")
+            handle.flush()
+            os.fsync(handle.fileno())
+
+    def _repair_log(self) -> None:
+        """Drop a last line torn by a kill, so the next record starts on a line of its own."""
+        path = self.out / "log.jsonl"
+        if not path.exists():
+            return
+        data = path.read_bytes()
+        if data and not data.endswith(b"\n"):
+            with open(path, "r+b") as handle:
+                handle.truncate(data.rfind(b"\n") + 1)
+                handle.flush()
+                os.fsync(handle.fileno())
+
+    def run(self) -> list[dict]:
+        """Run every group; returns the per-replication results (see `collect_results`)."""
+        self.out.mkdir(parents=True, exist_ok=True)
+        self._repair_log()
+        for index, members in enumerate(member_groups(self.config)):
+            self.run_group(index, members)
+        return collect_results(self.out, self.config, self.schedules)
+
+
+def read_log(out_dir: str | os.PathLike) -> dict[tuple[int, int], dict]:
+    """The metrics log keyed by (group, epoch); a line repeated by a resumed run (identical by
+    construction) counts once, a torn last line is ignored."""
+    records = {}
+    path = Path(out_dir) / "log.jsonl"
+    if not path.exists():
+        return records
+    for line in path.read_text().splitlines():
+        try:
+            record = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        records[(record["group"], record["epoch"])] = record
+    return records
+
+
+def collect_results(
+    out_dir: str | os.PathLike, config: ExperimentConfig, schedules: Sequence[Sequence[Exposure]]
+) -> list[dict]:
+    """Per replication: {seed, schedule, test_loss: {condition: [[loss of task j after epoch i]]}}."""
+    records = read_log(out_dir)
+    total = sum(e.epochs for e in schedules[0])
+    replications = []
+    for r, schedule in enumerate(schedules):
+        curves: dict[str, list] = {c: [None] * total for c in CONDITIONS}
+        terms: dict[str, list] = {c: [None] * total for c in CONDITIONS}
+        for (_, epoch), record in records.items():
+            for row in record["members"]:
+                if row["replication"] == r and epoch < total:
+                    curves[row["condition"]][epoch] = row["test_loss"]
+                    terms[row["condition"]][epoch] = row["test_terms"]
+        missing = [c for c in CONDITIONS if any(v is None for v in curves[c])]
+        if missing:
+            raise RuntimeError(
+                f"replication {r} has no logged epochs for {missing}; the run is incomplete"
+            )
+        replications.append(
+            {
+                "seed": replication_seed(config.seed, r),
+                "schedule": [{"task": e.task, "epochs": e.epochs} for e in schedule],
+                "test_loss": curves,
+                "test_terms": terms,
+            }
+        )
+    return replications

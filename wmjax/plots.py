@@ -1,0 +1,231 @@
+"""Figures of the continual experiment (SPEC §7), as PNG files: test-loss curves, percent-loss
+bars with SEM, paired-difference CIs, and reconstruction grids. Every function takes plain data
+(the dicts of `metrics.json`, numpy frames) and a path; nothing here trains or evaluates.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.colors as mcolors  # noqa: E402
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from wmjax.schedule import Exposure, exposure_spans  # noqa: E402
+
+TASK_COLOURS = (
+    "#1f77b4",
+    "#d62728",
+    "#2ca02c",
+    "#9467bd",
+    "#ff7f0e",
+    "#8c564b",
+    "#e377c2",
+    "#7f7f7f",
+    "#bcbd22",
+    "#17becf",
+    "#393b79",
+    "#637939",
+    "#843c39",
+)
+DPI = 200
+
+
+def task_colours(tasks: Sequence[str]) -> dict[str, str]:
+    return {task: TASK_COLOURS[i % len(TASK_COLOURS)] for i, task in enumerate(tasks)}
+
+
+def _desaturate(colour: str, amount: float = 0.55) -> tuple:
+    rgb = np.array(mcolors.to_rgb(colour))
+    return tuple(rgb + (1.0 - rgb) * amount)
+
+
+def _save(fig, path: str | os.PathLike) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.stem + ".tmp.png")
+    fig.savefig(tmp, dpi=DPI, bbox_inches="tight")
+    plt.close(fig)
+    os.replace(tmp, path)
+    return path
+
+
+def loss_curves(
+    replication: dict,
+    tasks: Sequence[str],
+    path: str | os.PathLike,
+    *,
+    key: str = "test_loss",
+    ylabel: str = "test loss (mean per output unit)",
+) -> Path:
+    """One panel per task: its test curve over all epochs, solid = with rehearsal, dashed =
+    without; each epoch's segment is coloured by the task in training; grey boxes mark the
+    epochs where the panel's task trains on its own data."""
+    schedule = [Exposure(e["task"], e["epochs"]) for e in replication["schedule"]]
+    spans = exposure_spans(schedule)
+    colours = task_colours(tasks)
+    curves = {
+        c: np.asarray(replication[key][c], dtype=float)
+        for c in ("with_rehearsal", "without_rehearsal")
+    }
+    fig, axes = plt.subplots(
+        len(tasks), 1, figsize=(7.5, 2.2 * len(tasks)), sharex=True, squeeze=False
+    )
+    epochs = np.arange(1, curves["with_rehearsal"].shape[0] + 1)
+    for j, (task, ax) in enumerate(zip(tasks, axes[:, 0], strict=True)):
+        for trained, start, stop in spans:
+            if trained == task:
+                ax.axvspan(start + 0.5, stop + 0.5, color="0.88", zorder=0)
+        for condition, style in (("with_rehearsal", "-"), ("without_rehearsal", "--")):
+            y = curves[condition][:, j]
+            for trained, start, stop in spans:
+                lo = max(start - 1, 0)  # join each exposure's segment to the previous epoch
+                ax.plot(epochs[lo:stop], y[lo:stop], style, color=colours[trained], linewidth=1.6)
+        ax.set_title(task, loc="left", fontsize=10)
+        ax.set_ylabel(ylabel if j == len(tasks) // 2 else "")
+        ax.grid(alpha=0.3)
+    axes[-1, 0].set_xlabel("epoch")
+    handles = [plt.Line2D([], [], color=colours[t], label=f"training {t}") for t in tasks]
+    handles += [
+        plt.Line2D([], [], color="k", linestyle="-", label="with rehearsal"),
+        plt.Line2D([], [], color="k", linestyle="--", label="without rehearsal"),
+    ]
+    fig.legend(
+        handles=handles,
+        loc="upper center",
+        ncol=3,
+        fontsize=8,
+        bbox_to_anchor=(0.5, 1.02 + 0.02 * (len(tasks) > 3)),
+    )
+    fig.tight_layout(rect=(0, 0, 1, 0.95))
+    return _save(fig, path)
+
+
+def percent_bars(
+    summary: dict, tasks: Sequence[str], path: str | os.PathLike, *, what: str = "loss"
+) -> Path:
+    """Left: percent of total integrated `what` per task, with (saturated) and without
+    (desaturated) rehearsal, SEM error bars. Right: paired difference (with - without) with its
+    95% CI; a CI that excludes 0 is a significant difference."""
+    colours = task_colours(tasks)
+    fig, (left, right) = plt.subplots(1, 2, figsize=(9, 3.2))
+    x = np.arange(len(tasks))
+    width = 0.38
+    for offset, condition, shade in (
+        (-width / 2, "with_rehearsal", False),
+        (width / 2, "without_rehearsal", True),
+    ):
+        means = [summary[t][condition]["mean"] * 100 for t in tasks]
+        sems = [summary[t][condition]["sem"] * 100 for t in tasks]
+        face = [_desaturate(colours[t]) if shade else colours[t] for t in tasks]
+        left.bar(
+            x + offset,
+            means,
+            width,
+            yerr=np.nan_to_num(sems),
+            color=face,
+            capsize=3,
+            edgecolor="k",
+            linewidth=0.5,
+        )
+    left.axhline(50, color="k", linewidth=0.6, linestyle=":")
+    left.set_xticks(x, tasks, rotation=20)
+    left.set_ylabel(f"% of total integrated {what}")
+    left.set_title("with (saturated) vs without (pale)", fontsize=9)
+    diffs = [summary[t]["paired_diff"]["mean"] * 100 for t in tasks]
+    ci = np.array([summary[t]["paired_diff"]["ci95"] for t in tasks], dtype=float) * 100
+    lower = np.nan_to_num(np.array(diffs) - ci[:, 0])
+    upper = np.nan_to_num(ci[:, 1] - np.array(diffs))
+    for i, t in enumerate(tasks):
+        right.errorbar(
+            i, diffs[i], yerr=[[lower[i]], [upper[i]]], fmt="o", color=colours[t], capsize=4
+        )
+    right.axhline(0, color="k", linewidth=0.8)
+    right.set_xticks(x, tasks, rotation=20)
+    right.set_ylabel("paired difference (pp), 95% CI")
+    right.set_title("with - without rehearsal", fontsize=9)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def decomposition_plot(decompositions: dict, tasks: Sequence[str], path: str | os.PathLike) -> Path:
+    """Supplement 2: paired differences (with - without, 95% CI) of percent loss integrated over
+    each window: total, transfer, preservation, reconsolidation."""
+    names = list(decompositions)
+    colours = task_colours(tasks)
+    fig, axes = plt.subplots(
+        1, len(names), figsize=(3.0 * len(names), 3.0), sharey=True, squeeze=False
+    )
+    for ax, name in zip(axes[0], names, strict=True):
+        for i, t in enumerate(tasks):
+            d = decompositions[name][t]["paired_diff"]
+            mean = d["mean"] * 100
+            lo, hi = (np.array(d["ci95"], dtype=float) * 100).tolist()
+            if np.isfinite(mean):
+                ax.errorbar(
+                    i,
+                    mean,
+                    yerr=[[np.nan_to_num(mean - lo)], [np.nan_to_num(hi - mean)]],
+                    fmt="o",
+                    color=colours[t],
+                    capsize=3,
+                )
+        ax.axhline(0, color="k", linewidth=0.8)
+        ax.set_title(name, fontsize=10)
+        ax.set_xticks(range(len(tasks)), tasks, rotation=60, fontsize=7)
+    axes[0, 0].set_ylabel("paired difference (pp), 95% CI")
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def reconstruction_grid(
+    without: np.ndarray,
+    with_: np.ndarray,
+    real: np.ndarray,
+    path: str | os.PathLike,
+    *,
+    title: str = "",
+) -> Path:
+    """Rows = time steps; left block = M's one-step predictions decoded by V after each exposure
+    without rehearsal, middle block = with, far right column = the real frames.
+    without, with_: (E, T, 64, 64, 3) uint8; real: (T, 64, 64, 3) uint8."""
+    exposures, steps = without.shape[:2]
+    gap = np.full((steps, 64, 8, 3), 255, np.uint8)
+
+    def block(frames: np.ndarray) -> np.ndarray:  # (E, T, h, w, 3) -> (T*h, E*w, 3)
+        return np.concatenate(
+            [np.concatenate(list(frames[e]), axis=0) for e in range(frames.shape[0])], axis=1
+        )
+
+    image = np.concatenate(
+        [
+            block(without),
+            np.concatenate(list(gap), axis=0),
+            block(with_),
+            np.concatenate(list(gap), axis=0),
+            np.concatenate(list(real), axis=0),
+        ],
+        axis=1,
+    )
+    fig, ax = plt.subplots(figsize=(image.shape[1] / 64 * 0.7, image.shape[0] / 64 * 0.7))
+    ax.imshow(image, interpolation="nearest")
+    ax.set_xticks(
+        [32 + 64 * e for e in range(exposures)]
+        + [64 * exposures + 8 + 32 + 64 * e for e in range(exposures)]
+        + [2 * 64 * exposures + 16 + 32],
+        [str(e + 1) for e in range(exposures)] * 2 + ["real"],
+        fontsize=7,
+    )
+    ax.set_yticks(
+        [32 + 64 * t for t in range(steps)], [str(t + 1) for t in range(steps)], fontsize=7
+    )
+    ax.set_xlabel("exposure (left: without rehearsal, middle: with rehearsal)")
+    ax.set_ylabel("time step")
+    if title:
+        ax.set_title(title, fontsize=9)
+    return _save(fig, path)
