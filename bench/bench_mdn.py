@@ -1,0 +1,123 @@
+"""M training throughput: the jitted MDN-RNN step (z drawn in the step, clipped Adam) at T = 32,
+B = 16 and 32, against the same network and step in PyTorch on the CPU (skipped without torch)."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+
+import jax
+import numpy as np
+
+from bench.common import time_call
+from wmjax.models.mdn_rnn import MDNRNN
+from wmjax.train_mdn import MDNBatch, init_mdn_state, make_mdn_optimizer, make_mdn_train_step
+
+T, L, G, A, H = 32, 32, 5, 6, 256
+STEPS_PER_CALL = 10
+
+
+def _batch(batch_size: int, seed: int = 0) -> MDNBatch:
+    rng = np.random.default_rng(seed)
+    return MDNBatch(
+        mu=rng.normal(size=(batch_size, T, L)).astype(np.float16),
+        logvar=np.full((batch_size, T, L), -2.0, np.float16),
+        actions=rng.integers(0, A, size=(batch_size, T)).astype(np.int32),
+        rewards=rng.choice([-1.0, 0.0, 1.0], size=(batch_size, T)).astype(np.float32),
+        dones=(rng.uniform(size=(batch_size, T)) < 0.01).astype(np.float32),
+        mask=np.ones((batch_size, T), np.float32),
+    )
+
+
+def _jax_steps_per_s(batch_size: int) -> tuple[float, float]:
+    """(compile seconds, steps per second) of the jitted train step."""
+    model = MDNRNN(latent_dim=L, hidden_size=H, n_mixtures=G, n_actions=A)
+    optimizer = make_mdn_optimizer(1e-3, 1.0)
+    train_step = make_mdn_train_step(model, optimizer)
+    state = init_mdn_state(model, optimizer, jax.random.key(0), seq_len=T)
+    batch = jax.device_put(_batch(batch_size))
+    keys = jax.random.split(jax.random.key(1), STEPS_PER_CALL)
+
+    start = time.perf_counter()
+    jax.block_until_ready(train_step.lower(state, batch, keys[0]).compile())
+    compile_s = time.perf_counter() - start
+
+    def run() -> None:
+        nonlocal state
+        for key in keys:
+            state, metrics = train_step(state, batch, key)
+        jax.block_until_ready(metrics)
+
+    _, median = time_call(run, repeats=7, warmup=2)
+    return compile_s, STEPS_PER_CALL / median
+
+
+def _torch_step_factory(batch_size: int) -> Callable[[], None] | None:
+    """The same network, loss and clipped-Adam step in PyTorch (CPU), or None without torch."""
+    try:
+        import torch
+    except ImportError:
+        return None
+    torch.manual_seed(0)
+    lstm = torch.nn.LSTM(L, H, batch_first=True)
+    head = torch.nn.Linear(H + A, 3 * G * L + 2)
+    parameters = [*lstm.parameters(), *head.parameters()]
+    optimizer = torch.optim.Adam(parameters, lr=1e-3)
+    batch = _batch(batch_size)
+    mu = torch.from_numpy(batch.mu)
+    logvar = torch.from_numpy(batch.logvar)
+    actions = torch.nn.functional.one_hot(torch.from_numpy(batch.actions).long(), A).float()
+    rewards, dones, mask = (torch.from_numpy(x) for x in (batch.rewards, batch.dones, batch.mask))
+    log_sqrt_2pi = 0.5 * float(np.log(2 * np.pi))
+
+    def step() -> None:
+        z = mu.float() + torch.exp(0.5 * logvar.float()) * torch.randn(batch_size, T, L)
+        h, _ = lstm(z)
+        out = head(torch.cat([h, actions], -1))
+        gl = G * L
+        pi = out[..., :gl].reshape(batch_size, T, L, G)
+        means = out[..., gl : 2 * gl].reshape(batch_size, T, L, G)
+        log_sigma = out[..., 2 * gl : 3 * gl].reshape(batch_size, T, L, G).clamp(-10.0, 10.0)
+        target = z[:, 1:, :, None]
+        log_normal = (
+            -0.5 * ((target - means[:, :-1]) * torch.exp(-log_sigma[:, :-1])) ** 2
+            - log_sigma[:, :-1]
+            - log_sqrt_2pi
+        )
+        log_mix = torch.logsumexp(torch.log_softmax(pi[:, :-1], -1) + log_normal, -1)
+        gmm = (-log_mix.mean(-1) * mask[:, 1:]).sum() / mask[:, 1:].sum().clamp(min=1)
+        reward = (((out[..., gl * 3] - rewards) ** 2) * mask).sum() / mask.sum().clamp(min=1)
+        done = torch.nn.functional.binary_cross_entropy_with_logits(
+            out[..., gl * 3 + 1], dones, weight=mask, reduction="sum"
+        ) / mask.sum().clamp(min=1)
+        loss = (gmm + reward + done) / 3
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(parameters, 1.0)
+        optimizer.step()
+
+    return step
+
+
+def run(report) -> None:
+    """JAX and PyTorch are timed back to back per batch size, so load from other processes on
+    the machine affects both sides of each ratio alike."""
+    for batch_size in (16, 32):
+        compile_s, steps_per_s = _jax_steps_per_s(batch_size)
+        report(f"train_steps_per_s_B{batch_size}", steps_per_s, "steps/s")
+        if batch_size == 16:
+            report("compile_s", compile_s, "s")
+
+        torch_step = _torch_step_factory(batch_size)
+        if torch_step is None:
+            print("note: torch is not installed; skipping the PyTorch reference (vs_torch_*)")
+            continue
+
+        def run_torch(torch_step=torch_step) -> None:
+            for _ in range(STEPS_PER_CALL):
+                torch_step()
+
+        _, median = time_call(run_torch, repeats=7, warmup=2)
+        torch_steps_per_s = STEPS_PER_CALL / median
+        report(f"torch_train_steps_per_s_B{batch_size}", torch_steps_per_s, "steps/s")
+        report(f"vs_torch_B{batch_size}", steps_per_s / torch_steps_per_s, "x")

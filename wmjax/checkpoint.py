@@ -1,0 +1,291 @@
+"""Checkpoints with orbax, plus an integrity manifest that makes steps atomic and tamper-evident.
+
+Layout of a checkpoint directory (always used as an absolute path)::
+
+    <directory>/<step>/                  orbax step: items `state` (the pytree) and `metadata` (JSON)
+    <directory>/<step>.integrity.json    the manifest, written last
+
+A step counts as complete only when its manifest exists. Orbax writes each step to a temporary
+directory and renames it when done; the manifest is then written to a temporary file, fsynced
+and renamed, so a kill -9 at any moment leaves either a complete step or one without a manifest,
+which `latest_step` and `restore_checkpoint` ignore (and the next `save_checkpoint` of that step
+replaces).
+
+The manifest records the SHA-256 of the state's leaves (key path, dtype, shape and bytes of
+every leaf, in tree order), the SHA-256 of the canonical metadata JSON, and the SHA-256 of every
+file of the step. Orbax alone does not notice a flipped byte in a stored array; restoring
+checks all three and raises `CheckpointCorruptError`, naming the file, on any mismatch.
+
+PRNG keys: typed keys (`jax.random.key`) are stored as their raw uint32 key data and re-wrapped
+on restore when the template holds a typed key; raw uint32 keys are plain arrays.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import re
+import shutil
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import orbax.checkpoint as ocp
+
+MANIFEST_SUFFIX = ".integrity.json"
+FORMAT_VERSION = 1
+_MANIFEST_RE = re.compile(r"^(\d+)" + re.escape(MANIFEST_SUFFIX) + r"$")
+
+
+class CheckpointCorruptError(ValueError):
+    """A stored checkpoint does not match the SHA-256 recorded when it was saved."""
+
+
+# ---- helpers -----------------------------------------------------------------------------------
+
+
+def _is_typed_key(leaf: Any) -> bool:
+    return hasattr(leaf, "dtype") and jnp.issubdtype(leaf.dtype, jax.dtypes.prng_key)
+
+
+def _to_host(tree: Any) -> Any:
+    """Every leaf as a numpy array; typed PRNG keys become their raw uint32 key data."""
+
+    def convert(leaf: Any) -> np.ndarray:
+        if _is_typed_key(leaf):
+            leaf = jax.random.key_data(leaf)
+        return np.asarray(jax.device_get(leaf))
+
+    return jax.tree.map(convert, tree)
+
+
+def _leaf_digests(host_tree: Any) -> dict[str, str]:
+    """SHA-256 per leaf over (dtype, shape, bytes), keyed by the leaf's key path."""
+    digests = {}
+    for path, leaf in jax.tree_util.tree_flatten_with_path(host_tree)[0]:
+        array = np.ascontiguousarray(leaf)
+        digest = hashlib.sha256()
+        digest.update(array.dtype.str.encode())
+        digest.update(repr(array.shape).encode())
+        digest.update(array.tobytes())
+        digests[jax.tree_util.keystr(path)] = digest.hexdigest()
+    return digests
+
+
+def _state_digest(leaf_digests: dict[str, str]) -> str:
+    """One SHA-256 over the tree structure (ordered key paths) and every leaf digest."""
+    digest = hashlib.sha256()
+    for path, leaf_hex in leaf_digests.items():
+        digest.update(path.encode() + b"\0" + leaf_hex.encode() + b"\n")
+    return digest.hexdigest()
+
+
+def _canonical_json(metadata: dict) -> str:
+    return json.dumps(metadata, sort_keys=True, separators=(",", ":"))
+
+
+def _file_sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def _file_digests(step_dir: Path) -> dict[str, str]:
+    return {
+        str(path.relative_to(step_dir)): _file_sha256(path)
+        for path in sorted(step_dir.rglob("*"))
+        if path.is_file()
+    }
+
+
+def _manifest_path(directory: Path, step: int) -> Path:
+    return directory / f"{step}{MANIFEST_SUFFIX}"
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w") as handle:
+        handle.write(text)
+        handle.flush()
+        os.fsync(handle.fileno())
+    os.replace(tmp, path)
+    dir_fd = os.open(path.parent, os.O_RDONLY)
+    try:
+        os.fsync(dir_fd)
+    finally:
+        os.close(dir_fd)
+
+
+def _complete_steps(directory: Path) -> list[int]:
+    if not directory.is_dir():
+        return []
+    steps = []
+    for entry in directory.iterdir():
+        match = _MANIFEST_RE.match(entry.name)
+        if match and (directory / match.group(1)).is_dir():
+            steps.append(int(match.group(1)))
+    return sorted(steps)
+
+
+def _remove_step(directory: Path, step: int) -> None:
+    """Manifest first, so an interrupted removal leaves an incomplete (ignored) step."""
+    _manifest_path(directory, step).unlink(missing_ok=True)
+    shutil.rmtree(directory / str(step), ignore_errors=True)
+
+
+def _abstract(host_tree: Any) -> Any:
+    sharding = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    return jax.tree.map(
+        lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding), host_tree
+    )
+
+
+def _match_template(template: Any, restored: Any) -> Any:
+    """Give each restored leaf the kind of its template leaf (typed key, numpy, python scalar)."""
+
+    def convert(template_leaf: Any, leaf: Any) -> Any:
+        if _is_typed_key(template_leaf):
+            return jax.random.wrap_key_data(leaf, impl=jax.random.key_impl(template_leaf))
+        if isinstance(template_leaf, np.ndarray | np.generic):
+            return np.asarray(leaf)
+        if isinstance(template_leaf, bool | int | float):
+            return type(template_leaf)(np.asarray(leaf).item())
+        return leaf
+
+    return jax.tree.map(convert, template, restored)
+
+
+# ---- public API --------------------------------------------------------------------------------
+
+
+def latest_step(directory: str | os.PathLike) -> int | None:
+    """The highest complete step in `directory`, or None when there is none (or no directory)."""
+    steps = _complete_steps(Path(directory).absolute())
+    return steps[-1] if steps else None
+
+
+def save_checkpoint(
+    directory: str | os.PathLike,
+    step: int,
+    state: Any,
+    metadata: dict | None = None,
+    *,
+    max_to_keep: int | None = None,
+) -> None:
+    """Save `state` (any pytree of arrays) and JSON `metadata` as `step`, blocking until done.
+
+    An incomplete leftover of the same step (a killed save) is replaced; a complete one raises
+    FileExistsError. With `max_to_keep`, only the newest that many complete steps remain.
+    """
+    directory = Path(directory).absolute()
+    directory.mkdir(parents=True, exist_ok=True)
+    step = int(step)
+    if _manifest_path(directory, step).exists() and (directory / str(step)).is_dir():
+        raise FileExistsError(f"checkpoint step {step} already exists in {directory}")
+    _remove_step(directory, step)
+
+    host_state = _to_host(state)
+    metadata = dict(metadata or {})
+    metadata_json = _canonical_json(metadata)
+    leaf_digests = _leaf_digests(host_state)
+
+    manager = ocp.CheckpointManager(
+        directory, options=ocp.CheckpointManagerOptions(max_to_keep=None, create=True)
+    )
+    try:
+        saved = manager.save(
+            step,
+            force=True,
+            args=ocp.args.Composite(
+                state=ocp.args.StandardSave(host_state),
+                metadata=ocp.args.JsonSave(json.loads(metadata_json)),
+            ),
+        )
+        manager.wait_until_finished()
+    finally:
+        manager.close()
+    if not saved:
+        raise RuntimeError(f"orbax declined to save step {step} in {directory}")
+
+    manifest = {
+        "format_version": FORMAT_VERSION,
+        "step": step,
+        "state_sha256": _state_digest(leaf_digests),
+        "leaf_sha256": leaf_digests,
+        "metadata_sha256": hashlib.sha256(metadata_json.encode()).hexdigest(),
+        "files": _file_digests(directory / str(step)),
+    }
+    _write_atomic(_manifest_path(directory, step), json.dumps(manifest, indent=1))
+
+    if max_to_keep is not None:
+        for old_step in _complete_steps(directory)[:-max_to_keep]:
+            _remove_step(directory, old_step)
+
+
+def restore_checkpoint(
+    directory: str | os.PathLike, template: Any, step: int | None = None
+) -> tuple[int, Any, dict] | None:
+    """Restore (step, state, metadata) shaped like `template`; the latest complete step when
+    `step` is None. Returns None when no complete step exists (or the directory is missing).
+    Raises CheckpointCorruptError when a stored file, the state or the metadata does not match
+    its recorded SHA-256, or orbax cannot decode what is stored."""
+    directory = Path(directory).absolute()
+    if step is None:
+        step = latest_step(directory)
+        if step is None:
+            return None
+    step = int(step)
+    manifest_path = _manifest_path(directory, step)
+    step_dir = directory / str(step)
+    if not manifest_path.exists() or not step_dir.is_dir():
+        return None
+    try:
+        manifest = json.loads(manifest_path.read_text())
+    except json.JSONDecodeError as error:
+        raise CheckpointCorruptError(f"unreadable manifest {manifest_path}: {error}") from error
+
+    # 1. every stored file is byte-identical to what was written
+    recorded_files = manifest["files"]
+    for relative, recorded in recorded_files.items():
+        path = step_dir / relative
+        if not path.is_file():
+            raise CheckpointCorruptError(f"checkpoint file {path} is missing")
+        if _file_sha256(path) != recorded:
+            raise CheckpointCorruptError(f"checkpoint file {path} does not match its SHA-256")
+
+    # 2. the decoded state and metadata match the digests taken before saving
+    host_template = _to_host(template)
+    manager = ocp.CheckpointManager(directory)
+    try:
+        restored = manager.restore(
+            step,
+            args=ocp.args.Composite(
+                state=ocp.args.StandardRestore(_abstract(host_template)),
+                metadata=ocp.args.JsonRestore(),
+            ),
+        )
+    except Exception as error:  # tensorstore/orbax decoding errors
+        raise CheckpointCorruptError(f"cannot decode checkpoint {step_dir}: {error}") from error
+    finally:
+        manager.close()
+
+    leaf_digests = _leaf_digests(_to_host(restored.state))
+    if _state_digest(leaf_digests) != manifest["state_sha256"]:
+        bad = [p for p, h in leaf_digests.items() if manifest["leaf_sha256"].get(p) != h]
+        raise CheckpointCorruptError(
+            f"state in {step_dir / 'state'} does not match its SHA-256 (leaves: {bad or 'structure'})"
+        )
+    metadata = dict(restored.metadata or {})
+    if (
+        hashlib.sha256(_canonical_json(metadata).encode()).hexdigest()
+        != manifest["metadata_sha256"]
+    ):
+        raise CheckpointCorruptError(
+            f"metadata in {step_dir / 'metadata'} does not match its SHA-256"
+        )
+    return step, _match_template(template, restored.state), metadata

@@ -1,0 +1,32 @@
+"""C: the actor-critic controller (SPEC §4): [z_t, h_t] -> dense 512 ReLU -> 6 logits and a value.
+
+Shape legend: B batch, T time, L latent (32), A actions (6), H hidden (256).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+
+class ControllerOutputs(NamedTuple):
+    logits: jax.Array  # (..., A) actor logits π_t
+    value: jax.Array  # (...) critic value
+
+
+class Controller(nn.Module):
+    """One hidden layer shared by the actor and the critic head."""
+
+    n_actions: int = 6
+    hidden_size: int = 512
+
+    @nn.compact
+    def __call__(self, z: jax.Array, h: jax.Array) -> ControllerOutputs:
+        """z (..., L), h (..., H) -> ControllerOutputs(logits (..., A), value (...))."""
+        x = nn.relu(nn.Dense(self.hidden_size, name="hidden")(jnp.concatenate([z, h], axis=-1)))
+        logits = nn.Dense(self.n_actions, name="actor")(x)
+        value = nn.Dense(1, name="critic")(x)[..., 0]
+        return ControllerOutputs(logits, value)

@@ -1,0 +1,269 @@
+"""Pseudo-rehearsal (SPEC §5): simulated rollouts from frozen snapshots M*, C*.
+
+The generator is ONE jitted function, `jax.vmap` over rollouts of a `lax.scan` over time, built
+once by `make_generator`; a new snapshot of the same shapes reuses its compile. One rollout:
+
+    seed:  z_s ~ N(0, I), a_s ~ U{0..A−1}, carry = (0, 0)
+           carry_s = LSTM(z_s, 0);  z_0 ~ MDN([h_s, a_s]);  carry_0 = LSTM(z_0, carry_s)
+    t = 0..T−1:
+           π_t = C*([z_t, h_t]),  a_t ~ softmax(π_t)     (random data policy without C*)
+           MDN([h_t, a_t]) -> z_{t+1} ~ mixture at `temperature`, r_t, d_t = sigmoid(done logit)
+           h_{t+1} = LSTM(z_{t+1}, h_t)
+    stored: (z_t, a_t, r_t, d_t, π_t, h_t) and mask_t.
+
+That is, the seed step plays the part of a step −1, after which the recurrence is exactly M's
+training semantics (h_t = LSTM(z_t, h_{t−1}); the head on [h_t, a_t] predicts z_{t+1}, r_t, d_t).
+
+Sampling at temperature τ (as Ha & Schmidhuber's world models): per latent dim pick a mixture g
+from softmax(Π/τ), then z = μ_g + σ_g·sqrt(τ)·ε, σ = exp(clamp(log σ)) with the clamp of
+`wmjax.losses.gmm_nll`. τ = 1 samples the model's own mixture. τ must be > 0.
+
+Dones: d_t is stored as a soft target. A done drawn from Bernoulli(d_t) ends the rollout: the step
+with the done stays valid (mask 1) and every later step is masked (mask 0). Rewards r_t are the
+raw reward unit (an estimate of the clipped reward, not re-clipped).
+
+Without C* (no controller model, or a snapshot without controller params), actions follow the
+random data policy of SPEC §1 — repeat the previous action (the seed action at t = 0) with
+probability 1/2, else draw one of the A uniformly (which may repeat it too, so
+P(a_t = a_{t−1}) = 1/2 + 1/(2A) = 7/12 for A = 6) — and policy_logits are zeros (a uniform
+softmax; they are only meaningful for distillation, which needs C*).
+
+Shape legend: N rollouts, T time, L latent (32), G mixtures (5), A actions (6), H hidden (256).
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from wmjax.losses import clamp_log_sigma
+from wmjax.models.mdn_rnn import MDNRNN, MDNOutputs, zero_carry
+from wmjax.train_mdn import EXACT_LOGVAR, MDNBatch
+
+
+@flax.struct.dataclass
+class Snapshot:
+    """Frozen parameter pytrees of M* and (optionally) C*; never handed to an optimizer."""
+
+    mdn_params: Any
+    controller_params: Any = None
+
+
+class Rollouts(NamedTuple):
+    """Simulated rollouts; step t holds (z_t, a_t, r_t, d_t, π_t, h_t)."""
+
+    z: jax.Array  # (N, T, L) float32
+    actions: jax.Array  # (N, T) int32
+    rewards: jax.Array  # (N, T) float32
+    dones: jax.Array  # (N, T) float32 done probabilities d_t (soft targets)
+    policy_logits: jax.Array  # (N, T, A) C*'s logits π_t; zeros without C*
+    h: jax.Array  # (N, T, H) LSTM output after z_t
+    mask: jax.Array  # (N, T) float32, 1 up to and including the first sampled done
+
+
+def sample_mixture(
+    key: jax.Array, outputs: MDNOutputs, temperature: float | jax.Array
+) -> jax.Array:
+    """One z from the MDN's mixture per latent dim at `temperature`: (..., L, G) -> (..., L)."""
+    component_key, noise_key = jax.random.split(key)
+    component = jax.random.categorical(component_key, outputs.pi_logits / temperature, axis=-1)
+
+    def pick(x: jax.Array) -> jax.Array:
+        return jnp.take_along_axis(x, component[..., None], axis=-1)[..., 0]
+
+    sigma = jnp.exp(clamp_log_sigma(pick(outputs.log_sigma))) * jnp.sqrt(temperature)
+    mean = pick(outputs.mu)
+    return mean + sigma * jax.random.normal(noise_key, mean.shape, mean.dtype)
+
+
+def random_policy_action(key: jax.Array, previous_action: jax.Array, n_actions: int) -> jax.Array:
+    """SPEC §1's data policy: the previous action with probability 1/2, else uniform over A."""
+    repeat_key, draw_key = jax.random.split(key)
+    fresh = jax.random.randint(draw_key, previous_action.shape, 0, n_actions, jnp.int32)
+    return jnp.where(
+        jax.random.bernoulli(repeat_key, 0.5, previous_action.shape), previous_action, fresh
+    )
+
+
+def make_generator(
+    mdn_model: MDNRNN, controller_model: Any | None = None
+) -> Callable[..., Rollouts]:
+    """Build `generate(snapshot, key, n_rollouts, length, *, temperature=1.0) -> Rollouts`, one
+    jitted function (n_rollouts and length static, temperature traced) for this M (and C)
+    architecture. Without `controller_model`, or for a snapshot whose controller_params is
+    None, actions follow the random data policy."""
+    n_actions = mdn_model.n_actions
+
+    def generate(
+        snapshot: Snapshot,
+        key: jax.Array,
+        n_rollouts: int,
+        length: int,
+        *,
+        temperature: float | jax.Array = 1.0,
+    ) -> Rollouts:
+        mdn_params = jax.lax.stop_gradient(snapshot.mdn_params)
+        use_controller = controller_model is not None and snapshot.controller_params is not None
+        controller_params = jax.lax.stop_gradient(snapshot.controller_params)
+
+        lstm_step = functools.partial(mdn_model.apply, mdn_params, method=MDNRNN.lstm_step)
+        head = functools.partial(mdn_model.apply, mdn_params, method=MDNRNN.head)
+
+        def act(key: jax.Array, z_t: jax.Array, h_t: jax.Array, previous: jax.Array):
+            if use_controller:
+                logits = controller_model.apply(controller_params, z_t, h_t).logits
+                return jax.random.categorical(key, logits).astype(jnp.int32), logits
+            zeros = jnp.zeros((n_actions,), jnp.float32)
+            return random_policy_action(key, previous, n_actions), zeros
+
+        def rollout(key: jax.Array) -> Rollouts:
+            seed_z_key, seed_action_key, first_z_key, steps_key = jax.random.split(key, 4)
+            seed_z = jax.random.normal(seed_z_key, (mdn_model.latent_dim,), jnp.float32)
+            seed_action = jax.random.randint(seed_action_key, (), 0, n_actions, jnp.int32)
+            carry = lstm_step(zero_carry((), mdn_model.hidden_size), seed_z)
+            z_0 = sample_mixture(first_z_key, head(carry[1], seed_action), temperature)
+            carry = lstm_step(carry, z_0)
+
+            def step(state, step_key):
+                carry, z_t, previous_action, alive = state
+                action_key, z_key, done_key = jax.random.split(step_key, 3)
+                h_t = carry[1]
+                a_t, logits = act(action_key, z_t, h_t, previous_action)
+                outputs = head(h_t, a_t)
+                z_next = sample_mixture(z_key, outputs, temperature)
+                d_t = jax.nn.sigmoid(outputs.done_logit)
+                done = jax.random.bernoulli(done_key, d_t)
+                next_state = (lstm_step(carry, z_next), z_next, a_t, alive * (1.0 - done))
+                return next_state, Rollouts(z_t, a_t, outputs.reward, d_t, logits, h_t, alive)
+
+            initial = (carry, z_0, seed_action, jnp.ones((), jnp.float32))
+            _, steps = jax.lax.scan(step, initial, jax.random.split(steps_key, length))
+            return steps
+
+        return jax.vmap(rollout)(jax.random.split(key, n_rollouts))
+
+    compiled = jax.jit(generate, static_argnames=("n_rollouts", "length"))
+
+    def generate_rollouts(
+        snapshot: Snapshot,
+        key: jax.Array,
+        n_rollouts: int,
+        length: int,
+        *,
+        temperature: float | jax.Array = 1.0,
+    ) -> Rollouts:
+        temperature = jnp.asarray(temperature, jnp.float32)  # always traced: no recompiles
+        return compiled(snapshot, key, n_rollouts, length, temperature=temperature)
+
+    generate_rollouts.compiled = compiled  # the jitted function (for compile counting)
+    return generate_rollouts
+
+
+# ---- mixing simulated rollouts into M's batches ------------------------------------------------
+
+
+@functools.partial(jax.jit, static_argnames=("n_sim",))
+def make_rehearsal_batch(
+    real_batch: MDNBatch, sim: Rollouts, key: jax.Array, *, n_sim: int | None = None
+) -> MDNBatch:
+    """M's rehearsal batch: the real segments (B_real, T) followed by `n_sim` simulated rollouts
+    (default B_real: SPEC's 1:1, 16 + 16) drawn without replacement from the pool `sim`
+    (length T, as the real segments). Simulated latents are exact (logvar = −inf), dones soft,
+    masks as generated. Everything is float32 (actions int32), so one train-step compile
+    serves every rehearsal batch."""
+    n_sim = real_batch.mu.shape[0] if n_sim is None else n_sim
+    index = jax.random.choice(key, sim.z.shape[0], (n_sim,), replace=False)
+    z = sim.z[index].astype(jnp.float32)
+    simulated = MDNBatch(
+        mu=z,
+        logvar=jnp.full_like(z, EXACT_LOGVAR),
+        actions=sim.actions[index],
+        rewards=sim.rewards[index],
+        dones=sim.dones[index],
+        mask=sim.mask[index],
+    )
+    dtypes = MDNBatch(*(jnp.float32,) * 2, jnp.int32, *(jnp.float32,) * 3)
+    return jax.tree.map(
+        lambda real, fake, dtype: jnp.concatenate([real.astype(dtype), fake.astype(dtype)]),
+        real_batch,
+        simulated,
+        dtypes,
+    )
+
+
+# ---- decoding and GIFs -------------------------------------------------------------------------
+
+
+def make_rollout_decoder(
+    decode_fn: Callable[[Any, jax.Array], jax.Array], chunk_size: int = 256
+) -> Callable[[Any, jax.Array], jax.Array]:
+    """Jitted `decode(vae_params, z (N, T, L)) -> frames (N, T, 64, 64, 3) uint8`, where
+    `decode_fn(vae_params, z (n, L)) -> images (n, 64, 64, 3)` in [0, 1] (V's decoder), run in
+    chunks of `chunk_size` latents with `lax.map` so memory stays bounded."""
+
+    def decode(vae_params: Any, z: jax.Array) -> jax.Array:
+        flat = z.reshape(-1, z.shape[-1])
+        n = flat.shape[0]
+        n_chunks = -(-n // chunk_size)
+        flat = jnp.pad(flat, [(0, n_chunks * chunk_size - n), (0, 0)])
+        images = jax.lax.map(
+            lambda chunk: decode_fn(vae_params, chunk), flat.reshape(n_chunks, chunk_size, -1)
+        )
+        images = images.reshape(n_chunks * chunk_size, *images.shape[2:])[:n]
+        frames = jnp.round(jnp.clip(images, 0.0, 1.0) * 255.0).astype(jnp.uint8)
+        return frames.reshape(*z.shape[:-1], *frames.shape[1:])
+
+    return jax.jit(decode)
+
+
+def decode_rollouts(
+    decode_fn: Callable[[Any, jax.Array], jax.Array], vae_params: Any, z: jax.Array
+) -> np.ndarray:
+    """One-off decode of simulated latents z (N, T, L) to uint8 frames (N, T, 64, 64, 3); build
+    `make_rollout_decoder` once instead when decoding repeatedly."""
+    return np.asarray(make_rollout_decoder(decode_fn)(vae_params, z))
+
+
+def rollout_gif_name(iteration: int, task: str | int) -> str:
+    """SPEC §7's name for the GIF of iteration X's simulated rollouts of task Y: `m.X.Y.gif`."""
+    return f"m.{iteration}.{task}.gif"
+
+
+def write_rollout_gif(
+    directory: str | os.PathLike,
+    iteration: int,
+    task: str | int,
+    frames: np.ndarray,
+    mask: np.ndarray | None = None,
+    *,
+    max_rollouts: int = 16,
+    fps: float = 15.0,
+) -> Path:
+    """Write frames (N, T, h, w, 3) uint8 of up to `max_rollouts` rollouts, tiled in a grid, as
+    `directory/m.X.Y.gif`; steps masked out (after a done) are shown black. Returns the path."""
+    import imageio.v3 as iio
+
+    frames = np.asarray(frames)[:max_rollouts]
+    if mask is not None:
+        frames = frames * np.asarray(mask)[: len(frames), :, None, None, None].astype(np.uint8)
+    n, steps, height, width, channels = frames.shape
+    columns = int(np.ceil(np.sqrt(n)))
+    rows = -(-n // columns)
+    grid = np.zeros((steps, rows * height, columns * width, channels), np.uint8)
+    for index in range(n):
+        row, column = divmod(index, columns)
+        grid[:, row * height : (row + 1) * height, column * width : (column + 1) * width] = frames[
+            index
+        ]
+    path = Path(directory) / rollout_gif_name(iteration, task)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    iio.imwrite(path, grid, extension=".gif", duration=1000.0 / fps, loop=0)
+    return path

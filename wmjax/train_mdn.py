@@ -1,0 +1,148 @@
+"""Training and evaluation of M (SPEC §3): jitted entry points built by `make_*` factories.
+
+One batch container serves real and simulated segments: `MDNBatch(mu, logvar, actions, rewards,
+dones, mask)`. The train step draws z = μ + exp(½ log σ²)·ε afresh inside the step (SPEC §2);
+segments whose z is given exactly (simulated rollouts, or a fixed evaluation draw) carry
+mu = z and logvar = −inf (σ = 0), built by `exact_batch`. So one compiled step takes real-only
+batches (B = 16) and rehearsal batches (16 real + 16 simulated, B = 32) alike, one compile per
+batch shape, none across tasks or epochs.
+
+Shape legend: B batch, T time (32), L latent (32), G mixtures (5), A actions (6), H hidden (256).
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from wmjax.losses import MDN_TERMS, mdn_loss, mdn_loss_sums
+
+EXACT_LOGVAR = -jnp.inf
+"""log σ² of a latent given exactly: the step's draw μ + 0·ε returns μ."""
+
+
+class MDNBatch(NamedTuple):
+    """Segments for M. mu, logvar (B, T, L) (float16 or float32); actions (B, T) int (uint8 ok);
+    rewards (B, T) clipped; dones (B, T) in [0, 1] (soft for simulated); mask (B, T) 1 = valid."""
+
+    mu: jax.Array
+    logvar: jax.Array
+    actions: jax.Array
+    rewards: jax.Array
+    dones: jax.Array
+    mask: jax.Array
+
+
+class MDNTrainState(NamedTuple):
+    params: Any
+    opt_state: Any
+    step: jax.Array  # () int32
+
+
+def exact_batch(
+    z: jax.Array, actions: jax.Array, rewards: jax.Array, dones: jax.Array, mask: jax.Array
+) -> MDNBatch:
+    """A batch whose latents are exactly z (B, T, L): mu = z, logvar = −inf."""
+    z = jnp.asarray(z, jnp.float32)
+    return MDNBatch(z, jnp.full_like(z, EXACT_LOGVAR), actions, rewards, dones, mask)
+
+
+def _draw_z(mu: jax.Array, logvar: jax.Array, key: jax.Array) -> jax.Array:
+    mu, logvar = mu.astype(jnp.float32), logvar.astype(jnp.float32)
+    return mu + jnp.exp(0.5 * logvar) * jax.random.normal(key, mu.shape, jnp.float32)
+
+
+@jax.jit
+def sample_z(mu: jax.Array, logvar: jax.Array, key: jax.Array) -> jax.Array:
+    """z ~ N(μ, exp(log σ²)) elementwise, float32; exact (= μ) where logvar = −inf."""
+    return _draw_z(mu, logvar, key)
+
+
+def make_mdn_optimizer(
+    learning_rate: float = 1e-3, grad_clip: float = 1.0
+) -> optax.GradientTransformation:
+    """Adam with a global-norm gradient clip (SPEC §3 [decision]); build once per run."""
+    return optax.chain(optax.clip_by_global_norm(grad_clip), optax.adam(learning_rate))
+
+
+def init_mdn_state(
+    model: Any, optimizer: optax.GradientTransformation, key: jax.Array, seq_len: int = 32
+) -> MDNTrainState:
+    """Fresh parameters and optimizer state for `model` (an MDNRNN)."""
+    z = jnp.zeros((1, seq_len, model.latent_dim), jnp.float32)
+    params = model.init(key, z, jnp.zeros((1, seq_len), jnp.int32))
+    return MDNTrainState(params, optimizer.init(params), jnp.zeros((), jnp.int32))
+
+
+def make_mdn_train_step(
+    model: Any, optimizer: optax.GradientTransformation
+) -> Callable[[MDNTrainState, MDNBatch, jax.Array], tuple[MDNTrainState, dict[str, jax.Array]]]:
+    """Jitted `train_step(state, batch, key) -> (state, metrics)`: draws z from the batch's
+    N(μ, σ²) with `key`, takes one clipped-Adam step on `mdn_loss`. Metrics: loss, gmm, reward,
+    done (before the update) and grad_norm. The state is not donated (M* snapshots may alias
+    its params)."""
+    loss_fn = functools.partial(mdn_loss, model=model)
+
+    def train_step(
+        state: MDNTrainState, batch: MDNBatch, key: jax.Array
+    ) -> tuple[MDNTrainState, dict[str, jax.Array]]:
+        z = _draw_z(batch.mu, batch.logvar, key)
+
+        def objective(params: Any) -> tuple[jax.Array, dict[str, jax.Array]]:
+            return loss_fn(params, z, batch.actions, batch.rewards, batch.dones, batch.mask)
+
+        (loss, terms), grads = jax.value_and_grad(objective, has_aux=True)(state.params)
+        updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
+        params = optax.apply_updates(state.params, updates)
+        metrics = {"loss": loss, **terms, "grad_norm": optax.tree.norm(grads)}
+        return MDNTrainState(params, opt_state, state.step + 1), metrics
+
+    return jax.jit(train_step)
+
+
+def make_mdn_evaluator(
+    model: Any, chunk_size: int = 128
+) -> Callable[[Any, MDNBatch, jax.Array | None], dict[str, jax.Array]]:
+    """Jitted `evaluate(params, segments, key=None) -> {"loss", "gmm", "reward", "done"}` over a
+    fixed set of N test segments in one call: `lax.map` over chunks of `chunk_size` segments
+    (N padded with masked segments to a multiple), masked sums added up before dividing, so
+    the result equals `mdn_loss` on all N at once. Pass the fixed z as `exact_batch(z, ...)`
+    (then `key` is unused), or mu/logvar with the same fixed `key` every epoch. One compile
+    per N (and dtype), whatever the task."""
+
+    def evaluate(
+        params: Any, segments: MDNBatch, key: jax.Array | None = None
+    ) -> dict[str, jax.Array]:
+        if key is None:
+            key = jax.random.key(0)
+        n = segments.mu.shape[0]
+        n_chunks = -(-n // chunk_size)
+        pad = n_chunks * chunk_size - n
+
+        def chunked(x: jax.Array) -> jax.Array:
+            x = jnp.pad(x, [(0, pad)] + [(0, 0)] * (x.ndim - 1))
+            return x.reshape(n_chunks, chunk_size, *x.shape[1:])
+
+        chunks = jax.tree.map(chunked, segments)
+        chunks = chunks._replace(mask=chunked(segments.mask.astype(jnp.float32)))
+
+        def score(inputs: tuple[MDNBatch, jax.Array]) -> tuple[dict, dict]:
+            chunk, chunk_key = inputs
+            z = _draw_z(chunk.mu, chunk.logvar, chunk_key)
+            outputs, _ = model.apply(params, z, chunk.actions)
+            return mdn_loss_sums(outputs, z, chunk.rewards, chunk.dones, chunk.mask)
+
+        chunk_keys = jax.random.split(key, n_chunks)
+        sums, counts = jax.lax.map(score, (chunks, chunk_keys))
+        terms = {
+            name: jnp.sum(sums[name]) / jnp.maximum(jnp.sum(counts[name]), 1.0)
+            for name in MDN_TERMS
+        }
+        return {"loss": sum(terms.values()) / 3.0, **terms}
+
+    return jax.jit(evaluate)
