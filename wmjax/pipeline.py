@@ -35,6 +35,10 @@ def write_json_atomic(path: Path, payload: Any) -> None:
     os.replace(tmp, path)
 
 
+LOCATION_FIELDS = ("out", "data_dir")
+"""Where a run lives may change (a moved folder); everything else must match to resume."""
+
+
 def prepare_run_dir(config: ExperimentConfig) -> Path:
     """Create the run directory with its resolved config, or check that an existing one was
     made with the same config (resuming under another config is refused)."""
@@ -43,8 +47,8 @@ def prepare_run_dir(config: ExperimentConfig) -> Path:
     wanted = json.loads(json.dumps(config.to_dict()))
     if path.exists():
         recorded = json.loads(path.read_text())
-        if recorded != wanted:
-            changed = sorted(_changed_fields(recorded, wanted))
+        changed = [f for f in _changed_fields(recorded, wanted) if f not in LOCATION_FIELDS]
+        if changed:
             raise ConfigError(
                 f"out={str(out)!r} holds a run with another config (changed: {', '.join(changed)}); "
                 "resume with the same options, or choose another --out"

@@ -1,0 +1,124 @@
+"""End-to-end: the whole CLI on the smoke preset (tiny data), its outputs, resume and refusal."""
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from wmjax.config import preset
+
+SMOKE = preset("smoke")
+
+
+def run_cli(
+    out: Path, data: Path, *extra: str, **popen
+) -> subprocess.CompletedProcess | subprocess.Popen:
+    argv = [
+        sys.executable,
+        "-m",
+        "wmjax.run",
+        "--preset",
+        "smoke",
+        "--out",
+        str(out),
+        "--data-dir",
+        str(data),
+        *extra,
+    ]
+    env = dict(os.environ, TQDM_DISABLE="1")
+    if popen:
+        return subprocess.Popen(argv, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    return subprocess.run(argv, env=env, capture_output=True, text=True, timeout=600)
+
+
+@pytest.fixture(scope="module")
+def smoke_run(tmp_path_factory):
+    root = tmp_path_factory.mktemp("smoke")
+    result = run_cli(root / "run", root / "data")
+    assert result.returncode == 0, result.stderr[-3000:]
+    return root
+
+
+def test_outputs(smoke_run):
+    out = smoke_run / "run"
+    metrics = json.loads((out / "metrics.json").read_text())
+    tasks = list(SMOKE.tasks)
+    assert metrics["tasks"] == tasks
+    assert metrics["conditions"] == ["with_rehearsal", "without_rehearsal"]
+    assert len(metrics["replications"]) == SMOKE.replications
+    epochs = SMOKE.schedule.epochs_per_task * len(tasks)
+    for rep in metrics["replications"]:
+        assert sum(e["epochs"] for e in rep["schedule"]) == epochs
+        for condition in metrics["conditions"]:
+            curve = rep["test_loss"][condition]
+            assert len(curve) == epochs and all(len(row) == len(tasks) for row in curve)
+    for task in tasks:
+        s = metrics["summary"]["percent_loss"][task]
+        assert s["with_rehearsal"]["mean"] + s["without_rehearsal"]["mean"] == pytest.approx(1.0)
+        assert set(s["paired_diff"]) == {"mean", "ci95"}
+    assert set(metrics["summary"]["decompositions"]) == {
+        "transfer",
+        "preservation",
+        "reconsolidation",
+    }
+    figures = out / "figures"
+    for name in [
+        "percent_loss.png",
+        "decompositions.png",
+        "loss_curves_rep0.png",
+        *[f"reconstruction_{t}.png" for t in tasks],
+    ]:
+        assert (figures / name).stat().st_size > 1000, name
+    gifs = sorted(p.name for p in (figures / "gifs").glob("m.*.*.gif"))
+    assert (
+        len(gifs) == epochs - 1
+        or len(gifs)
+        == len(json.loads((out / "metrics.json").read_text())["replications"][0]["schedule"]) - 1
+    )
+    report = (out / "report.md").read_text()
+    for line in report.splitlines():
+        if line.startswith("!["):
+            assert (out / line.split("](")[1].rstrip(")")).exists()
+    assert (
+        "percent_loss.png" in report
+        and json.loads((out / "config.json").read_text())["preset"] == "smoke"
+    )
+
+
+def test_resume_after_kill_is_bit_identical(smoke_run, tmp_path):
+    reference = json.loads((smoke_run / "run" / "metrics.json").read_text())
+    out = tmp_path / "run"
+    shutil.copytree(smoke_run / "run", out)
+    # keep data, V and latents; drop everything the continual loop and later stages wrote
+    for name in ("checkpoints", "exposure_params", "figures"):
+        shutil.rmtree(out / name)
+    for name in ("log.jsonl", "metrics.json", "report.md", "timings.json"):
+        (out / name).unlink()
+    process = run_cli(out, smoke_run / "data", popen=True)
+    deadline = time.time() + 300
+    while time.time() < deadline and process.poll() is None:
+        log = out / "log.jsonl"
+        if log.exists() and len(log.read_text().splitlines()) >= 6:
+            break
+        time.sleep(0.05)
+    process.send_signal(signal.SIGKILL)
+    process.wait()
+    assert not (out / "metrics.json").exists()
+    result = run_cli(out, smoke_run / "data")
+    assert result.returncode == 0, result.stderr[-3000:]
+    resumed = json.loads((out / "metrics.json").read_text())
+    assert resumed["replications"] == reference["replications"]
+    assert resumed["summary"] == reference["summary"]
+
+
+def test_refuses_to_resume_under_a_changed_config(smoke_run):
+    result = run_cli(smoke_run / "run", smoke_run / "data", "--seed", "5")
+    assert result.returncode == 2
+    lines = [line for line in result.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and "another config" in lines[0] and "seed" in lines[0]
