@@ -47,8 +47,13 @@ def test_position_and_groups(setup):
     config, _, _ = setup
     schedule = schedules_for(config)[0]
     assert position(schedule, 0) == Position(0, 0, schedule[0].task)
-    assert len(member_groups(config)) == config.replications
-    assert len(member_groups(dataclasses.replace(config, vmap_replications=True))) == 1
+    assert len(member_groups(config)) == 2 * config.replications
+    vmapped = member_groups(dataclasses.replace(config, vmap_replications=True))
+    assert [{m.condition for m in group} for group in vmapped] == [
+        {"with_rehearsal"},
+        {"without_rehearsal"},
+    ]
+    assert all(len(group) == config.replications for group in vmapped)
 
 
 def test_real_batches_depend_only_on_indices(setup):
@@ -96,8 +101,9 @@ def test_paired_conditions_deterministic_and_vmapped_equal(setup, tmp_path):
             np.array(rep_vmapped["test_loss"]["with_rehearsal"]), with_curve, rtol=1e-4
         )
     log_lines = (tmp_path / "a" / "log.jsonl").read_text().splitlines()
-    assert len(log_lines) == 9 * config.replications
-    assert {json.loads(line)["members"][0]["condition"] for line in log_lines} == {"with_rehearsal"}
+    assert len(log_lines) == 9 * 2 * config.replications
+    conditions = {json.loads(line)["members"][0]["condition"] for line in log_lines}
+    assert conditions == {"with_rehearsal", "without_rehearsal"}
 
 
 @pytest.mark.parametrize("crash_at", [3, 8, 14])

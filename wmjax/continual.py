@@ -2,15 +2,15 @@
 
 A *member* is one (replication, condition) pair. Members train in lockstep over the run's global
 epochs: every replication has the same number of epochs, so any set of members can run as one
-`jax.vmap`-ed program over stacked parameters (`vmap_replications`: all members in one group;
-otherwise one group per replication, its two conditions vmapped). Per global epoch and member:
+`jax.vmap`-ed program over stacked parameters (`vmap_replications`: one group per condition over
+all replications; otherwise one group per member). Per global epoch and member:
 
 1. At the start of an exposure after the first, freeze the current parameters as M* and, for
    the `with_rehearsal` member, generate the exposure's simulated rollouts from M*.
-2. Train `batches_per_epoch` steps (one jitted `lax.scan`). Every batch holds the task's real
-   segments followed by simulated rollouts; without rehearsal (and in the first exposure) the
-   simulated part is masked out, so both conditions run the same compiled program on the same
-   real batches, z draws and initial parameters.
+2. Train `batches_per_epoch` steps (one jitted `lax.scan`). With rehearsal a batch holds the
+   task's real segments followed by simulated rollouts; without (and in the first exposure,
+   which never rehearses) the real segments alone. Both conditions see the same real batches,
+   z draws and initial parameters.
 3. Score M on the fixed test segments of every task.
 4. Append the epoch's metrics to `log.jsonl` and checkpoint the group (parameters, optimizer
    state, M* snapshots, epoch index); every random draw derives from (seed, replication,
@@ -103,11 +103,13 @@ def position(schedule: Sequence[Exposure], epoch: int) -> Position:
 
 
 def member_groups(config: ExperimentConfig) -> list[list[Member]]:
-    """Members that train together as one vmapped program."""
-    members = [[Member(r, c) for c in CONDITIONS] for r in range(config.replications)]
+    """Members that train together as one vmapped program: with `vmap_replications` one group
+    per condition (all replications), else one group per member. A group never mixes
+    conditions, so the group without rehearsal trains on its real batches alone (no masked
+    simulated half to compute)."""
     if config.vmap_replications:
-        return [[m for group in members for m in group]]
-    return members
+        return [[Member(r, c) for r in range(config.replications)] for c in CONDITIONS]
+    return [[Member(r, c)] for r in range(config.replications) for c in CONDITIONS]
 
 
 def fixed_test_segments(latents: Latents, n_segments: int, seq_len: int, seed: int) -> MDNBatch:
@@ -233,12 +235,16 @@ class ContinualRunner:
                 for j, t in enumerate(config.tasks)
             ]
         )
-        self._epoch_fn = self._make_epoch_fn()
+        self._epoch_fns = {True: self._make_epoch_fn(True), False: self._make_epoch_fn(False)}
         self._eval_fn = self._make_eval_fn()
 
     # ---- compiled programs ----
 
-    def _make_epoch_fn(self):
+    def _make_epoch_fn(self, with_sim: bool):
+        """Jitted `(states, real, pools, use_sim, keys) -> (states, losses)` over stacked members:
+        one epoch as a `lax.scan` over its steps. With `with_sim`, each batch is the real
+        segments followed by `sim_per_batch` rollouts from the member's pool (masked out where
+        use_sim is 0); without, the real segments alone (pools and use_sim unused)."""
         train_step = make_mdn_train_step(self.model, self.optimizer)
         n_real = self.config.rehearsal.real_per_batch
         n_sim = self.config.rehearsal.sim_per_batch
@@ -249,8 +255,11 @@ class ContinualRunner:
             def body(state, inputs):
                 real_step, step_key = inputs
                 pick_key, z_key = jax.random.split(step_key)
-                batch = make_rehearsal_batch(real_step, pool, pick_key, n_sim=n_sim)
-                batch = batch._replace(mask=batch.mask.at[n_real:].multiply(use_sim))
+                if with_sim:
+                    batch = make_rehearsal_batch(real_step, pool, pick_key, n_sim=n_sim)
+                    batch = batch._replace(mask=batch.mask.at[n_real:].multiply(use_sim))
+                else:
+                    batch = real_step
                 state, metrics = train_step(state, batch, z_key)
                 return state, metrics["loss"]
 
@@ -285,9 +294,9 @@ class ContinualRunner:
             self.model, self.optimizer, jax.random.PRNGKey(0), self.config.mdn.seq_len
         ).params
 
-    def _empty_pool(self) -> Rollouts:
+    def _empty_pool(self, n: int | None = None) -> Rollouts:
         n, t, latent = (
-            self.config.rehearsal.n_rollouts,
+            n or self.config.rehearsal.n_rollouts,
             self.config.rehearsal.length,
             self.config.vae.latent_dim,
         )
@@ -334,7 +343,8 @@ class ContinualRunner:
         if start_epoch >= self.total_epochs:
             return
 
-        pools = _stack([self._empty_pool() for _ in members])
+        rehearses = any(m.rehearses for m in members)
+        pools = _stack([self._empty_pool(None if rehearses else 1) for _ in members])
         if start_epoch > 0:  # rebuild the pools of members in mid-exposure from their M*
             for i, (member, pos) in enumerate(
                 zip(members, self._positions(members, start_epoch), strict=True)
@@ -394,7 +404,8 @@ class ContinualRunner:
                     for m, p in zip(members, positions, strict=True)
                 ]
             )
-            train, train_losses = self._epoch_fn(train, real, pools, use_sim, keys)
+            epoch_fn = self._epoch_fns[bool(np.any(np.asarray(use_sim) > 0))]
+            train, train_losses = epoch_fn(train, real, pools, use_sim, keys)
             scores = jax.device_get(self._eval_fn(train.params, self.test_segments))
             state = GroupState(train=train, snapshot=snapshot)
 

@@ -1,0 +1,84 @@
+"""Section `continual`: wall time of one M epoch (cpu/paper sizes: 100 batches of 16 real
+segments of 32 steps, plus 16 simulated with rehearsal; H = 256, G = 5) with and without
+rehearsal, and of R = 3 replications (both conditions each) run member by member in sequence
+vs one vmapped group per condition.
+Synthetic latents: the cost does not depend on what the latents hold."""
+
+from __future__ import annotations
+
+import dataclasses
+import tempfile
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from bench.common import time_call
+from wmjax.config import preset
+from wmjax.continual import ContinualRunner, Member, Position, _slim, _stack, real_epoch_batches
+from wmjax.latents import Latents
+
+REPLICATIONS = 3
+
+
+def _latents(rng: np.random.Generator, n_rollouts: int = 20, length: int = 200) -> Latents:
+    frames = n_rollouts * length
+    return Latents(
+        mu=rng.standard_normal((frames, 32)).astype(np.float16),
+        logvar=np.full((frames, 32), -2.0, np.float16),
+        actions=rng.integers(0, 6, frames).astype(np.int32),
+        rewards=np.zeros(frames, np.float32),
+        dones=np.zeros(frames, np.float32),
+        offsets=np.arange(0, frames + 1, length).astype(np.int64),
+    )
+
+
+def run(report) -> None:
+    config = dataclasses.replace(preset("cpu"), replications=REPLICATIONS)
+    rng = np.random.default_rng(0)
+    latents = {t: _latents(rng) for t in config.tasks}
+    with tempfile.TemporaryDirectory() as out:
+        runner = ContinualRunner(config, latents, latents, out, progress=False, log=lambda _: None)
+        members = [
+            Member(r, c)
+            for r in range(REPLICATIONS)
+            for c in ("with_rehearsal", "without_rehearsal")
+        ]
+        state = runner._initial_state(members)
+        pool = _slim(runner.pseudo_samples(jax.tree.map(lambda x: x[0], state.snapshot), 0, 1))
+        pos = Position(1, 0, config.tasks[0])
+        mdn = config.mdn
+        real = real_epoch_batches(
+            latents[pos.task],
+            seed=0,
+            replication=0,
+            position=pos,
+            n_steps=mdn.batches_per_epoch,
+            batch_size=config.rehearsal.real_per_batch,
+            seq_len=mdn.seq_len,
+        )
+
+        def epoch_of(n_members: int, with_sim: bool):
+            sub = jax.tree.map(lambda x: x[:n_members], state.train)
+            args = (
+                sub,
+                _stack([real] * n_members),
+                _stack([pool] * n_members),
+                jnp.full((n_members,), float(with_sim)),
+                jnp.stack([jax.random.PRNGKey(i) for i in range(n_members)]),
+            )
+            fn = runner._epoch_fns[with_sim]
+            return lambda: jax.block_until_ready(fn(*args))
+
+        compile_s, with_one = time_call(epoch_of(1, True), repeats=3)
+        _, without_one = time_call(epoch_of(1, False), repeats=3)
+        _, with_group = time_call(epoch_of(REPLICATIONS, True), repeats=3)
+        _, without_group = time_call(epoch_of(REPLICATIONS, False), repeats=3)
+    sequential = REPLICATIONS * (with_one + without_one)
+    vmapped = with_group + without_group
+    report("compile_s", compile_s, "s")
+    report("epoch_s_with_rehearsal", with_one, "s")
+    report("epoch_s_without_rehearsal", without_one, "s")
+    report("epoch_s_sequential_R3", sequential, "s")
+    report("epoch_s_vmapped_R3", vmapped, "s")
+    report("vmapped_vs_sequential_R3", sequential / vmapped, "x")
