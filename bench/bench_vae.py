@@ -1,0 +1,173 @@
+"""V's training step at B = 32 on this machine: the fast formulation against the plain flax one
+(same parameters), and against a PyTorch reference of the same network and step.
+
+Metrics: compile_s_{fast,plain} (first call: trace + compile + one step), train_images_per_s_
+{fast,plain} (median step), speedup_fast_vs_plain (target >= 3), and, when torch is installed,
+torch_train_images_per_s (default threads), torch_train_images_per_s_1thread, fast_vs_torch
+(target >= 1.5, against the better of torch's two thread settings). The two JAX steps are
+timed interleaved, so background load hits both alike; torch runs in a child process, so its
+idle-spinning OpenMP threads do not slow the JAX timings.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import os
+import statistics
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from bench.common import time_call
+from wmjax.config import VAEConfig
+from wmjax.losses import KL_TOLERANCE
+from wmjax.models.vae import VAE
+from wmjax.train_vae import init_vae_train_state, make_vae_optimizer, make_vae_train_step
+
+BATCH = 32
+REPEATS = 7  # timed steps per formulation (per round, see _interleaved_medians)
+ROUNDS = 3
+
+
+def _frames(seed: int = 0) -> np.ndarray:
+    """A fixed uint8 batch (B, 64, 64, 3) of smooth random images."""
+    rng = np.random.default_rng(seed)
+    coarse = rng.uniform(0, 255, size=(BATCH, 8, 8, 3))
+    return np.repeat(np.repeat(coarse, 8, axis=1), 8, axis=2).astype(np.uint8)
+
+
+def _jax_step(formulation: str) -> tuple[float, Callable[[], None]]:
+    """(first-call seconds, a callable running one blocking train step) for a formulation."""
+    cfg = VAEConfig(formulation=formulation)
+    model = VAE(latent_dim=cfg.latent_dim, formulation=formulation)
+    optimizer = make_vae_optimizer(cfg.learning_rate)
+    step = make_vae_train_step(model, optimizer, KL_TOLERANCE)
+    state = init_vae_train_state(model, optimizer, jax.random.PRNGKey(0))
+    frames = _frames()
+    holder = {"state": state}
+
+    def run() -> None:
+        holder["state"], metrics = step(holder["state"], frames)
+        jax.block_until_ready(metrics)
+
+    first, _ = time_call(run, repeats=1, warmup=1)
+    return first, run
+
+
+def _interleaved_medians(runs: dict[str, Callable[[], None]]) -> dict[str, float]:
+    """Median seconds per call of each runner, alternating runners step by step."""
+    durations: dict[str, list[float]] = {name: [] for name in runs}
+    for _ in range(ROUNDS * REPEATS):
+        for name, run in runs.items():
+            start = time.perf_counter()
+            run()
+            durations[name].append(time.perf_counter() - start)
+    return {name: statistics.median(values) for name, values in durations.items()}
+
+
+def _torch_images_per_s(threads: int | None) -> float:
+    """Images/s of the same VAE training step (Adam, Ha's loss with KL floor) in PyTorch."""
+    import torch
+    from torch import nn
+
+    if threads is not None:
+        torch.set_num_threads(threads)
+    torch.manual_seed(0)
+
+    class TorchVAE(nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            self.encoder = nn.Sequential(
+                nn.Conv2d(3, 32, 4, 2), nn.ReLU(), nn.Conv2d(32, 64, 4, 2), nn.ReLU(),
+                nn.Conv2d(64, 128, 4, 2), nn.ReLU(), nn.Conv2d(128, 256, 4, 2), nn.ReLU(),
+                nn.Flatten(),
+            )  # fmt: skip
+            self.mu, self.logvar = nn.Linear(1024, 32), nn.Linear(1024, 32)
+            self.decoder_dense = nn.Linear(32, 1024)
+            self.decoder = nn.Sequential(
+                nn.ConvTranspose2d(1024, 128, 5, 2), nn.ReLU(),
+                nn.ConvTranspose2d(128, 64, 5, 2), nn.ReLU(),
+                nn.ConvTranspose2d(64, 32, 6, 2), nn.ReLU(),
+                nn.ConvTranspose2d(32, 3, 6, 2), nn.Sigmoid(),
+            )  # fmt: skip
+
+        def forward(self, x):
+            h = self.encoder(x)
+            mu, logvar = self.mu(h), self.logvar(h)
+            z = mu + torch.exp(0.5 * logvar) * torch.randn_like(mu)
+            return self.decoder(self.decoder_dense(z).view(-1, 1024, 1, 1)), mu, logvar
+
+    model = TorchVAE()
+    assert sum(p.numel() for p in model.parameters()) == 4_348_547
+    optimizer = torch.optim.Adam(model.parameters(), lr=1e-4)
+    images = torch.from_numpy(_frames().astype(np.float32) / 255.0).permute(0, 3, 1, 2)
+    images = images.contiguous()
+
+    def run() -> None:
+        reconstruction, mu, logvar = model(images)
+        reconstruction_b = ((reconstruction - images) ** 2).sum(dim=(1, 2, 3))
+        kl_b = -0.5 * (1 + logvar - mu**2 - logvar.exp()).sum(dim=1)
+        loss = (reconstruction_b + kl_b.clamp(min=KL_TOLERANCE)).mean()
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+
+    _, median = time_call(run, repeats=ROUNDS * REPEATS, warmup=3)
+    return BATCH / median
+
+
+def run(report: Callable[[str, float, str], None]) -> None:
+    print(f"note: load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores at the start")
+    compile_fast, step_fast = _jax_step("fast")
+    compile_plain, step_plain = _jax_step("plain")
+    report("compile_s_fast", compile_fast, "s")
+    report("compile_s_plain", compile_plain, "s")
+    medians = _interleaved_medians({"fast": step_fast, "plain": step_plain})
+    fast_rate, plain_rate = BATCH / medians["fast"], BATCH / medians["plain"]
+    report("train_images_per_s_fast", fast_rate, "images/s")
+    report("train_images_per_s_plain", plain_rate, "images/s")
+    report("speedup_fast_vs_plain", fast_rate / plain_rate, "x")
+
+    torch_rates = _torch_in_subprocess()
+    if torch_rates is None:
+        print("note: torch is not installed; skipping the PyTorch reference (pip install torch)")
+        return
+    # the fast JAX step again once torch's process (and its spinning OpenMP threads) is gone
+    fast_again = BATCH / _interleaved_medians({"fast": step_fast})["fast"]
+    report("torch_train_images_per_s", torch_rates["default"], "images/s")
+    report("torch_train_images_per_s_1thread", torch_rates["1"], "images/s")
+    print(
+        f"note: torch ran in a subprocess with {torch_rates['threads']} threads (its default) "
+        f"and with 1; fast JAX re-timed after it at {fast_again:.0f} images/s; "
+        f"load average {os.getloadavg()[0]:.1f} (the machine has {os.cpu_count()} cores)"
+    )
+    # against torch's better setting: under background load its 2 OpenMP threads can collapse
+    best_torch = max(torch_rates["default"], torch_rates["1"])
+    report("fast_vs_torch", fast_again / best_torch, "x")
+
+
+def _torch_in_subprocess() -> dict | None:
+    """Torch's images/s (default threads and 1 thread) measured in a child process, or None."""
+    if importlib.util.find_spec("torch") is None:
+        return None
+    code = "import json, bench.bench_vae as b; print(json.dumps(b.torch_rates()))"
+    root = Path(__file__).resolve().parents[1]
+    result = subprocess.run(
+        [sys.executable, "-c", code], cwd=root, capture_output=True, text=True, check=True
+    )
+    return json.loads(result.stdout.strip().splitlines()[-1])
+
+
+def torch_rates() -> dict:
+    """Torch's images/s with its default thread count, then with 1 thread (run in a child)."""
+    import torch
+
+    threads = torch.get_num_threads()
+    default = _torch_images_per_s(None)
+    return {"threads": threads, "default": default, "1": _torch_images_per_s(1)}

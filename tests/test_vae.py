@@ -1,0 +1,249 @@
+"""V: the conv VAE module (both formulations), its train step, training loop and encoder."""
+
+from __future__ import annotations
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+from wmjax.config import VAEConfig
+from wmjax.losses import KL_TOLERANCE, make_vae_loss
+from wmjax.models import vae as vae_lib
+from wmjax.models.vae import VAE, init_vae_params
+from wmjax.train_vae import (
+    encode_dataset,
+    evaluate_vae,
+    init_vae_train_state,
+    make_vae_encoder,
+    make_vae_eval_step,
+    make_vae_train_step,
+    mean_over_chunks,
+    train_vae,
+)
+
+FAST, PLAIN = VAE(formulation="fast"), VAE(formulation="plain")
+PARAM_COUNT = 4_348_547
+
+
+@pytest.fixture(scope="module")
+def params():
+    return init_vae_params(PLAIN, jax.random.PRNGKey(0))
+
+
+@pytest.fixture(scope="module")
+def images():
+    return jnp.asarray(np.random.default_rng(1).uniform(size=(2, 64, 64, 3)), jnp.float32)
+
+
+def normal(seed: int, shape: tuple[int, ...]) -> jax.Array:
+    """Test inputs from numpy (an eager jax.random draw costs a slow XLA compile per shape)."""
+    return jnp.asarray(np.random.default_rng(seed).normal(size=shape), jnp.float32)
+
+
+def synthetic_frames(count: int, seed: int) -> np.ndarray:
+    """uint8 frames (count, 64, 64, 3): a few coloured rectangles on a dark background."""
+    rng = np.random.default_rng(seed)
+    frames = np.full((count, 64, 64, 3), 20, np.uint8)
+    for frame in frames:
+        for _ in range(3):
+            top, left = rng.integers(0, 48, size=2)
+            frame[top : top + 16, left : left + 16] = rng.integers(60, 255, size=3)
+    return frames
+
+
+def tree_max_abs_diff(a, b) -> float:
+    """Largest absolute difference over two same-structured pytrees (in numpy: no compiles)."""
+    pairs = zip(jax.tree.leaves(jax.device_get(a)), jax.tree.leaves(jax.device_get(b)), strict=True)
+    return max(float(np.max(np.abs(np.asarray(x) - np.asarray(y)))) for x, y in pairs)
+
+
+# ---- the network --------------------------------------------------------------------------------
+
+
+def test_parameter_count_and_layout(params):
+    assert sum(leaf.size for leaf in jax.tree.leaves(params)) == PARAM_COUNT
+    fast_params = init_vae_params(FAST, jax.random.PRNGKey(0))
+    assert jax.tree.structure(fast_params) == jax.tree.structure(params)
+    assert tree_max_abs_diff(fast_params, params) == 0.0  # same init, same kernel shapes
+    assert params["params"]["encoder_convs_0"]["kernel"].shape == (4, 4, 3, 32)
+    assert params["params"]["decoder_deconvs_0"]["kernel"].shape == (5, 5, 1024, 128)
+    assert params["params"]["decoder_deconvs_3"]["kernel"].shape == (6, 6, 32, 3)
+
+
+def test_output_shapes(params, images):
+    @jax.jit
+    def run(params, images, key):
+        mu, logvar = FAST.apply(params, images, method=VAE.encode)
+        decoded = FAST.apply(params, mu, method=VAE.decode)
+        return mu, logvar, decoded, FAST.apply(params, images, key)
+
+    mu, logvar, decoded, (reconstruction, mu2, logvar2) = run(params, images, jax.random.PRNGKey(3))
+    assert mu.shape == logvar.shape == (2, 32)
+    assert decoded.shape == reconstruction.shape == (2, 64, 64, 3)
+    assert bool(jnp.all((decoded > 0) & (decoded < 1)))
+    np.testing.assert_allclose(mu2, mu, atol=1e-6)
+    np.testing.assert_allclose(logvar2, logvar, atol=1e-6)
+
+
+def test_unknown_formulation_is_rejected(params, images):
+    with pytest.raises(ValueError, match="formulation"):
+        VAE(formulation="fancy").apply(params, images, method=VAE.encode)
+
+
+@pytest.mark.parametrize("size,kernel", [(31, 4), (14, 4), (9, 2)])
+def test_space_to_depth_conv_equals_strided_conv(size, kernel):
+    x, w = normal(size, (2, size, size + 1, 3)), normal(kernel, (kernel, kernel, 3, 5))
+    expected = jax.lax.conv_general_dilated(
+        x, w, (2, 2), "VALID", dimension_numbers=("NHWC", "HWIO", "NHWC")
+    )
+    got = jax.jit(vae_lib.conv_stride2_via_space_to_depth)(x, w)
+    assert got.shape == expected.shape
+    np.testing.assert_allclose(got, expected, atol=1e-5)
+
+
+@pytest.mark.parametrize("size,kernel", [(1, 5), (5, 5), (4, 6), (3, 3)])
+def test_phase_conv_transpose_equals_flax_and_lax(size, kernel):
+    x, w = normal(size, (2, size, size + 1, 3)), normal(kernel, (kernel, kernel, 3, 5))
+    layer = nn.ConvTranspose(5, (kernel, kernel), (2, 2), padding="VALID", use_bias=False)
+    expected = layer.apply({"params": {"kernel": w}}, x)
+    lax_expected = jax.lax.conv_transpose(
+        x, w, (2, 2), "VALID", dimension_numbers=("NHWC", "HWIO", "NHWC")
+    )
+    np.testing.assert_allclose(expected, lax_expected, atol=1e-5)
+    got = jax.jit(vae_lib.conv_transpose_stride2_via_phases)(x, w)
+    assert got.shape == expected.shape == (2, 2 * size + kernel - 2, 2 * size + kernel, 5)
+    np.testing.assert_allclose(got, expected, atol=1e-5)
+    if size == 1:
+        pixel = x[:, :, :1]
+        np.testing.assert_allclose(
+            jax.jit(vae_lib.conv_transpose_of_1x1_as_dense)(pixel, w),
+            layer.apply({"params": {"kernel": w}}, pixel),
+            atol=1e-5,
+        )
+
+
+def test_fast_equals_plain_outputs_and_gradients(params, images):
+    key = jax.random.PRNGKey(4)
+    fast_out = jax.jit(FAST.apply)(params, images, key)
+    plain_out = jax.jit(PLAIN.apply)(params, images, key)
+    assert tree_max_abs_diff(fast_out, plain_out) <= 1e-5
+
+    # Gradients in float64: in float32 the two formulations' ~1e-7 rounding differences flip
+    # the ReLU mask of the odd pre-activation within 1e-7 of 0, which moves encoder gradients
+    # by up to a few percent and says nothing about the formulations themselves.
+    with jax.enable_x64(True):
+        params64 = jax.tree.map(lambda leaf: np.asarray(leaf, np.float64), params)
+        images64 = np.asarray(images, np.float64)
+
+        def grads(model):
+            loss_fn = make_vae_loss(model, KL_TOLERANCE)
+            return jax.device_get(
+                jax.jit(jax.grad(lambda p: loss_fn(p, images64, key)[0]))(params64)
+            )
+
+        fast_grads, plain_grads = grads(FAST), grads(PLAIN)
+    pairs = zip(jax.tree.leaves(fast_grads), jax.tree.leaves(plain_grads), strict=True)
+    for fast_leaf, plain_leaf in pairs:
+        assert fast_leaf.dtype == np.float64
+        scale = np.max(np.abs(plain_leaf))
+        assert scale > 0
+        np.testing.assert_allclose(fast_leaf, plain_leaf, rtol=1e-9, atol=1e-12 * scale)
+
+
+# ---- training -----------------------------------------------------------------------------------
+
+
+def test_train_step_reduces_loss_and_compiles_once():
+    frames = synthetic_frames(8, seed=0)
+    optimizer = optax.adam(1e-3)
+    step = make_vae_train_step(FAST, optimizer, KL_TOLERANCE)
+    state = init_vae_train_state(FAST, optimizer, jax.random.PRNGKey(0))
+    losses = []
+    for _ in range(6):
+        state, metrics = step(state, frames)
+        losses.append(float(metrics["loss"]))
+    assert set(metrics) == {"loss", "reconstruction", "kl"}
+    assert int(state.step) == 6
+    assert losses[-1] < 0.8 * losses[0], losses
+    other = init_vae_train_state(FAST, optimizer, jax.random.PRNGKey(1))  # a new run, same shapes
+    step(other, synthetic_frames(8, seed=1))
+    assert step._cache_size() == 1
+
+
+def test_mean_over_chunks_equals_the_batch_mean():
+    def loss_fn(params, images, key):  # ignores the key, so chunking must change nothing
+        per_row = jnp.sum(jnp.square(images - params), axis=(1, 2, 3))
+        return jnp.mean(per_row), {"max": jnp.max(per_row), "mean": jnp.mean(per_row)}
+
+    images, params = normal(0, (8, 4, 4, 3)), normal(1, (4, 4, 3))
+    key = jax.random.PRNGKey(0)
+    whole, whole_aux = loss_fn(params, images, key)
+    for chunks in (1, 2, 4, 3):  # 3 does not divide 8: one chunk
+        loss, aux = mean_over_chunks(loss_fn, params, images, key, chunks)
+        np.testing.assert_allclose(loss, whole, rtol=1e-6)
+        np.testing.assert_allclose(aux["mean"], whole_aux["mean"], rtol=1e-6)
+    grad = jax.grad(lambda p: mean_over_chunks(loss_fn, p, images, key, 2)[0])(params)
+    np.testing.assert_allclose(
+        grad, jax.grad(lambda p: loss_fn(p, images, key)[0])(params), rtol=1e-5
+    )
+
+
+def test_evaluate_is_deterministic_and_pads(params):
+    frames = synthetic_frames(5, seed=2)
+    eval_step = make_vae_eval_step(FAST, KL_TOLERANCE)
+    key = jax.random.PRNGKey(5)
+    whole = evaluate_vae(eval_step, params, frames, key, batch_size=8)
+    again = evaluate_vae(eval_step, params, frames, key, batch_size=8)
+    assert whole == again
+    assert set(whole) == {"loss", "reconstruction", "kl"}
+    # one padded batch of 8 scores the same mean as the unpadded batch of 5
+    loss_fn = make_vae_loss(FAST, KL_TOLERANCE)
+    direct, _ = jax.jit(loss_fn)(
+        params, frames.astype(np.float32) / 255.0, jax.random.fold_in(key, 0)
+    )
+    np.testing.assert_allclose(whole["loss"], direct, rtol=1e-5)
+    assert eval_step._cache_size() == 1
+
+
+def test_encode_dataset_packs_rollouts(params):
+    rollouts = [synthetic_frames(n, seed=n) for n in (5, 19, 0, 3)]
+    encoder = make_vae_encoder(FAST)
+    encoded = list(encode_dataset(params, rollouts, model=FAST, batch_size=8, encoder=encoder))
+    assert len(encoded) == len(rollouts)
+    for frames, (mu, logvar) in zip(rollouts, encoded, strict=True):
+        assert mu.shape == logvar.shape == (len(frames), 32)
+        assert mu.dtype == logvar.dtype == np.float16
+        if len(frames):
+            expected_mu, expected_logvar = PLAIN.apply(
+                params, frames.astype(np.float32) / 255.0, method=VAE.encode
+            )
+            np.testing.assert_allclose(mu, expected_mu, rtol=2e-3, atol=2e-3)
+            np.testing.assert_allclose(logvar, expected_logvar, rtol=2e-3, atol=2e-3)
+    assert encoder._cache_size() == 1
+
+
+def test_train_vae_early_stopping_and_resume(tmp_path):
+    train_frames, test_frames = synthetic_frames(40, seed=3), synthetic_frames(12, seed=4)
+    # min_delta so large that only the first epoch counts as an improvement
+    cfg = VAEConfig(
+        batch_size=8, epoch_samples=16, patience=2, min_delta=1e9, max_epochs=2,
+        test_samples=8, encode_batch=8,
+    )  # fmt: skip
+    run = dict(test_frames=test_frames, progress=False)
+    interrupted = train_vae(cfg, train_frames, tmp_path / "resumed", **run)
+    assert interrupted.epochs == 2 and len(interrupted.history) == 2
+    longer = VAEConfig(**{**cfg.__dict__, "max_epochs": 10})
+    resumed = train_vae(longer, train_frames, tmp_path / "resumed", **run)
+    assert resumed.epochs == 3  # epochs 2 and 3 brought no gain: patience 2 stops it
+    assert resumed.best_epoch == 1 and [h["epoch"] for h in resumed.history] == [1, 2, 3]
+    assert resumed.best_test_loss == resumed.history[0]["test_loss"]
+
+    straight = train_vae(longer, train_frames, tmp_path / "straight", **run)
+    assert [h["test_loss"] for h in straight.history] == [h["test_loss"] for h in resumed.history]
+    assert tree_max_abs_diff(straight.params, resumed.params) == 0.0
+
+    finished = train_vae(longer, train_frames, tmp_path / "straight", **run)  # nothing left to do
+    assert finished.epochs == 3 and finished.history == straight.history

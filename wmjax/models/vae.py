@@ -1,0 +1,241 @@
+"""V: the convolutional VAE of Ha & Schmidhuber (2018), in two equivalent formulations.
+
+Encoder: 4 convs (32/64/128/256 filters, kernel 4, stride 2, ReLU, VALID; 64→31→14→6→2),
+flatten (1024) → dense μ and dense log σ² (L = 32). Decoder: dense 1024 (linear, as Ha's
+`dec_fc`) → 1×1×1024 → transposed convs 128 (k5), 64 (k5), 32 (k6), 3 (k6), all stride 2 VALID
+(1→5→13→30→64), ReLU between, sigmoid last. 4,348,547 parameters at L = 32.
+
+Formulations (same parameter pytree, same kernel shapes and init, so a checkpoint means the same
+network either way):
+- "plain": flax `nn.Conv` / `nn.ConvTranspose`, the reference.
+- "fast": the same maps rearranged for CPU speed. A stride-2 conv is space-to-depth followed by a
+  stride-1 conv with the kernel regrouped; a stride-2 transposed conv is one stride-1 conv that
+  computes all four output phases, then depth-to-space; the transposed conv of a 1×1 input is a
+  dense layer. The kernels are rearranged inside the forward pass, so gradients flow to the Ha
+  layout. Both are exact reformulations (equal up to float rounding).
+
+Inputs are float images in [0, 1], NHWC. Shape legend: B batch, L latent dims, H×W×C images.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from typing import Literal
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+Formulation = Literal["fast", "plain"]
+
+IMAGE_SHAPE = (64, 64, 3)
+ENCODER_FILTERS = (32, 64, 128, 256)
+ENCODER_KERNEL = 4
+DECODER_LAYERS = ((128, 5), (64, 5), (32, 6), (3, 6))  # (filters, kernel)
+STRIDE = 2
+
+_kernel_init = nn.initializers.lecun_normal()  # flax's default for Conv and ConvTranspose
+_bias_init = nn.initializers.zeros_init()
+
+
+# ---- rearrangements used by the fast formulation --------------------------------------------
+
+
+def space_to_depth(x: jax.Array) -> jax.Array:
+    """(B, 2H, 2W, C) → (B, H, W, 4C), each 2×2 block's pixels as channels in (row, col, c) order."""
+    b, h, w, c = x.shape
+    x = x.reshape(b, h // 2, 2, w // 2, 2, c).transpose(0, 1, 3, 2, 4, 5)
+    return x.reshape(b, h // 2, w // 2, 4 * c)
+
+
+def depth_to_space(x: jax.Array) -> jax.Array:
+    """(B, H, W, 4C) with channels in (row phase, col phase, c) order → (B, 2H, 2W, C)."""
+    b, h, w, c4 = x.shape
+    c = c4 // 4
+    x = x.reshape(b, h, w, 2, 2, c).transpose(0, 1, 3, 2, 4, 5)
+    return x.reshape(b, 2 * h, 2 * w, c)
+
+
+_DIMENSIONS = ("NHWC", "HWIO", "NHWC")
+
+
+def conv_stride1_valid(x: jax.Array, kernel: jax.Array) -> jax.Array:
+    """Stride-1 VALID cross-correlation, NHWC input and HWIO kernel."""
+    return jax.lax.conv_general_dilated(x, kernel, (1, 1), "VALID", dimension_numbers=_DIMENSIONS)
+
+
+def conv_stride2_via_space_to_depth(x: jax.Array, kernel: jax.Array) -> jax.Array:
+    """VALID stride-2 conv with an even k×k HWIO kernel, as space-to-depth + stride-1 conv.
+
+    Equals `lax.conv_general_dilated(x, kernel, (2, 2), "VALID")`: with k = 2K', tap k_i = 2a + b
+    reads block a, phase b of the space-to-depth input, so the kernel regroups to K'×K'×4C×O.
+    """
+    k = kernel.shape[0]
+    half = k // 2
+    out_h = (x.shape[1] - k) // 2 + 1
+    out_w = (x.shape[2] - k) // 2 + 1
+    x = x[:, : 2 * (out_h + half - 1), : 2 * (out_w + half - 1)]  # drop rows no output reads
+    c, o = kernel.shape[2], kernel.shape[3]
+    kernel = kernel.reshape(half, 2, half, 2, c, o).transpose(0, 2, 1, 3, 4, 5)
+    kernel = kernel.reshape(half, half, 4 * c, o)
+    return conv_stride1_valid(space_to_depth(x), kernel)
+
+
+def _pad_front_to_even(kernel: jax.Array) -> jax.Array:
+    """Zero-pad the spatial axes of an HWIO kernel at the front to an even size."""
+    pad_h, pad_w = kernel.shape[0] % 2, kernel.shape[1] % 2
+    return jnp.pad(kernel, ((pad_h, 0), (pad_w, 0), (0, 0), (0, 0)))
+
+
+def conv_transpose_stride2_via_phases(x: jax.Array, kernel: jax.Array) -> jax.Array:
+    """Flax `nn.ConvTranspose(strides=2, padding="VALID")` (kernel not flipped) as one stride-1
+    conv producing the 4 output phases, then depth-to-space; output (B, 2H+k-2, 2W+k-2, O).
+
+    Flax's op is a correlation of the 2-dilated, (k-1)-padded input with the kernel w, i.e. the
+    scatter y[2i + m] += x[i]·w[k-1-m]. Padding w at the front to k̃ = 2K' and splitting
+    m = 2j + r gives phase r as a full K'-tap correlation with taps w̃[2t + 1 - r].
+    """
+    kh, kw, c, o = kernel.shape
+    out_h = 2 * (x.shape[1] - 1) + kh
+    out_w = 2 * (x.shape[2] - 1) + kw
+    kernel = _pad_front_to_even(kernel)
+    half_h, half_w = kernel.shape[0] // 2, kernel.shape[1] // 2
+    kernel = kernel.reshape(half_h, 2, half_w, 2, c, o)[:, ::-1, :, ::-1]  # (t, 1-r, t', 1-r')
+    kernel = kernel.transpose(0, 2, 4, 1, 3, 5).reshape(half_h, half_w, c, 4 * o)
+    x = jnp.pad(x, ((0, 0), (half_h - 1, half_h - 1), (half_w - 1, half_w - 1), (0, 0)))
+    phases = conv_stride1_valid(x, kernel)
+    return depth_to_space(phases)[:, :out_h, :out_w]
+
+
+def conv_transpose_of_1x1_as_dense(x: jax.Array, kernel: jax.Array) -> jax.Array:
+    """Flax `nn.ConvTranspose(padding="VALID")` of a (B, 1, 1, C) input as a dense layer.
+
+    With one input pixel the output is y[m] = x·w[k-1-m]: the flipped kernel as a C×(k·k·O) matrix.
+    """
+    kh, kw, c, o = kernel.shape
+    matrix = kernel[::-1, ::-1].transpose(2, 0, 1, 3).reshape(c, kh * kw * o)
+    return (x.reshape(x.shape[0], c) @ matrix).reshape(x.shape[0], kh, kw, o)
+
+
+# ---- layers -------------------------------------------------------------------------------------
+
+
+class FastConv(nn.Module):
+    """k×k stride-2 VALID conv with `nn.Conv`'s parameters, computed via space-to-depth."""
+
+    features: int
+    kernel_size: int = ENCODER_KERNEL
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        """(B, H, W, C) → (B, (H-k)//2+1, (W-k)//2+1, features)."""
+        shape = (self.kernel_size, self.kernel_size, x.shape[-1], self.features)
+        kernel = self.param("kernel", _kernel_init, shape)
+        bias = self.param("bias", _bias_init, (self.features,))
+        return conv_stride2_via_space_to_depth(x, kernel) + bias
+
+
+class FastConvTranspose(nn.Module):
+    """k×k stride-2 VALID transposed conv with `nn.ConvTranspose`'s parameters, via phases."""
+
+    features: int
+    kernel_size: int
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        """(B, H, W, C) → (B, 2H+k-2, 2W+k-2, features)."""
+        shape = (self.kernel_size, self.kernel_size, x.shape[-1], self.features)
+        kernel = self.param("kernel", _kernel_init, shape)
+        bias = self.param("bias", _bias_init, (self.features,))
+        if x.shape[1] == x.shape[2] == 1:
+            return conv_transpose_of_1x1_as_dense(x, kernel) + bias
+        return conv_transpose_stride2_via_phases(x, kernel) + bias
+
+
+def _conv(formulation: Formulation, features: int) -> nn.Module:
+    if formulation == "plain":
+        k = ENCODER_KERNEL
+        return nn.Conv(features, (k, k), (STRIDE, STRIDE), padding="VALID")
+    return FastConv(features, ENCODER_KERNEL)
+
+
+def _conv_transpose(formulation: Formulation, features: int, kernel_size: int) -> nn.Module:
+    if formulation == "plain":
+        k = kernel_size
+        return nn.ConvTranspose(features, (k, k), (STRIDE, STRIDE), padding="VALID")
+    return FastConvTranspose(features, kernel_size)
+
+
+def sample_latent(key: jax.Array, mu: jax.Array, logvar: jax.Array) -> jax.Array:
+    """Reparameterised draw z = μ + exp(½ log σ²)·ε, ε ~ N(0, I) from `key`; shapes (..., L)."""
+    eps = jax.random.normal(key, mu.shape, mu.dtype)
+    return mu + jnp.exp(0.5 * logvar) * eps
+
+
+class VAE(nn.Module):
+    """Ha & Schmidhuber's conv VAE; `formulation` picks the computation, never the parameters.
+
+    Methods (via `model.apply(params, ..., method=...)`): `encode(x) -> (mu, logvar)`,
+    `decode(z) -> images`, and `__call__(x, key) -> (reconstruction, mu, logvar)`.
+    """
+
+    latent_dim: int = 32
+    formulation: Formulation = "fast"
+
+    def setup(self) -> None:
+        if self.formulation not in ("fast", "plain"):
+            raise ValueError(f"formulation must be 'fast' or 'plain', got {self.formulation!r}")
+        self.encoder_convs = [_conv(self.formulation, f) for f in ENCODER_FILTERS]
+        self.encoder_mu = nn.Dense(self.latent_dim)
+        self.encoder_logvar = nn.Dense(self.latent_dim)
+        self.decoder_dense = nn.Dense(4 * ENCODER_FILTERS[-1])
+        self.decoder_deconvs = [_conv_transpose(self.formulation, f, k) for f, k in DECODER_LAYERS]
+
+    def encode(self, x: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """Images (B, 64, 64, 3) in [0, 1] → (μ, log σ²), each (B, L)."""
+        h = x
+        for conv in self.encoder_convs:
+            h = nn.relu(conv(h))
+        h = h.reshape(h.shape[0], -1)
+        return self.encoder_mu(h), self.encoder_logvar(h)
+
+    def decode(self, z: jax.Array) -> jax.Array:
+        """Latents (B, L) → images (B, 64, 64, 3) in (0, 1)."""
+        h = self.decoder_dense(z).reshape(z.shape[0], 1, 1, -1)
+        last = len(self.decoder_deconvs) - 1
+        for index, deconv in enumerate(self.decoder_deconvs):
+            h = deconv(h)
+            h = nn.sigmoid(h) if index == last else nn.relu(h)
+        return h
+
+    def __call__(self, x: jax.Array, key: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+        """Images (B, 64, 64, 3) and a PRNG key → (reconstruction (B, 64, 64, 3), μ, log σ²)."""
+        mu, logvar = self.encode(x)
+        return self.decode(sample_latent(key, mu, logvar)), mu, logvar
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def init_vae_params(model: VAE, key: jax.Array) -> dict:
+    """Initial parameters of `model`: LeCun-normal kernels (flax's default: a normal truncated
+    at ±2, std √(1/fan_in)/0.8796) and zero biases, the same for both formulations.
+
+    All kernels come from one draw (XLA's CPU compile time grows with every separate random
+    op: flax's per-layer `init` takes several seconds to compile), so the values differ from
+    `model.init`'s, not their distribution. Compiled once per distinct module.
+    """
+    images = jax.ShapeDtypeStruct((1, *IMAGE_SHAPE), jnp.float32)
+    abstract = jax.eval_shape(lambda: model.lazy_init(jax.random.PRNGKey(0), images, key))
+    leaves, treedef = jax.tree_util.tree_flatten_with_path(abstract)
+    kernel_sizes = [leaf.size for path, leaf in leaves if path[-1].key == "kernel"]
+    draws = jax.random.truncated_normal(key, -2.0, 2.0, (sum(kernel_sizes),), jnp.float32)
+    values, offset = [], 0
+    for path, leaf in leaves:
+        if path[-1].key != "kernel":
+            values.append(jnp.zeros(leaf.shape, leaf.dtype))
+            continue
+        fan_in = math.prod(leaf.shape[:-1])  # receptive field × input features (HWIO, IO)
+        scale = math.sqrt(1.0 / fan_in) / 0.87962566103423978
+        values.append(draws[offset : offset + leaf.size].reshape(leaf.shape) * scale)
+        offset += leaf.size
+    return jax.tree_util.tree_unflatten(treedef, values)
