@@ -445,22 +445,17 @@ class ContinualRunner:
             )
 
     def _summarize_exposure(self, members, positions, epoch, record) -> None:
-        for rep in sorted({m.replication for m in members}):
-            schedule = self.schedules[rep]
-            pos = next(p for m, p in zip(members, positions, strict=True) if m.replication == rep)
+        """One line per member whose exposure ended with this epoch: every task's test loss."""
+        for member, pos, row in zip(members, positions, record["members"], strict=True):
+            schedule = self.schedules[member.replication]
             if pos.epoch_in_exposure != schedule[pos.exposure].epochs - 1:
                 continue
-            rows = {
-                r["condition"]: r["test_loss"] for r in record["members"] if r["replication"] == rep
-            }
             losses = ", ".join(
-                f"{task} {rows.get('with_rehearsal', [np.nan] * 99)[j]:.3f}/{rows.get('without_rehearsal', [np.nan] * 99)[j]:.3f}"
-                for j, task in enumerate(self.config.tasks)
+                f"{t} {x:.3f}" for t, x in zip(self.config.tasks, row["test_loss"], strict=True)
             )
             self.log(
-                f"[M] rep {rep} exposure {pos.exposure + 1}/{len(schedule)} {pos.task} "
-                f"({schedule[pos.exposure].epochs} epochs, through epoch {epoch + 1}): "
-                f"test loss with/without: {losses}"
+                f"[M] {member.name} exposure {pos.exposure + 1}/{len(schedule)} {pos.task} "
+                f"({schedule[pos.exposure].epochs} epochs, to epoch {epoch + 1}): test loss {losses}"
             )
 
     def _save_exposure_params(self, member: Member, exposure: int, params: Any) -> None:
