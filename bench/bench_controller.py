@@ -1,0 +1,102 @@
+"""Section `controller`: C's A2C throughput and a learning check on riverraid.
+
+The paper's C (A2CConfig defaults: 16 envs, 5-step rollouts, 512 hidden units, RMSprop 1e-4,
+clip 5) on features of a freshly initialised V (Ha's VAE, L = 32) and M (LSTM 256), both frozen
+and untrained: z is a fixed random conv projection of the frame and h a random recurrent
+summary of it. That keeps the check about C alone (nothing learned elsewhere helps it) and
+spends the whole budget on C; a trained V would only give C better features.
+
+Metrics:
+- `a2c_frames_per_s`: frames (agent steps of one env) per second of the whole training loop:
+  env stepping on the host, acting (V + M + C, one jitted call per step) and the A2C updates;
+  measured over the learning run below, after a short warm-up that compiles everything.
+- `learned_median_score`: median raw score of the episodes that ended in the last quarter of
+  C's LEARN_FRAMES frames of training (SPEC §4's metric over that window).
+- `random_median_score`: median raw score of every episode of SPEC §1's random data policy
+  (repeat probability 0.5) on the same 16 envs (same reset seeds) for the same number of frames.
+- `learned_vs_random`: their ratio (target >= 1.2).
+- `uniform_median_score`, `learned_vs_uniform`: context, not a target. C starts near-uniform
+  (head kernels scaled by 1e-3, logits within ~1e-3 of 0), and a uniform i.i.d. policy already
+  scores well above the repeat-0.5 data policy on riverraid (it swerves into the banks less), so
+  this ratio is the part of the gain that C learned: the uniform policy (repeat probability 0)
+  on the same envs for LEARN_FRAMES // 2 frames (its episodes still outnumber the learned run's
+  last-quarter episodes).
+"""
+
+from __future__ import annotations
+
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from wmjax.config import A2CConfig, VAEConfig
+from wmjax.models.mdn_rnn import MDNRNN
+from wmjax.models.vae import init_vae_params
+from wmjax.train_controller import (
+    make_controller_trainer,
+    median_reward_windows,
+    random_policy_episodes,
+)
+from wmjax.train_vae import make_vae
+
+GAME = "riverraid"
+LEARN_FRAMES = 300_000  # about 8 minutes of training on this 2-core machine
+WARMUP_FRAMES = 800
+LAST_FRACTION = 0.25  # the learned median uses the episodes ending in this last share
+SEED = 0
+
+
+def run(report) -> None:
+    a2c = A2CConfig()
+    vae = make_vae(VAEConfig())
+    mdn = MDNRNN()
+    vae_params = init_vae_params(vae, jax.random.PRNGKey(SEED))
+    mdn_params = mdn.init(
+        jax.random.key(SEED + 1), jnp.zeros((1, 2, vae.latent_dim)), jnp.zeros((1, 2), jnp.int32)
+    )
+    trainer = make_controller_trainer(a2c, vae, mdn)
+    initial = trainer.init(jax.random.key(SEED + 2))
+
+    start = time.perf_counter()
+    trainer.train_exposure(
+        initial, GAME, vae_params, mdn_params, seed=SEED, frames=WARMUP_FRAMES, progress=False
+    )
+    report("warmup_s", time.perf_counter() - start, "s")
+
+    start = time.perf_counter()
+    _, episodes = trainer.train_exposure(
+        initial, GAME, vae_params, mdn_params, seed=SEED, frames=LEARN_FRAMES, progress=True
+    )
+    elapsed = time.perf_counter() - start
+    report("a2c_frames_per_s", LEARN_FRAMES / elapsed, "frames/s")
+
+    windows = median_reward_windows(episodes, LEARN_FRAMES // 8, LEARN_FRAMES)
+    for end, median, count in zip(
+        windows.end_frame, windows.median_raw_score, windows.n_episodes, strict=True
+    ):
+        print(f"  frames <= {end:>7}: median raw score {median:7.1f} over {count} episodes")
+    last = episodes.frame > (1.0 - LAST_FRACTION) * LEARN_FRAMES
+    learned = float(np.median(episodes.raw_score[last]))
+    print(f"  learned: {int(last.sum())} episodes in the last {LAST_FRACTION:.0%} of frames")
+
+    start = time.perf_counter()
+    random_log = random_policy_episodes(GAME, LEARN_FRAMES, n_envs=a2c.n_envs, seed=SEED)
+    random = float(np.median(random_log.raw_score))
+    print(
+        f"  random policy: {len(random_log.frame)} episodes, "
+        f"{LEARN_FRAMES / (time.perf_counter() - start):.0f} frames/s"
+    )
+
+    uniform_log = random_policy_episodes(
+        GAME, LEARN_FRAMES // 2, n_envs=a2c.n_envs, seed=SEED, repeat_prob=0.0
+    )
+    uniform = float(np.median(uniform_log.raw_score))
+    print(f"  uniform policy: {len(uniform_log.frame)} episodes")
+
+    report("learned_median_score", learned, "score")
+    report("random_median_score", random, "score")
+    report("learned_vs_random", learned / random, "x")
+    report("uniform_median_score", uniform, "score")
+    report("learned_vs_uniform", learned / uniform, "x")
