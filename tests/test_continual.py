@@ -4,7 +4,7 @@ import json
 import numpy as np
 import pytest
 
-from wmjax.config import preset
+from wmjax.config import ScheduleConfig, preset
 from wmjax.continual import (
     ContinualRunner,
     Position,
@@ -129,3 +129,31 @@ def test_resume_after_a_crash_repeats_exactly(setup, tmp_path, monkeypatch, cras
     with open(out / "log.jsonl", "a") as handle:
         handle.write('{"torn')  # a line cut by the kill
     assert run(config, train, test, out) == reference
+
+
+def test_on_demand_generation_differs_and_resumes(setup, tmp_path, monkeypatch):
+    import wmjax.continual as continual
+
+    config, train, test = setup
+    # exposures of 2 epochs, so that a fresh draw per epoch differs from the stored pool
+    two_epoch = ScheduleConfig(epochs_per_task=6, exposures_per_task=3, min_epochs=2)
+    config = dataclasses.replace(config, replications=1, schedule=two_epoch)
+    stored = run(config, train, test, tmp_path / "stored")
+    on_demand = dataclasses.replace(config.rehearsal, generation="on_demand")
+    config = dataclasses.replace(config, rehearsal=on_demand)
+    reference = run(config, train, test, tmp_path / "ref")
+    assert reference != stored  # fresh pseudo-samples every epoch change the with-rehearsal curves
+    real_save = continual.save_checkpoint
+    calls = {"n": 0}
+
+    def crashing_save(*args, **kwargs):
+        real_save(*args, **kwargs)
+        calls["n"] += 1
+        if calls["n"] == 6:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(continual, "save_checkpoint", crashing_save)
+    with pytest.raises(KeyboardInterrupt):
+        run(config, train, test, tmp_path / "resumed")
+    monkeypatch.setattr(continual, "save_checkpoint", real_save)
+    assert run(config, train, test, tmp_path / "resumed") == reference

@@ -309,7 +309,7 @@ class RehearsalConfig:
     sim_per_batch: int = 16
     """Simulated rollouts per rehearsal batch [decision]."""
     generation: Literal["stored", "on_demand"] = "stored"
-    """`stored`: generate n_rollouts once per exposure and keep them; `on_demand`: per batch."""
+    """`stored`: n_rollouts generated once per exposure and kept; `on_demand`: afresh every epoch."""
     data_mode: Literal["random", "agent"] = "random"
     """Real M data: the stored random rollouts, or new ones collected by M*/C* acting [decision]."""
 
@@ -467,7 +467,6 @@ def preset(name: str) -> ExperimentConfig:
                 distill_frames=5_000,
                 reward_window=5_000,
             ),
-            rehearsal=_replace(base.rehearsal, n_rollouts=200),
         )
     if name == "smoke":
         base = ExperimentConfig()

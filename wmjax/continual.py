@@ -311,9 +311,13 @@ class ContinualRunner:
             mask=zeros,
         )
 
-    def pseudo_samples(self, snapshot_params: Any, replication: int, exposure: int) -> Rollouts:
-        """The simulated rollouts M* generates at the start of `exposure` (deterministic)."""
-        key = epoch_key(self.config.seed, replication, Position(exposure, 0, ""), purpose=1)
+    def pseudo_samples(
+        self, snapshot_params: Any, replication: int, exposure: int, draw: int = 0
+    ) -> Rollouts:
+        """The simulated rollouts M* generates for `exposure`: once at its start (`stored`
+        generation, draw 0), or afresh for every epoch (`on_demand`, draw = epoch in the
+        exposure). Deterministic in (seed, replication, exposure, draw)."""
+        key = epoch_key(self.config.seed, replication, Position(exposure, draw, ""), purpose=1)
         rehearsal = self.config.rehearsal
         return self.generate(
             Snapshot(snapshot_params),
@@ -345,15 +349,7 @@ class ContinualRunner:
 
         rehearses = any(m.rehearses for m in members)
         pools = _stack([self._empty_pool(None if rehearses else 1) for _ in members])
-        if start_epoch > 0:  # rebuild the pools of members in mid-exposure from their M*
-            for i, (member, pos) in enumerate(
-                zip(members, self._positions(members, start_epoch), strict=True)
-            ):
-                if member.rehearses and pos.exposure >= 1 and pos.epoch_in_exposure > 0:
-                    pool = self.pseudo_samples(
-                        _member(state.snapshot, i), member.replication, pos.exposure
-                    )
-                    pools = _set_member(pools, i, _slim(pool))
+        on_demand = self.config.rehearsal.generation == "on_demand"
 
         rehearsal = self.config.rehearsal
         mdn = self.config.mdn
@@ -373,12 +369,13 @@ class ContinualRunner:
                     params = _member(train.params, i)
                     snapshot = _set_member(snapshot, i, params)
                     self._save_exposure_params(member, pos.exposure - 1, params)
-                    if member.rehearses:
-                        pools = _set_member(
-                            pools,
-                            i,
-                            _slim(self.pseudo_samples(params, member.replication, pos.exposure)),
-                        )
+                fresh = pos.epoch_in_exposure == 0 or epoch == start_epoch or on_demand
+                if member.rehearses and pos.exposure >= 1 and fresh:  # (re)build from M*
+                    draw = pos.epoch_in_exposure if on_demand else 0
+                    pool = self.pseudo_samples(
+                        _member(snapshot, i), member.replication, pos.exposure, draw
+                    )
+                    pools = _set_member(pools, i, _slim(pool))
             real_by_rep: dict[int, MDNBatch] = {}
             for member, pos in zip(members, positions, strict=True):
                 if member.replication not in real_by_rep:

@@ -284,6 +284,11 @@ def run_main(config: ExperimentConfig, log: Log = print, *, progress: bool = Tru
     from wmjax.continual import ContinualRunner
     from wmjax.report import build_metrics, write_report
 
+    if config.rehearsal.data_mode != "random":
+        raise ConfigError(
+            f"rehearsal.data_mode={config.rehearsal.data_mode!r} is not built yet: allowed 'random' "
+            "(collecting M's data with M*/C* acting needs the controller in the loop)"
+        )
     started = time.perf_counter()
     out = prepare_run_dir(config)
     timings: dict[str, float] = {}
