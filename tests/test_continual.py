@@ -39,6 +39,13 @@ def setup():
     return config, train, test
 
 
+@pytest.fixture(scope="module")
+def reference(setup, tmp_path_factory):
+    """The uninterrupted results of the smoke config, computed once for the module."""
+    config, train, test = setup
+    return run(config, train, test, tmp_path_factory.mktemp("reference"))
+
+
 def run(config, train, test, out):
     return ContinualRunner(config, train, test, out, progress=False, log=lambda _: None).run()
 
@@ -83,10 +90,10 @@ def test_fixed_test_segments_are_padded_and_fixed(setup):
     np.testing.assert_array_equal(segments.mu, again.mu)
 
 
-def test_paired_conditions_deterministic_and_vmapped_equal(setup, tmp_path):
+def test_paired_conditions_deterministic_and_vmapped_equal(setup, reference, tmp_path):
     config, train, test = setup
-    results = run(config, train, test, tmp_path / "a")
-    again = run(config, train, test, tmp_path / "b")
+    results = reference
+    again = run(config, train, test, tmp_path / "a")
     vmapped = run(dataclasses.replace(config, vmap_replications=True), train, test, tmp_path / "c")
     first_epochs = schedules_for(config)[0][0].epochs
     for rep, rep_again, rep_vmapped in zip(results, again, vmapped, strict=True):
@@ -107,11 +114,10 @@ def test_paired_conditions_deterministic_and_vmapped_equal(setup, tmp_path):
 
 
 @pytest.mark.parametrize("crash_at", [3, 8, 14])
-def test_resume_after_a_crash_repeats_exactly(setup, tmp_path, monkeypatch, crash_at):
+def test_resume_after_a_crash_repeats_exactly(setup, reference, tmp_path, monkeypatch, crash_at):
     import wmjax.continual as continual
 
     config, train, test = setup
-    reference = run(config, train, test, tmp_path / "ref")
     real_save = continual.save_checkpoint
     calls = {"n": 0}
 

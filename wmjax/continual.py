@@ -21,6 +21,7 @@ The controller C is not part of this loop yet: this is the M-only experiment.
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 from collections.abc import Callable, Sequence
@@ -194,6 +195,79 @@ def _member(stacked: Any, index: int) -> Any:
     return jax.tree.map(lambda s: s[index], stacked)
 
 
+class Programs(NamedTuple):
+    """The modules, optimizer and compiled entry points of the loop, built once per setting."""
+
+    model: MDNRNN
+    optimizer: Any
+    generate: Callable[..., Rollouts]
+    epoch_fns: dict[bool, Callable]
+    eval_fn: Callable
+
+
+@functools.lru_cache(maxsize=8)
+def compiled_programs(
+    *,
+    latent_dim: int,
+    hidden_size: int,
+    n_mixtures: int,
+    learning_rate: float,
+    grad_clip: float,
+    n_real: int,
+    n_sim: int,
+    eval_chunk: int,
+) -> Programs:
+    """Build M, its optimizer and the jitted programs once per process for each setting, so
+    runners of the same sizes (replications, resumed runs, tests) share their compiles."""
+    model = MDNRNN(latent_dim=latent_dim, hidden_size=hidden_size, n_mixtures=n_mixtures)
+    optimizer = make_mdn_optimizer(learning_rate, grad_clip)
+    epoch_fns = {
+        with_sim: _make_epoch_fn(model, optimizer, n_real, n_sim, with_sim)
+        for with_sim in (True, False)
+    }
+    return Programs(
+        model, optimizer, make_generator(model), epoch_fns, _make_eval_fn(model, eval_chunk)
+    )
+
+
+def _make_epoch_fn(model: MDNRNN, optimizer: Any, n_real: int, n_sim: int, with_sim: bool):
+    """Jitted `(states, real, pools, use_sim, keys) -> (states, losses)` over stacked members:
+    one epoch as a `lax.scan` over its steps. With `with_sim`, each batch is the real segments
+    followed by `n_sim` rollouts from the member's pool (masked out where use_sim is 0);
+    without, the real segments alone (pools and use_sim unused)."""
+    train_step = make_mdn_train_step(model, optimizer)
+
+    def member_epoch(
+        state: MDNTrainState, real: MDNBatch, pool: Rollouts, use_sim: jax.Array, key: jax.Array
+    ):
+        def body(state, inputs):
+            real_step, step_key = inputs
+            pick_key, z_key = jax.random.split(step_key)
+            if with_sim:
+                batch = make_rehearsal_batch(real_step, pool, pick_key, n_sim=n_sim)
+                batch = batch._replace(mask=batch.mask.at[n_real:].multiply(use_sim))
+            else:
+                batch = real_step
+            state, metrics = train_step(state, batch, z_key)
+            return state, metrics["loss"]
+
+        keys = jax.random.split(key, real.actions.shape[0])
+        return jax.lax.scan(body, state, (real, keys))
+
+    return jax.jit(jax.vmap(member_epoch))
+
+
+def _make_eval_fn(model: MDNRNN, chunk_size: int):
+    """Jitted `(stacked params, stacked task segments) -> {loss, gmm, reward, done}` shaped
+    (members, tasks)."""
+    evaluate = make_mdn_evaluator(model, chunk_size=chunk_size)
+
+    def per_member(params, segments):
+        return jax.vmap(lambda seg: evaluate(params, seg))(segments)
+
+    return jax.jit(jax.vmap(per_member, in_axes=(0, None)))
+
+
 class GroupState(NamedTuple):
     """A group's checkpointed state; every leaf has a leading member axis."""
 
@@ -222,11 +296,22 @@ class ContinualRunner:
         self.schedules = schedules_for(config)
         self.total_epochs = sum(e.epochs for e in self.schedules[0])
         mdn = config.mdn
-        self.model = MDNRNN(
-            latent_dim=config.vae.latent_dim, hidden_size=mdn.hidden_size, n_mixtures=mdn.n_mixtures
+        programs = compiled_programs(
+            latent_dim=config.vae.latent_dim,
+            hidden_size=mdn.hidden_size,
+            n_mixtures=mdn.n_mixtures,
+            learning_rate=mdn.learning_rate,
+            grad_clip=mdn.grad_clip,
+            n_real=config.rehearsal.real_per_batch,
+            n_sim=config.rehearsal.sim_per_batch,
+            eval_chunk=min(128, mdn.eval_segments),
         )
-        self.optimizer = make_mdn_optimizer(mdn.learning_rate, mdn.grad_clip)
-        self.generate = make_generator(self.model)
+        self.model, self.optimizer = programs.model, programs.optimizer
+        self.generate, self._epoch_fns, self._eval_fn = (
+            programs.generate,
+            programs.epoch_fns,
+            programs.eval_fn,
+        )
         self.test_segments = _stack(
             [
                 fixed_test_segments(
@@ -235,48 +320,6 @@ class ContinualRunner:
                 for j, t in enumerate(config.tasks)
             ]
         )
-        self._epoch_fns = {True: self._make_epoch_fn(True), False: self._make_epoch_fn(False)}
-        self._eval_fn = self._make_eval_fn()
-
-    # ---- compiled programs ----
-
-    def _make_epoch_fn(self, with_sim: bool):
-        """Jitted `(states, real, pools, use_sim, keys) -> (states, losses)` over stacked members:
-        one epoch as a `lax.scan` over its steps. With `with_sim`, each batch is the real
-        segments followed by `sim_per_batch` rollouts from the member's pool (masked out where
-        use_sim is 0); without, the real segments alone (pools and use_sim unused)."""
-        train_step = make_mdn_train_step(self.model, self.optimizer)
-        n_real = self.config.rehearsal.real_per_batch
-        n_sim = self.config.rehearsal.sim_per_batch
-
-        def member_epoch(
-            state: MDNTrainState, real: MDNBatch, pool: Rollouts, use_sim: jax.Array, key: jax.Array
-        ):
-            def body(state, inputs):
-                real_step, step_key = inputs
-                pick_key, z_key = jax.random.split(step_key)
-                if with_sim:
-                    batch = make_rehearsal_batch(real_step, pool, pick_key, n_sim=n_sim)
-                    batch = batch._replace(mask=batch.mask.at[n_real:].multiply(use_sim))
-                else:
-                    batch = real_step
-                state, metrics = train_step(state, batch, z_key)
-                return state, metrics["loss"]
-
-            keys = jax.random.split(key, real.actions.shape[0])
-            return jax.lax.scan(body, state, (real, keys))
-
-        return jax.jit(jax.vmap(member_epoch))
-
-    def _make_eval_fn(self):
-        evaluate = make_mdn_evaluator(
-            self.model, chunk_size=min(128, self.config.mdn.eval_segments)
-        )
-
-        def per_member(params, segments):
-            return jax.vmap(lambda seg: evaluate(params, seg))(segments)
-
-        return jax.jit(jax.vmap(per_member, in_axes=(0, None)))
 
     # ---- pieces ----
 
