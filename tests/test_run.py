@@ -76,11 +76,8 @@ def test_outputs(smoke_run):
     ]:
         assert (figures / name).stat().st_size > 1000, name
     gifs = sorted(p.name for p in (figures / "gifs").glob("m.*.*.gif"))
-    assert (
-        len(gifs) == epochs - 1
-        or len(gifs)
-        == len(json.loads((out / "metrics.json").read_text())["replications"][0]["schedule"]) - 1
-    )
+    # one GIF per exposure that rehearses (all but the first)
+    assert len(gifs) == len(metrics["replications"][0]["schedule"]) - 1
     report = (out / "report.md").read_text()
     for line in report.splitlines():
         if line.startswith("!["):

@@ -13,7 +13,6 @@ import jax
 import jax.numpy as jnp
 
 # ---- V: variational auto-encoder losses --------------------------------------------------------
-# (section owned by the VAE work: gaussian_kl, vae_loss)
 
 KL_TOLERANCE = 0.5 * 32  # Ha's floor: kl_tolerance_per_dim (0.5) · L (32)
 
@@ -90,7 +89,6 @@ def make_vae_loss(
 
 
 # ---- M: mixture-density RNN losses, C: distillation --------------------------------------------
-# (section owned by the MDN work: gmm_nll, bce_with_logits, distillation_loss, mdn_loss)
 
 LOG_SIGMA_MIN = -10.0
 """Lower clamp of the MDN's log σ (σ ≈ 4.5e-5) in `gmm_nll` and in rehearsal sampling. Outside
@@ -203,7 +201,6 @@ def mdn_loss(
 
 
 # ---- C: actor-critic controller (A2C) and its masked distillation -----------------------------
-# (section owned by the controller work: nstep_returns, a2c_loss, controller_distillation_loss)
 
 
 def nstep_returns(
