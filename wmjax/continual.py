@@ -33,7 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from wmjax.checkpoint import latest_step, restore_checkpoint, save_checkpoint
+from wmjax.checkpoint import restore_checkpoint, save_checkpoint
 from wmjax.config import ExperimentConfig
 from wmjax.latents import Latents
 from wmjax.metrics import CONDITIONS
@@ -382,9 +382,7 @@ class ContinualRunner:
         ckpt_dir = self.out / "checkpoints" / f"group{group_index}"
         state = self._initial_state(members)
         start_epoch = 0
-        restored = (
-            restore_checkpoint(ckpt_dir, state) if latest_step(ckpt_dir) is not None else None
-        )
+        restored = restore_checkpoint(ckpt_dir, state)  # None when there is no checkpoint
         if restored is not None:
             start_epoch, state, _ = restored
         if start_epoch >= self.total_epochs:
