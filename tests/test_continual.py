@@ -32,7 +32,8 @@ def fake_latents(rng, offset, n_rollouts=5, length=24):
 
 @pytest.fixture(scope="module")
 def setup():
-    config = preset("smoke")
+    smoke = preset("smoke")  # M only here: C's part of the loop is tested in test_run
+    config = dataclasses.replace(smoke, a2c=dataclasses.replace(smoke.a2c, enabled=False))
     rng = np.random.default_rng(0)
     train = {t: fake_latents(rng, i) for i, t in enumerate(config.tasks)}
     test = {t: fake_latents(rng, i, 2) for i, t in enumerate(config.tasks)}

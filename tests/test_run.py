@@ -67,8 +67,29 @@ def test_outputs(smoke_run):
         "preservation",
         "reconsolidation",
     }
+    # C: one reward entry per exposure and condition, windows of a2c.reward_window frames
+    a2c = SMOKE.a2c
+    n_windows = -(-a2c.frames_per_exposure // a2c.reward_window)
+    for rep in metrics["replications"]:
+        for condition in metrics["conditions"]:
+            entries = rep["reward"][condition]
+            assert [e["task"] for e in entries] == [e["task"] for e in rep["schedule"]]
+            for entry in entries:
+                assert len(entry["median_raw_score"]) == n_windows
+                assert sum(entry["n_episodes"]) == len(entry["episodes"]["frame"])
+    for name in ("percent_reward", "percent_reward_clipped"):
+        for task in tasks:
+            s = metrics["summary"][name][task]
+            total = s["with_rehearsal"]["mean"] + s["without_rehearsal"]["mean"]
+            # a share is undefined (NaN) only where neither condition scored at all
+            assert total == pytest.approx(1.0) or total != total
+    assert any(
+        metrics["summary"]["percent_reward"][t]["with_rehearsal"]["mean"] > 0 for t in tasks
+    ), "the smoke run scored nowhere: percent_reward is untested"
     figures = out / "figures"
     for name in [
+        "percent_reward.png",
+        "reward_curves_rep0.png",
         "percent_loss.png",
         "decompositions.png",
         "loss_curves_rep0.png",
@@ -93,9 +114,9 @@ def test_resume_after_kill_is_bit_identical(smoke_run, tmp_path):
     out = tmp_path / "run"
     shutil.copytree(smoke_run / "run", out)
     # keep data, V and latents; drop everything the continual loop and later stages wrote
-    for name in ("checkpoints", "exposure_params", "figures"):
+    for name in ("checkpoints", "exposure_params", "exposure_controller", "figures"):
         shutil.rmtree(out / name)
-    for name in ("log.jsonl", "metrics.json", "report.md", "timings.json"):
+    for name in ("log.jsonl", "rewards.jsonl", "metrics.json", "report.md", "timings.json"):
         (out / name).unlink()
     process = run_cli(out, smoke_run / "data", popen=True)
     deadline = time.time() + 300

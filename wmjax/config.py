@@ -271,9 +271,19 @@ class A2CConfig:
     """Softmax temperature of the distillation loss."""
     reward_window: int = 30_000
     """Frames per window of the median-episode-reward metric."""
+    max_episode_steps: int = 27_000
+    """Episode cap of C's envs in agent steps [decision]: ALE v5's 108,000 emulator frames at
+    frameskip 4 (SPEC's Tmax = 1000 is for the stored data rollouts). A capped episode counts
+    as ended (its score enters the reward metric; no bootstrap past it)."""
+    distill_batch_rollouts: int = 16
+    """Simulated rollouts per distillation minibatch [decision] (16 x 32 steps = 512 frames)."""
+    head_init_scale: float = 1e-3
+    """Scale of C's actor and critic kernels at init [decision] (DeepRL's layer_init(..., 1e-3))."""
 
     def __post_init__(self) -> None:
         for name in (
+            "max_episode_steps",
+            "distill_batch_rollouts",
             "hidden_size",
             "n_envs",
             "n_steps",
@@ -288,7 +298,7 @@ class A2CConfig:
         for name in ("entropy_weight", "value_weight"):
             value = getattr(self, name)
             _check(value >= 0, f"a2c.{name}", "a number >= 0", value)
-        for name in ("learning_rate", "rms_eps", "grad_clip", "distill_tau"):
+        for name in ("learning_rate", "rms_eps", "grad_clip", "distill_tau", "head_init_scale"):
             value = getattr(self, name)
             _check(value > 0, f"a2c.{name}", "a number > 0", value)
         _check(0.0 < self.rms_decay < 1.0, "a2c.rms_decay", "a number in (0, 1)", self.rms_decay)
@@ -459,13 +469,16 @@ def preset(name: str) -> ExperimentConfig:
                 base.vae, epoch_samples=10_000, patience=3, max_epochs=8, test_samples=2_000
             ),
             mdn=_replace(base.mdn, eval_segments=256),
+            # C at the budget that fits the hour (README): 6,000 frames per exposure, 8 envs,
+            # episodes capped at 500 steps so every game (crazy_climber too) ends episodes.
             a2c=_replace(
                 base.a2c,
-                enabled=False,
-                frames_per_exposure=20_000,
-                distill_every=5_000,
-                distill_frames=5_000,
-                reward_window=5_000,
+                n_envs=8,
+                frames_per_exposure=6_000,
+                distill_every=3_000,
+                distill_frames=3_000,
+                reward_window=3_000,
+                max_episode_steps=500,
             ),
         )
     if name == "smoke":
@@ -503,13 +516,14 @@ def preset(name: str) -> ExperimentConfig:
             ),
             a2c=_replace(
                 base.a2c,
-                enabled=False,
                 hidden_size=32,
                 n_envs=2,
-                frames_per_exposure=200,
-                distill_every=100,
-                distill_frames=100,
-                reward_window=100,
+                frames_per_exposure=240,
+                distill_every=120,
+                distill_frames=120,
+                reward_window=120,
+                max_episode_steps=60,
+                distill_batch_rollouts=4,
             ),
             rehearsal=_replace(
                 base.rehearsal, n_rollouts=8, length=8, real_per_batch=4, sim_per_batch=4

@@ -12,11 +12,22 @@ all replications; otherwise one group per member). Per global epoch and member:
    which never rehearses) the real segments alone. Both conditions see the same real batches,
    z draws and initial parameters.
 3. Score M on the fixed test segments of every task.
-4. Append the epoch's metrics to `log.jsonl` and checkpoint the group (parameters, optimizer
-   state, M* snapshots, epoch index); every random draw derives from (seed, replication,
-   exposure, epoch, step), so a resumed run repeats exactly what the killed one would have done.
+4. Append the epoch's metrics to `log.jsonl`.
+5. With the controller enabled (`a2c.enabled`), for every member whose exposure ends with this
+   epoch: train C on the exposure's task in real envs (`wmjax.train_controller`), acting on V's
+   z and the just-trained M's h; with rehearsal (after the first exposure) C also distills from
+   C* on the exposure's pseudo-samples, which M*/C* generated (the very rollouts M rehearsed
+   on: the same key regenerates them, so the pool is never stored twice). The exposure's
+   episodes and median-reward windows go to `rewards.jsonl`.
+6. Checkpoint the group (M and C parameters, optimizer states, M*/C* snapshots, epoch index).
+   Every random draw derives from (seed, replication, exposure, epoch, step), so a resumed run
+   repeats exactly what the killed one would have done; a kill during C's training resumes
+   from the epoch before (M's last epoch of the exposure is recomputed identically).
 
-The controller C is not part of this loop yet: this is the M-only experiment.
+At an exposure boundary M and C are frozen together as M*, C*; from then on the simulated
+rollouts carry C*'s actions and logits (without C, the random data policy's actions).
+Both conditions of a replication start from the same M and C parameters and C sees the same
+env seeds in every exposure, so the conditions stay paired.
 """
 
 from __future__ import annotations
@@ -34,7 +45,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from wmjax.checkpoint import restore_checkpoint, save_checkpoint
-from wmjax.config import ExperimentConfig
+from wmjax.config import A2CConfig, EnvConfig, ExperimentConfig, VAEConfig
 from wmjax.latents import Latents
 from wmjax.metrics import CONDITIONS
 from wmjax.models.mdn_rnn import MDNRNN
@@ -216,18 +227,40 @@ def compiled_programs(
     n_real: int,
     n_sim: int,
     eval_chunk: int,
+    controller_hidden: int | None = None,
 ) -> Programs:
     """Build M, its optimizer and the jitted programs once per process for each setting, so
-    runners of the same sizes (replications, resumed runs, tests) share their compiles."""
+    runners of the same sizes (replications, resumed runs, tests) share their compiles. With
+    `controller_hidden`, the generator acts with C* (a Controller of that hidden size)."""
+    from wmjax.models.controller import Controller
+
     model = MDNRNN(latent_dim=latent_dim, hidden_size=hidden_size, n_mixtures=n_mixtures)
+    controller = (
+        None
+        if controller_hidden is None
+        else Controller(n_actions=model.n_actions, hidden_size=controller_hidden)
+    )
     optimizer = make_mdn_optimizer(learning_rate, grad_clip)
     epoch_fns = {
         with_sim: _make_epoch_fn(model, optimizer, n_real, n_sim, with_sim)
         for with_sim in (True, False)
     }
     return Programs(
-        model, optimizer, make_generator(model), epoch_fns, _make_eval_fn(model, eval_chunk)
+        model,
+        optimizer,
+        make_generator(model, controller),
+        epoch_fns,
+        _make_eval_fn(model, eval_chunk),
     )
+
+
+@functools.lru_cache(maxsize=4)
+def compiled_controller(a2c: A2CConfig, env: EnvConfig, vae: VAEConfig, mdn_model: MDNRNN):
+    """C's trainer (modules, optimizer, jitted act/update/distill) once per process per setting."""
+    from wmjax.train_controller import make_controller_trainer
+    from wmjax.train_vae import make_vae
+
+    return make_controller_trainer(a2c, make_vae(vae), mdn_model, env_config=env)
 
 
 def _make_epoch_fn(model: MDNRNN, optimizer: Any, n_real: int, n_sim: int, with_sim: bool):
@@ -273,6 +306,8 @@ class GroupState(NamedTuple):
 
     train: MDNTrainState
     snapshot: Any  # M* parameters: the frozen copy from the last exposure boundary
+    controller: Any = None  # C's ControllerState (None without the controller)
+    controller_snapshot: Any = None  # C* parameters, frozen with M*
 
 
 class ContinualRunner:
@@ -285,10 +320,16 @@ class ContinualRunner:
         test_latents: dict[str, Latents],
         out_dir: str | os.PathLike,
         *,
+        vae_params: Any = None,
         progress: bool = True,
         log: Callable[[str], None] = print,
     ) -> None:
+        """`vae_params` (V's trained parameters) are needed when the controller is enabled: C
+        acts on V's encoding of the real frames."""
+        if config.a2c.enabled and vae_params is None:
+            raise ValueError("a2c.enabled needs vae_params: C acts on V's latents of real frames")
         self.config = config
+        self.vae_params = vae_params
         self.out = Path(out_dir).absolute()
         self.train_latents = train_latents
         self.progress = progress
@@ -305,12 +346,18 @@ class ContinualRunner:
             n_real=config.rehearsal.real_per_batch,
             n_sim=config.rehearsal.sim_per_batch,
             eval_chunk=min(128, mdn.eval_segments),
+            controller_hidden=config.a2c.hidden_size if config.a2c.enabled else None,
         )
         self.model, self.optimizer = programs.model, programs.optimizer
         self.generate, self._epoch_fns, self._eval_fn = (
             programs.generate,
             programs.epoch_fns,
             programs.eval_fn,
+        )
+        self.controller_trainer = (
+            compiled_controller(config.a2c, config.env, config.vae, self.model)
+            if config.a2c.enabled
+            else None
         )
         self.test_segments = _stack(
             [
@@ -329,13 +376,31 @@ class ContinualRunner:
             key = jax.random.PRNGKey(replication_seed(self.config.seed, member.replication))
             states.append(init_mdn_state(self.model, self.optimizer, key, self.config.mdn.seq_len))
         train = _stack(states)
-        return GroupState(train=train, snapshot=train.params)
+        if self.controller_trainer is None:
+            return GroupState(train=train, snapshot=train.params)
+        controller = _stack(
+            [
+                self.controller_trainer.init(
+                    jax.random.fold_in(
+                        jax.random.key(replication_seed(self.config.seed, m.replication)), 2
+                    )
+                )
+                for m in members
+            ]
+        )
+        return GroupState(train, train.params, controller, controller.params)
 
     def param_template(self) -> Any:
         """A pytree shaped like one member's M parameters (to restore saved parameters into)."""
         return init_mdn_state(
             self.model, self.optimizer, jax.random.PRNGKey(0), self.config.mdn.seq_len
         ).params
+
+    def controller_template(self) -> Any:
+        """A pytree shaped like one member's C parameters (None without the controller)."""
+        if self.controller_trainer is None:
+            return None
+        return self.controller_trainer.init(jax.random.key(0)).params
 
     def _empty_pool(self, n: int | None = None) -> Rollouts:
         n, t, latent = (
@@ -355,15 +420,21 @@ class ContinualRunner:
         )
 
     def pseudo_samples(
-        self, snapshot_params: Any, replication: int, exposure: int, draw: int = 0
+        self,
+        snapshot_params: Any,
+        replication: int,
+        exposure: int,
+        draw: int = 0,
+        controller_params: Any = None,
     ) -> Rollouts:
-        """The simulated rollouts M* generates for `exposure`: once at its start (`stored`
+        """The simulated rollouts M* (acting with C* when `controller_params` are given, else
+        the random data policy) generates for `exposure`: once at its start (`stored`
         generation, draw 0), or afresh for every epoch (`on_demand`, draw = epoch in the
         exposure). Deterministic in (seed, replication, exposure, draw)."""
         key = epoch_key(self.config.seed, replication, Position(exposure, draw, ""), purpose=1)
         rehearsal = self.config.rehearsal
         return self.generate(
-            Snapshot(snapshot_params),
+            Snapshot(snapshot_params, controller_params),
             key,
             rehearsal.n_rollouts,
             rehearsal.length,
@@ -405,16 +476,25 @@ class ContinualRunner:
         for epoch in range(start_epoch, self.total_epochs):
             positions = self._positions(members, epoch)
             snapshot, train = state.snapshot, state.train
+            c_snapshot = state.controller_snapshot
             for i, (member, pos) in enumerate(zip(members, positions, strict=True)):
-                if pos.epoch_in_exposure == 0 and pos.exposure >= 1:  # freeze M*
+                if pos.epoch_in_exposure == 0 and pos.exposure >= 1:  # freeze M* (and C*)
                     params = _member(train.params, i)
                     snapshot = _set_member(snapshot, i, params)
-                    self._save_exposure_params(member, pos.exposure - 1, params)
+                    c_params = None
+                    if c_snapshot is not None:
+                        c_params = _member(state.controller.params, i)
+                        c_snapshot = _set_member(c_snapshot, i, c_params)
+                    self._save_exposure_params(member, pos.exposure - 1, params, c_params)
                 fresh = pos.epoch_in_exposure == 0 or epoch == start_epoch or on_demand
-                if member.rehearses and pos.exposure >= 1 and fresh:  # (re)build from M*
+                if member.rehearses and pos.exposure >= 1 and fresh:  # (re)build from M*/C*
                     draw = pos.epoch_in_exposure if on_demand else 0
                     pool = self.pseudo_samples(
-                        _member(snapshot, i), member.replication, pos.exposure, draw
+                        _member(snapshot, i),
+                        member.replication,
+                        pos.exposure,
+                        draw,
+                        None if c_snapshot is None else _member(c_snapshot, i),
                     )
                     pools = _set_member(pools, i, _slim(pool))
             real_by_rep: dict[int, MDNBatch] = {}
@@ -445,7 +525,7 @@ class ContinualRunner:
             epoch_fn = self._epoch_fns[bool(np.any(np.asarray(use_sim) > 0))]
             train, train_losses = epoch_fn(train, real, pools, use_sim, keys)
             scores = jax.device_get(self._eval_fn(train.params, self.test_segments))
-            state = GroupState(train=train, snapshot=snapshot)
+            state = GroupState(train, snapshot, state.controller, c_snapshot)
 
             record = {
                 "group": group_index,
@@ -466,6 +546,8 @@ class ContinualRunner:
                 ],
             }
             self._append_log(record)
+            if self.controller_trainer is not None:
+                state = self._train_controllers(members, positions, state)
             save_checkpoint(
                 ckpt_dir,
                 epoch + 1,
@@ -479,8 +561,70 @@ class ContinualRunner:
         bar.close()
         for i, member in enumerate(members):  # the final parameters, for the figures
             self._save_exposure_params(
-                member, len(self.schedules[member.replication]) - 1, _member(state.train.params, i)
+                member,
+                len(self.schedules[member.replication]) - 1,
+                _member(state.train.params, i),
+                None if state.controller is None else _member(state.controller.params, i),
             )
+
+    def _train_controllers(
+        self, members: Sequence[Member], positions: Sequence[Position], state: GroupState
+    ) -> GroupState:
+        """C's part of every exposure that ends with this epoch (module docstring, step 5)."""
+        controller = state.controller
+        for i, (member, pos) in enumerate(zip(members, positions, strict=True)):
+            schedule = self.schedules[member.replication]
+            if pos.epoch_in_exposure != schedule[pos.exposure].epochs - 1:
+                continue
+            mdn_params = _member(state.train.params, i)
+            pseudo = None
+            if member.rehearses and pos.exposure >= 1:  # M*/C*'s rollouts of this exposure
+                pseudo = self.pseudo_samples(
+                    _member(state.snapshot, i),
+                    member.replication,
+                    pos.exposure,
+                    0,
+                    _member(state.controller_snapshot, i),
+                )
+            # env seeds and action draws: from (seed, replication, exposure) alone (paired)
+            c_seed = np.random.SeedSequence([self.config.seed, member.replication, pos.exposure, 2])
+            c_state, episodes = self.controller_trainer.train_exposure(
+                _member(controller, i),
+                pos.task,
+                self.vae_params,
+                mdn_params,
+                seed=int(c_seed.generate_state(1)[0] % 2**31),
+                pseudo_samples=pseudo,
+                progress=self.progress,
+            )
+            controller = _set_member(controller, i, c_state)
+            entry = self._reward_entry(member, pos, episodes)
+            self._append_rewards(entry)
+            medians = np.asarray(entry["median_raw_score"], float)
+            shown = f"{np.nanmedian(medians):.0f}" if np.isfinite(medians).any() else "n/a"
+            self.log(
+                f"[C] {member.name} exposure {pos.exposure + 1}/{len(schedule)} {pos.task}: "
+                f"{self.config.a2c.frames_per_exposure:,} frames, {len(episodes.frame)} episodes, "
+                f"median raw score {shown}" + (" (distilled from C*)" if pseudo is not None else "")
+            )
+        return state._replace(controller=controller)
+
+    def _reward_entry(self, member: Member, pos: Position, episodes) -> dict:
+        from wmjax.train_controller import median_reward_windows
+
+        a2c = self.config.a2c
+        windows = median_reward_windows(episodes, a2c.reward_window, a2c.frames_per_exposure)
+        return {
+            "replication": member.replication,
+            "condition": member.condition,
+            "exposure": pos.exposure,
+            "task": pos.task,
+            "end_frame": windows.end_frame.tolist(),
+            "median_raw_score": windows.median_raw_score.tolist(),
+            "median_clipped_return": windows.median_clipped_return.tolist(),
+            "n_episodes": windows.n_episodes.tolist(),
+            "episodes": episodes.to_dict(),
+        }
 
     def _summarize_exposure(self, members, positions, epoch, record) -> None:
         """One line per member whose exposure ended with this epoch: every task's test loss."""
@@ -496,38 +640,42 @@ class ContinualRunner:
                 f"({schedule[pos.exposure].epochs} epochs, to epoch {epoch + 1}): test loss {losses}"
             )
 
-    def _save_exposure_params(self, member: Member, exposure: int, params: Any) -> None:
-        """M's parameters at the end of each exposure (for the reconstruction grids and GIFs);
-        only replication 0 is kept."""
+    def _save_exposure_params(
+        self, member: Member, exposure: int, params: Any, controller_params: Any = None
+    ) -> None:
+        """M's (and C's) parameters at the end of each exposure (for the reconstruction grids
+        and GIFs); only replication 0 is kept."""
         if member.replication != 0:
             return
-        try:
-            save_checkpoint(
-                self.out / "exposure_params" / member.condition,
-                exposure,
-                params,
-                {"exposure": exposure},
-            )
-        except FileExistsError:  # saved before the run was interrupted
-            pass
+        saved = [("exposure_params", params), ("exposure_controller", controller_params)]
+        for folder, tree in saved:
+            if tree is None:
+                continue
+            try:
+                save_checkpoint(
+                    self.out / folder / member.condition, exposure, tree, {"exposure": exposure}
+                )
+            except FileExistsError:  # saved before the run was interrupted
+                pass
 
     def _append_log(self, record: dict) -> None:
-        with open(self.out / "log.jsonl", "a") as handle:
-            handle.write(json.dumps(record, sort_keys=True) + "\n")
-            handle.flush()
-            os.fsync(handle.fileno())
+        _append_jsonl(self.out / "log.jsonl", record)
+
+    def _append_rewards(self, entry: dict) -> None:
+        _append_jsonl(self.out / "rewards.jsonl", entry)
 
     def _repair_log(self) -> None:
         """Drop a last line torn by a kill, so the next record starts on a line of its own."""
-        path = self.out / "log.jsonl"
-        if not path.exists():
-            return
-        data = path.read_bytes()
-        if data and not data.endswith(b"\n"):
-            with open(path, "r+b") as handle:
-                handle.truncate(data.rfind(b"\n") + 1)
-                handle.flush()
-                os.fsync(handle.fileno())
+        for name in ("log.jsonl", "rewards.jsonl"):
+            path = self.out / name
+            if not path.exists():
+                continue
+            data = path.read_bytes()
+            if data and not data.endswith(b"\n"):
+                with open(path, "r+b") as handle:
+                    handle.truncate(data.rfind(b"\n") + 1)
+                    handle.flush()
+                    os.fsync(handle.fileno())
 
     def run(self) -> list[dict]:
         """Run every group; returns the per-replication results (see `collect_results`)."""
@@ -538,11 +686,17 @@ class ContinualRunner:
         return collect_results(self.out, self.config, self.schedules)
 
 
-def read_log(out_dir: str | os.PathLike) -> dict[tuple[int, int], dict]:
-    """The metrics log keyed by (group, epoch); a line repeated by a resumed run (identical by
-    construction) counts once, a torn last line is ignored."""
+def _append_jsonl(path: Path, record: dict) -> None:
+    with open(path, "a") as handle:
+        handle.write(json.dumps(record, sort_keys=True) + "\n")
+        handle.flush()
+        os.fsync(handle.fileno())
+
+
+def _read_jsonl(path: Path, fields: Sequence[str]) -> dict[tuple, dict]:
+    """The records of an append-only JSONL file keyed by their `fields`; a line repeated by a
+    resumed run (identical by construction) counts once, a torn last line is ignored."""
     records = {}
-    path = Path(out_dir) / "log.jsonl"
     if not path.exists():
         return records
     for line in path.read_text().splitlines():
@@ -550,8 +704,18 @@ def read_log(out_dir: str | os.PathLike) -> dict[tuple[int, int], dict]:
             record = json.loads(line)
         except json.JSONDecodeError:
             continue
-        records[(record["group"], record["epoch"])] = record
+        records[tuple(record[f] for f in fields)] = record
     return records
+
+
+def read_rewards(out_dir: str | os.PathLike) -> dict[tuple[int, str, int], dict]:
+    """C's per-exposure entries keyed by (replication, condition, exposure)."""
+    return _read_jsonl(Path(out_dir) / "rewards.jsonl", ("replication", "condition", "exposure"))
+
+
+def read_log(out_dir: str | os.PathLike) -> dict[tuple[int, int], dict]:
+    """M's per-epoch metrics keyed by (group, epoch)."""
+    return _read_jsonl(Path(out_dir) / "log.jsonl", ("group", "epoch"))
 
 
 def collect_results(
@@ -559,6 +723,7 @@ def collect_results(
 ) -> list[dict]:
     """Per replication: {seed, schedule, test_loss: {condition: [[loss of task j after epoch i]]}}."""
     records = read_log(out_dir)
+    rewards = read_rewards(out_dir) if config.a2c.enabled else {}
     total = sum(e.epochs for e in schedules[0])
     replications = []
     for r, schedule in enumerate(schedules):
@@ -574,12 +739,23 @@ def collect_results(
             raise RuntimeError(
                 f"replication {r} has no logged epochs for {missing}; the run is incomplete"
             )
-        replications.append(
-            {
-                "seed": replication_seed(config.seed, r),
-                "schedule": [{"task": e.task, "epochs": e.epochs} for e in schedule],
-                "test_loss": curves,
-                "test_terms": terms,
-            }
-        )
+        result = {
+            "seed": replication_seed(config.seed, r),
+            "schedule": [{"task": e.task, "epochs": e.epochs} for e in schedule],
+            "test_loss": curves,
+            "test_terms": terms,
+        }
+        if config.a2c.enabled:
+            result["reward"] = {}
+            for c in CONDITIONS:
+                entries = [rewards.get((r, c, e)) for e in range(len(schedule))]
+                if any(x is None for x in entries):
+                    raise RuntimeError(
+                        f"replication {r} ({c}) lacks C's reward for some exposures; the run is incomplete"
+                    )
+                result["reward"][c] = [
+                    {k: v for k, v in x.items() if k not in ("replication", "condition")}
+                    for x in entries
+                ]
+        replications.append(result)
     return replications

@@ -115,3 +115,43 @@ def percent_summary(
             shares.append(percent_shares(curve_with, curve_without, start, stop))
         summary[task] = summarize_shares(shares)
     return summary
+
+
+# ---- C's reward (SPEC §4, §7) ------------------------------------------------------------------
+
+REWARD_FIELDS = ("median_raw_score", "median_clipped_return")
+
+
+def reward_curve(entries: Sequence[dict], task: str, field: str = "median_raw_score") -> np.ndarray:
+    """One task's reward curve: the median-reward windows of its exposures, in exposure order
+    (C only plays a task while it trains on it). A window in which no episode ended (NaN)
+    takes the value of the window before it, or 0 before the task's first ended episode, so
+    the curve's integral is defined and both conditions' curves have the same length."""
+    values = np.concatenate(
+        [np.asarray(e[field], dtype=np.float64) for e in entries if e["task"] == task] or [[]]
+    )
+    last = 0.0
+    for i, value in enumerate(values):
+        if np.isfinite(value):
+            last = value
+        else:
+            values[i] = last
+    return values
+
+
+def percent_reward_summary(
+    replications: Sequence[dict], tasks: Sequence[str], *, field: str = "median_raw_score"
+) -> dict:
+    """Per task, the summary of percent integrated median reward (same shape as
+    `percent_summary`); a share is NaN where both conditions' areas are 0 (no reward at all)."""
+    summary = {}
+    for task in tasks:
+        shares = [
+            percent_shares(
+                reward_curve(rep["reward"]["with_rehearsal"], task, field),
+                reward_curve(rep["reward"]["without_rehearsal"], task, field),
+            )
+            for rep in replications
+        ]
+        summary[task] = summarize_shares(shares)
+    return summary

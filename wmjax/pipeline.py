@@ -214,11 +214,32 @@ def figures_stage(
         "Supplement-2 decompositions: paired differences of percent loss per window",
         plots.decomposition_plot(windows, tasks, figures_dir / "decompositions.png"),
     )
+    if "percent_reward" in metrics["summary"]:
+        for r, replication in enumerate(metrics["replications"]):
+            add(
+                f"C's median episode score per {config.a2c.reward_window:,}-frame window, replication {r} (solid: with rehearsal and distillation, dashed: without; grey: the task's exposures)",
+                plots.reward_curves(
+                    replication,
+                    tasks,
+                    figures_dir / f"reward_curves_rep{r}.png",
+                    frames_per_exposure=config.a2c.frames_per_exposure,
+                ),
+            )
+        add(
+            "Percent of total integrated median score of C (mean ± SEM) and the paired difference with its 95% CI",
+            plots.percent_bars(
+                metrics["summary"]["percent_reward"],
+                tasks,
+                figures_dir / "percent_reward.png",
+                what="reward",
+            ),
+        )
 
     # reconstruction grids and GIFs from replication 0's parameters after each exposure
     vae_model = make_vae(config.vae)
     decoder = make_rollout_decoder(lambda p, z: vae_model.apply(p, z, method=VAE.decode))
     template = runner.param_template()
+    c_template = runner.controller_template()
     schedule = runner.schedules[0]
     restored = {
         condition: [
@@ -258,7 +279,14 @@ def figures_stage(
             )
         gif_dir = figures_dir / "gifs"
         for exposure in range(1, len(schedule)):
-            pool = runner.pseudo_samples(params["with_rehearsal"][exposure - 1], 0, exposure)
+            c_params = None
+            if c_template is not None:  # the GIFs show what M*/C* rehearsed
+                c_params = restore_checkpoint(
+                    out / "exposure_controller" / "with_rehearsal", c_template, step=exposure - 1
+                )[1]
+            pool = runner.pseudo_samples(
+                params["with_rehearsal"][exposure - 1], 0, exposure, 0, c_params
+            )
             frames = np.asarray(decoder(vae_params, pool.z[:16]))
             path = write_rollout_gif(
                 gif_dir, exposure + 1, schedule[exposure].task, frames, np.asarray(pool.mask[:16])
@@ -280,14 +308,15 @@ def figures_stage(
 
 
 def run_main(config: ExperimentConfig, log: Log = print, *, progress: bool = True) -> dict:
-    """Every stage of the main (M-only) experiment; returns the metrics."""
+    """Every stage of the main experiment (C included unless a2c.enabled is off); returns the
+    metrics."""
     from wmjax.continual import ContinualRunner
     from wmjax.report import build_metrics, write_report
 
     if config.rehearsal.data_mode != "random":
         raise ConfigError(
             f"rehearsal.data_mode={config.rehearsal.data_mode!r} is not built yet: allowed 'random' "
-            "(collecting M's data with M*/C* acting needs the controller in the loop)"
+            "(collecting M's data with M*/C* acting is not built)"
         )
     started = time.perf_counter()
     out = prepare_run_dir(config)
@@ -307,21 +336,28 @@ def run_main(config: ExperimentConfig, log: Log = print, *, progress: bool = Tru
     )
     train_latents = load_task_latents(out, config.tasks, "train")
     test_latents = load_task_latents(out, config.tasks, "test")
-    if config.a2c.enabled:
-        log(
-            "[run] note: the controller C is not built yet; this run trains V and M only (the M experiment)"
-        )
-    runner = ContinualRunner(config, train_latents, test_latents, out, progress=progress, log=log)
-    replications = timed("continual", runner.run)
-    metrics = build_metrics(
-        config.tasks, replications, extra={"controller": "not built yet: M-only experiment"}
+    runner = ContinualRunner(
+        config,
+        train_latents,
+        test_latents,
+        out,
+        vae_params=vae_params,
+        progress=progress,
+        log=log,
     )
+    replications = timed("continual", runner.run)
+    metrics = build_metrics(config.tasks, replications)
     write_json_atomic(out / "metrics.json", metrics)
     figures = timed("figures", lambda: figures_stage(config, out, metrics, vae_params, runner, log))
     timings["total"] = time.perf_counter() - started
     write_json_atomic(out / "timings.json", timings)
     notes = [
-        "M-only experiment: the controller C and its distillation are not part of this run yet.",
+        (
+            f"C trained for {config.a2c.frames_per_exposure:,} frames per exposure "
+            f"({config.a2c.n_envs} envs, episodes capped at {config.a2c.max_episode_steps:,} steps)."
+            if config.a2c.enabled
+            else "M-only run (a2c.enabled is off): no controller, pseudo-samples act randomly."
+        ),
         "Stage times of this invocation (s): "
         + ", ".join(f"{k} {v:.0f}" for k, v in timings.items())
         + " (a resumed run only counts what it did).",

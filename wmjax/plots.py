@@ -229,3 +229,51 @@ def reconstruction_grid(
     if title:
         ax.set_title(title, fontsize=9)
     return _save(fig, path)
+
+
+def reward_curves(
+    replication: dict,
+    tasks: Sequence[str],
+    path: str | os.PathLike,
+    *,
+    frames_per_exposure: int,
+    field: str = "median_raw_score",
+    ylabel: str = "median episode score",
+) -> Path:
+    """C's reward over the run for one replication: one panel per task, the median reward of
+    each window of its exposures at the window's position in the run's C frames (exposures
+    side by side), solid = with rehearsal, dashed = without; grey boxes mark the task's
+    exposures. Windows in which no episode ended are gaps."""
+    colours = task_colours(tasks)
+    n_exposures = len(replication["schedule"])
+    fig, axes = plt.subplots(
+        len(tasks), 1, figsize=(7.5, 2.2 * len(tasks)), sharex=True, squeeze=False
+    )
+    for task, ax in zip(tasks, axes[:, 0], strict=True):
+        for exposure, entry in enumerate(replication["schedule"]):
+            if entry["task"] == task:
+                ax.axvspan(
+                    exposure * frames_per_exposure,
+                    (exposure + 1) * frames_per_exposure,
+                    color="0.88",
+                    zorder=0,
+                )
+        for condition, style in (("with_rehearsal", "-"), ("without_rehearsal", "--")):
+            for exposure, entry in enumerate(replication["reward"][condition]):
+                if entry["task"] != task:
+                    continue
+                x = exposure * frames_per_exposure + np.asarray(entry["end_frame"], float)
+                y = np.asarray(entry[field], float)
+                ax.plot(x, y, style, marker="o", markersize=3, color=colours[task], linewidth=1.6)
+        ax.set_title(task, loc="left", fontsize=10)
+        ax.set_ylabel(ylabel, fontsize=8)
+        ax.grid(alpha=0.3)
+    axes[-1, 0].set_xlabel(f"C frames over the run ({n_exposures} exposures)")
+    axes[-1, 0].ticklabel_format(axis="x", style="sci", scilimits=(0, 3))
+    handles = [
+        plt.Line2D([], [], color="k", linestyle="-", label="with rehearsal (distillation)"),
+        plt.Line2D([], [], color="k", linestyle="--", label="without rehearsal"),
+    ]
+    fig.legend(handles=handles, loc="upper center", ncol=2, fontsize=8, bbox_to_anchor=(0.5, 1.02))
+    fig.tight_layout(rect=(0, 0, 1, 0.96))
+    return _save(fig, path)

@@ -7,7 +7,7 @@ import os
 from collections.abc import Sequence
 from pathlib import Path
 
-from wmjax.metrics import CONDITIONS, percent_summary
+from wmjax.metrics import CONDITIONS, percent_reward_summary, percent_summary
 
 
 def build_metrics(
@@ -27,6 +27,11 @@ def build_metrics(
             "decompositions": decompositions,
         },
     }
+    if replications and all("reward" in rep for rep in replications):
+        metrics["summary"]["percent_reward"] = percent_reward_summary(replications, tasks)
+        metrics["summary"]["percent_reward_clipped"] = percent_reward_summary(
+            replications, tasks, field="median_clipped_return"
+        )
     if extra:
         metrics.update(extra)
     return metrics
@@ -86,9 +91,15 @@ def write_report(
         parts += [f"### {name}", "", summary_table(summary, tasks), ""]
     if "percent_reward" in metrics.get("summary", {}):
         parts += [
-            "## Percent integrated median reward of C",
+            "## Percent integrated median reward of C (higher share = more reward)",
+            "",
+            "Raw game score (median per window of episodes):",
             "",
             summary_table(metrics["summary"]["percent_reward"], tasks, "reward"),
+            "",
+            "Clipped return (what C optimises):",
+            "",
+            summary_table(metrics["summary"]["percent_reward_clipped"], tasks, "reward"),
             "",
         ]
     parts += ["## Figures", ""]

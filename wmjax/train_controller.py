@@ -74,13 +74,12 @@ from wmjax.models.controller import Controller
 from wmjax.models.mdn_rnn import MDNRNN, Carry, zero_carry
 from wmjax.models.vae import VAE
 
-MAX_EPISODE_STEPS = 27_000
-"""[decision] Episode cap for C's envs, in agent steps: ALE v5's default of 108,000 emulator
-frames at frameskip 4 (SPEC's Tmax = 1000 is for the stored data rollouts, not for C)."""
-DISTILL_BATCH_ROLLOUTS = 16
-"""[decision] Simulated rollouts per distillation minibatch (16 × 32 steps = 512 frames)."""
-HEAD_INIT_SCALE = 1e-3
-"""[decision] Scale of C's actor and critic kernels at init (DeepRL's layer_init(…, 1e-3))."""
+MAX_EPISODE_STEPS = A2CConfig.max_episode_steps
+"""[decision] Episode cap for C's envs, in agent steps (`A2CConfig.max_episode_steps`)."""
+DISTILL_BATCH_ROLLOUTS = A2CConfig.distill_batch_rollouts
+"""[decision] Simulated rollouts per distillation minibatch (`A2CConfig.distill_batch_rollouts`)."""
+HEAD_INIT_SCALE = A2CConfig.head_init_scale
+"""[decision] Scale of C's actor and critic kernels at init (`A2CConfig.head_init_scale`)."""
 _PROGRESS_EVERY = 25  # rollouts between progress-bar refreshes
 
 
@@ -483,18 +482,23 @@ def make_controller_trainer(
     mdn_model: MDNRNN,
     *,
     env_config: EnvConfig | None = None,
-    max_episode_steps: int = MAX_EPISODE_STEPS,
-    distill_batch_rollouts: int = DISTILL_BATCH_ROLLOUTS,
-    head_init_scale: float = HEAD_INIT_SCALE,
+    max_episode_steps: int | None = None,
+    distill_batch_rollouts: int | None = None,
+    head_init_scale: float | None = None,
 ) -> ControllerTrainer:
     """Build C (from `config.a2c`, or an `A2CConfig`), its optimizer and the three jitted entry
-    points once. `env_config` defaults to `config.env` (or `EnvConfig()` for an A2CConfig)."""
+    points once. `env_config` defaults to `config.env` (or `EnvConfig()` for an A2CConfig); the
+    other keyword arguments override the A2CConfig fields of the same name."""
     if isinstance(config, ExperimentConfig):
         a2c = config.a2c
         env_config = env_config or config.env
     else:
         a2c = config
         env_config = env_config or EnvConfig()
+    max_episode_steps = a2c.max_episode_steps if max_episode_steps is None else max_episode_steps
+    if distill_batch_rollouts is None:
+        distill_batch_rollouts = a2c.distill_batch_rollouts
+    head_init_scale = a2c.head_init_scale if head_init_scale is None else head_init_scale
     if max_episode_steps < 1:
         raise ValueError(f"max_episode_steps must be >= 1, got {max_episode_steps}")
     controller_model = make_controller(a2c, env_config.n_actions)
@@ -564,6 +568,7 @@ def train_controller(
         unit="frame",
         unit_scale=True,
         disable=not progress,
+        leave=False,
     )
     frame = frames_since_distill = distill_phases = 0
     carry = ActorCarry(zero_carry((n_envs,), trainer.mdn_model.hidden_size), act_key)
