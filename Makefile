@@ -1,5 +1,5 @@
 # wmjax: `make experiment` runs the default (cpu) experiment, `make test` the test suite.
-# Both create .venv and install the package (editable, with the dev extra) when it is missing
+# Both create .venv and install the package (editable, with the dev and analysis extras) when it is missing
 # or older than pyproject.toml.
 
 PYTHON ?= python3
@@ -10,23 +10,30 @@ BENCH_STAMP := $(VENV)/.installed-bench
 SECTION ?=
 ARGS ?=
 
-.PHONY: install experiment smoke test bench lint format clean
+.PHONY: install experiment supp1 supp2 smoke test bench lint format clean
 
 $(STAMP): pyproject.toml
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e '.[dev]'
+	$(BIN)/python -m pip install --quiet -e '.[dev,analysis]'
 	@touch $(STAMP)
 
 # The PyTorch reference of the benchmarks (CPU wheel; not needed to run or test wmjax).
 $(BENCH_STAMP): $(STAMP)
-	$(BIN)/python -m pip install --quiet -e '.[dev,bench]'
+	$(BIN)/python -m pip install --quiet -e '.[dev,analysis,bench]'
 	@touch $(BENCH_STAMP)
 
 install: $(STAMP)
 
 experiment: $(STAMP)
 	$(BIN)/python -m wmjax.run --preset cpu $(ARGS)
+
+# The paper's supplementary experiments at the cpu preset (V on 13 games; see README for times).
+supp1: $(STAMP)
+	$(BIN)/python -m wmjax.run --preset cpu --experiment supp1 $(ARGS)
+
+supp2: $(STAMP)
+	$(BIN)/python -m wmjax.run --preset cpu --experiment supp2 $(ARGS)
 
 smoke: $(STAMP)
 	$(BIN)/python -m wmjax.run --preset smoke $(ARGS)

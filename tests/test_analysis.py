@@ -1,0 +1,268 @@
+"""Supplementary analysis (wmjax.analysis) and its figures (wmjax.plots_supp), checked against
+hand counts, hand-computed rank correlations and scripted loss tables."""
+
+from __future__ import annotations
+
+import math
+import sys
+
+import numpy as np
+import pytest
+
+from wmjax import analysis, plots_supp
+from wmjax.schedule import Exposure, exposure_spans
+
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+def _clusters(n_per_class: int, n_classes: int = 4, dim: int = 8, seed: int = 0):
+    """Well-separated Gaussian clusters: centres 10 apart on the axes, unit-half spread."""
+    rng = np.random.default_rng(seed)
+    labels = np.repeat(np.arange(n_classes), n_per_class)
+    centres = 10.0 * np.eye(dim)[:n_classes]
+    return centres[labels] + 0.5 * rng.normal(size=(len(labels), dim)), labels
+
+
+# KNN ------------------------------------------------------------------------------------------
+
+
+def test_knn_recovers_separated_clusters():
+    train, train_labels = _clusters(100, seed=0)
+    test, test_labels = _clusters(50, seed=1)
+    classifier = analysis.fit_knn(train, train_labels, n_neighbors=5)
+    predicted = analysis.knn_label(classifier, test)
+    assert predicted.shape == (200,) and predicted.dtype == np.int64
+    np.testing.assert_array_equal(predicted, test_labels)
+
+
+def test_knn_clips_neighbours_to_the_sample_count():
+    classifier = analysis.fit_knn(np.array([[0.0], [1.0], [10.0]]), np.array([0, 0, 1]), 5)
+    assert classifier.n_neighbors == 3
+    assert analysis.knn_label(classifier, np.zeros((0, 1))).shape == (0,)
+
+
+def test_missing_dependency_names_the_module(monkeypatch):
+    monkeypatch.setitem(sys.modules, "sklearn.neighbors", None)
+    with pytest.raises(analysis.MissingAnalysisDeps) as raised:
+        analysis.fit_knn(np.zeros((3, 2)), np.zeros(3, int))
+    message = str(raised.value)
+    assert isinstance(raised.value, RuntimeError)
+    assert message.startswith("sklearn.neighbors")
+    assert "\n" not in message
+    assert message.endswith(
+        "the supplementary analysis needs the 'analysis' extra: "
+        ".venv/bin/pip install -e '.[analysis]'"
+    )
+
+
+# Proportions ----------------------------------------------------------------------------------
+
+
+def test_label_proportions_match_a_hand_count():
+    proportions = analysis.label_proportions(np.array([0, 0, 2, 2, 2, 3]), 5)
+    np.testing.assert_allclose(proportions, [2 / 6, 0, 3 / 6, 1 / 6, 0])
+    with pytest.raises(ValueError):
+        analysis.label_proportions(np.array([0, 5]), 5)
+
+
+def test_proportion_table_rows_sum_to_one_and_none_is_nan():
+    rng = np.random.default_rng(0)
+    labels = [rng.integers(0, 4, size=n) for n in (10, 37, 1)]
+    table = analysis.proportion_table([None, *labels], 6)
+    assert table.shape == (4, 6)
+    assert np.isnan(table[0]).all()
+    np.testing.assert_allclose(table[1:].sum(axis=1), 1.0)
+    for row, lab in zip(table[1:], labels, strict=True):
+        hand = [sum(int(x == c) for x in lab) / len(lab) for c in range(6)]
+        np.testing.assert_allclose(row, hand)
+
+
+# Spearman -------------------------------------------------------------------------------------
+
+
+def _ranks(x: np.ndarray) -> np.ndarray:
+    """Ranks 1..n of distinct values."""
+    ranks = np.empty(len(x))
+    ranks[np.argsort(x)] = np.arange(1, len(x) + 1)
+    return ranks
+
+
+def test_spearman_matches_a_hand_computed_case():
+    x = np.array([1.0, 2.0, 3.0, 4.0, 5.0])
+    y = np.array([2.0, 1.0, 4.0, 3.0, 5.0])
+    result = analysis.spearman(x, y)
+    d = _ranks(x) - _ranks(y)
+    n = len(x)
+    hand = 1 - 6 * np.sum(d**2) / (n * (n**2 - 1))
+    assert hand == pytest.approx(0.8)
+    assert result["n"] == 5
+    assert result["r"] == pytest.approx(hand)
+    assert result["r"] == pytest.approx(np.corrcoef(_ranks(x), _ranks(y))[0, 1])
+    # two-sided p of the t approximation, t = r sqrt((n - 2) / (1 - r^2)) with n - 2 dof
+    from scipy.stats import t as student_t
+
+    t = hand * math.sqrt((n - 2) / (1 - hand**2))
+    assert result["p"] == pytest.approx(2 * student_t.sf(abs(t), n - 2))
+
+
+def test_spearman_p_matches_pearson_on_ranks():
+    from scipy.stats import pearsonr
+
+    rng = np.random.default_rng(3)
+    x = rng.normal(size=15)
+    y = -0.6 * x + rng.normal(size=15)
+    result = analysis.spearman(x, y)
+    reference = pearsonr(_ranks(x), _ranks(y))
+    assert result["r"] == pytest.approx(reference.statistic)
+    assert result["p"] == pytest.approx(reference.pvalue)
+
+
+def test_spearman_monotone_drops_non_finite_and_degenerate_cases():
+    x = np.array([0.1, 0.5, 0.7, 2.0, 3.0, np.nan, 4.0])
+    y = np.array([np.exp(v) if np.isfinite(v) else 0.0 for v in x])
+    y[-1] = np.inf
+    result = analysis.spearman(x, y)
+    assert result["n"] == 5
+    assert result["r"] == pytest.approx(1.0)
+    assert analysis.spearman(x, -y)["r"] == pytest.approx(-1.0)
+    few = analysis.spearman([1.0, 2.0], [2.0, 1.0])
+    assert few["n"] == 2 and math.isnan(few["r"]) and math.isnan(few["p"])
+    constant = analysis.spearman([1.0, 2.0, 3.0], [5.0, 5.0, 5.0])
+    assert math.isnan(constant["r"])
+
+
+# Loss increase table --------------------------------------------------------------------------
+
+
+LOSSES = np.array(
+    [
+        [1.0, 5.0, 6.0],  # after iteration 0 (trains task 0)
+        [1.5, -2.0, 6.0],  # after iteration 1 (trains task 1)
+        [1.2, -1.5, 3.0],  # after iteration 2 (trains task 2)
+    ]
+)
+
+
+def test_loss_increase_table_scripted_three_iterations():
+    proportions = np.array([[np.nan] * 3, [1.0, 0.0, 0.0], [0.7, 0.3, 0.0]])
+    table = analysis.loss_increase_table(LOSSES, proportions, [0, 1, 2])
+    # iteration 1 rehearses task 0; iteration 2 rehearses tasks 0 and 1
+    np.testing.assert_array_equal(table["iteration"], [1, 2, 2])
+    np.testing.assert_array_equal(table["task"], [0, 0, 1])
+    np.testing.assert_allclose(table["share"], [1.0, 0.7, 0.3])
+    np.testing.assert_allclose(table["loss_increase"], [0.5, -0.3, 0.5])
+    # relative to |loss before|: 0.5 / 1.0, -0.3 / 1.5, 0.5 / |-2.0|
+    np.testing.assert_allclose(table["percent_increase"], [50.0, -20.0, 25.0])
+
+
+def test_loss_increase_table_maps_tasks_to_classes_and_skips_the_task_in_training():
+    proportions = np.full((3, 5), np.nan)
+    proportions[1] = [0.0, 0.0, 0.0, 1.0, 0.0]
+    proportions[2] = [0.1, 0.0, 0.0, 0.6, 0.3]
+    # tasks 0 and 1 are KNN classes 3 and 4; task 0 comes back in iteration 2
+    table = analysis.loss_increase_table(LOSSES, proportions, [0, 1, 0], label_of_task=[3, 4, 0])
+    np.testing.assert_array_equal(table["iteration"], [1, 2])
+    np.testing.assert_array_equal(table["task"], [0, 1])
+    np.testing.assert_allclose(table["share"], [1.0, 0.3])
+    np.testing.assert_allclose(table["loss_increase"], [0.5, 0.5])
+
+
+def test_loss_increase_table_rejects_proportions_without_the_iteration_zero_row():
+    with pytest.raises(ValueError, match="one row per iteration"):
+        analysis.loss_increase_table(LOSSES, np.ones((2, 3)) / 3, [0, 1, 2])
+
+
+# Loss after each task -------------------------------------------------------------------------
+
+
+def test_percent_from_min_with_a_negative_minimum():
+    curve = np.array([-2.0, -1.0, -2.5, 0.5, np.nan])
+    # min = -2.5: 100 * (v + 2.5) / 2.5
+    np.testing.assert_allclose(
+        analysis.percent_from_min(curve), [20.0, 60.0, 0.0, 120.0, np.nan], equal_nan=True
+    )
+    np.testing.assert_allclose(analysis.percent_from_min(np.array([2.0, 3.0])), [0.0, 50.0])
+    assert np.isnan(analysis.percent_from_min(np.array([0.0, 1.0]))).all()
+
+
+def test_losses_after_each_task_picks_the_last_epoch_of_each_exposure():
+    curves = np.arange(30, dtype=float).reshape(10, 3)
+    spans = exposure_spans([Exposure("a", 3), Exposure("b", 5), Exposure("c", 2)])
+    after = analysis.losses_after_each_task(curves, [stop - 1 for _, _, stop in spans])
+    np.testing.assert_array_equal(after, curves[[2, 7, 9]])
+    with pytest.raises(ValueError):
+        analysis.losses_after_each_task(curves, [10])
+
+
+# UMAP -----------------------------------------------------------------------------------------
+
+
+def test_umap_is_finite_and_reproducible():
+    pytest.importorskip("umap")
+    latents, _ = _clusters(50)
+    reducer, embedding = analysis.umap_embed(latents, seed=0)
+    _, again = analysis.umap_embed(latents, seed=0)
+    assert embedding.shape == (200, 2) and np.isfinite(embedding).all()
+    np.testing.assert_allclose(embedding, again)
+    projected = analysis.umap_project(reducer, latents[:7] + 0.01)
+    assert projected.shape == (7, 2) and np.isfinite(projected).all()
+    _, tiny = analysis.umap_embed(latents[:6], seed=0)  # n_neighbors 15 clipped to 5
+    assert tiny.shape == (6, 2) and np.isfinite(tiny).all()
+
+
+# Figures --------------------------------------------------------------------------------------
+
+
+GAMES = ["riverraid", "tutankham", "crazy_climber"]
+
+
+def _assert_png(path):
+    assert path.exists() and path.stat().st_size > 1000
+    assert path.read_bytes()[:8] == PNG_MAGIC
+    assert not [p.name for p in path.parent.iterdir() if ".tmp" in p.name]
+
+
+def test_label_heatmap_writes_a_png(tmp_path):
+    proportions = np.array([[1.0, 0.0, 0.0], [0.6, 0.398, 0.002]])
+    path = plots_supp.label_heatmap(
+        proportions, GAMES, tmp_path / "heatmap.png", trained_tasks=GAMES[1:]
+    )
+    _assert_png(path)
+
+
+def test_umap_figure_writes_a_png(tmp_path):
+    rng = np.random.default_rng(0)
+    test = rng.normal(size=(30, 2))
+    labels = np.repeat(np.arange(3), 10)
+    pseudo = [rng.normal(size=(5, 2)), rng.normal(size=(4, 2)), rng.normal(size=(6, 2))]
+    path = plots_supp.umap_figure(test, labels, GAMES, pseudo, tmp_path / "umap.png")
+    _assert_png(path)
+    pseudo_labels = [rng.integers(0, 3, size=len(p)) for p in pseudo]
+    path = plots_supp.umap_figure(
+        test, labels, GAMES, pseudo, tmp_path / "umap_labelled.png", pseudo_labels=pseudo_labels
+    )
+    _assert_png(path)
+
+
+def test_loss_increase_scatter_writes_a_png(tmp_path):
+    proportions = np.array([[np.nan] * 3, [1.0, 0.0, 0.0], [0.7, 0.3, 0.0]])
+    table = analysis.loss_increase_table(LOSSES, proportions, [0, 1, 2])
+    result = analysis.spearman(table["share"], table["loss_increase"])
+    path = plots_supp.loss_increase_scatter(table, result, GAMES, tmp_path / "scatter.png")
+    _assert_png(path)
+
+
+def test_loss_after_each_task_writes_a_png(tmp_path):
+    with_ = np.array([[1.0, 5.0, 6.0], [1.1, 2.0, 6.0], [1.2, 2.1, 3.0]])
+    without = np.array([[1.0, 5.0, 6.0], [3.0, 2.0, 6.0], [4.0, 5.0, 3.0]])
+    path = plots_supp.loss_after_each_task(with_, without, GAMES, tmp_path / "after.png", [0, 1, 2])
+    _assert_png(path)
+
+
+def test_task_panels_writes_a_png(tmp_path):
+    spans = exposure_spans([Exposure("riverraid", 2), Exposure("tutankham", 3)])
+    spans.append((2, 5, 7))  # an index also names a game
+    rng = np.random.default_rng(0)
+    with_, without = rng.random((7, 3)), rng.random((7, 3))
+    path = plots_supp.task_panels(with_, without, GAMES, spans, tmp_path / "panels.png", columns=2)
+    _assert_png(path)
