@@ -7,7 +7,9 @@ import pytest
 from wmjax.config import ScheduleConfig, preset
 from wmjax.continual import (
     ContinualRunner,
+    EarlyStopping,
     Position,
+    early_stopping_update,
     fixed_test_segments,
     member_groups,
     position,
@@ -164,3 +166,51 @@ def test_on_demand_generation_differs_and_resumes(setup, tmp_path, monkeypatch):
         run(config, train, test, tmp_path / "resumed")
     monkeypatch.setattr(continual, "save_checkpoint", real_save)
     assert run(config, train, test, tmp_path / "resumed") == reference
+
+
+def test_early_stopping_update_on_a_scripted_sequence():
+    # patience 2: best 1.0, then 0.9 (better), 0.95, 0.9 (two without a decrease) -> stop
+    state = EarlyStopping.fresh(1)
+    history = []
+    for loss in (1.0, 0.9, 0.95, 0.9, 0.5):
+        active = ~np.asarray(state.stopped)
+        state = early_stopping_update(state, np.array([loss]), active, patience=2)
+        history.append((float(state.best[0]), int(state.bad_epochs[0]), bool(state.stopped[0])))
+    assert history == [
+        (1.0, 0, False),
+        (pytest.approx(0.9), 0, False),
+        (pytest.approx(0.9), 1, False),
+        (pytest.approx(0.9), 2, True),
+        (pytest.approx(0.9), 2, True),  # stopped: later epochs change nothing
+    ]
+
+
+def test_early_stopped_epochs_train_nothing(setup, tmp_path):
+    config, train, test = setup
+    config = dataclasses.replace(
+        config,
+        replications=1,
+        mdn=dataclasses.replace(config.mdn, learning_rate=0.3),  # unstable: stops early
+        schedule=ScheduleConfig(
+            epochs_per_task=6, exposures_per_task=1, min_epochs=1, order="given", early_stopping=1
+        ),
+    )
+    (rep,) = run(config, train, test, tmp_path)
+    stopped_somewhere = False
+    start = 0
+    for exposure in rep["schedule"]:
+        j = config.tasks.index(exposure["task"])
+        for condition in ("with_rehearsal", "without_rehearsal"):
+            trained = rep["trained"][condition][start : start + exposure["epochs"]]
+            losses = np.array(rep["test_loss"][condition][start : start + exposure["epochs"]])
+            if all(trained):
+                continue
+            stopped_somewhere = True
+            first = trained.index(False)
+            assert first >= 2 and not any(trained[first:])  # stopped for the rest
+            assert losses[first - 1, j] >= losses[: first - 1, j].min()  # no decrease: patience 1
+            np.testing.assert_array_equal(
+                losses[first:], np.repeat(losses[first - 1 : first], len(losses) - first, 0)
+            )
+        start += exposure["epochs"]
+    assert stopped_somewhere, "no exposure stopped early: the test checks nothing"

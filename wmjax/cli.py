@@ -15,7 +15,7 @@ from typing import TypeVar
 
 import tyro
 
-from wmjax.config import PRESETS, ConfigError, ExperimentConfig, preset
+from wmjax.config import EXPERIMENTS, PRESETS, ConfigError, ExperimentConfig, preset
 
 T = TypeVar("T")
 
@@ -76,27 +76,28 @@ def parse(
     raise AssertionError("unreachable")
 
 
-def _peek_preset(argv: Sequence[str]) -> str:
-    """The value of --preset in argv (default `cpu`), validated before tyro sees the rest."""
-    name = "cpu"
+def _peek(argv: Sequence[str], flag: str, default: str, allowed: Sequence[str]) -> str:
+    """The value of `--flag` in argv (or `default`), validated before tyro sees the rest."""
+    value = default
     for i, arg in enumerate(argv):
-        if arg == "--preset" and i + 1 < len(argv):
-            name = argv[i + 1]
-        elif arg.startswith("--preset="):
-            name = arg.split("=", 1)[1]
-    if name not in PRESETS:
-        fail(f"preset={name!r} is invalid: allowed {' | '.join(PRESETS)}")
-    return name
+        if arg == f"--{flag}" and i + 1 < len(argv):
+            value = argv[i + 1]
+        elif arg.startswith(f"--{flag}="):
+            value = arg.split("=", 1)[1]
+    if value not in allowed:
+        fail(f"{flag}={value!r} is invalid: allowed {' | '.join(allowed)}")
+    return value
 
 
 def parse_experiment(argv: Sequence[str], *, prog: str = "python -m wmjax.run") -> ExperimentConfig:
-    """The run's config: the --preset's values, then every other flag overriding one field
-    (nested fields as --vae.batch-size 64)."""
-    name = _peek_preset(argv)
+    """The run's config: the values of --preset for --experiment, then every other flag
+    overriding one field (nested fields as --vae.batch-size 64)."""
+    name = _peek(argv, "preset", "cpu", PRESETS)
+    experiment = _peek(argv, "experiment", "main", EXPERIMENTS)
     return parse(
         ExperimentConfig,
         argv,
-        default=preset(name),
+        default=preset(name, experiment),
         prog=prog,
         description="Run a wmjax experiment (presets: smoke | cpu | paper).",
     )

@@ -363,8 +363,28 @@ class ScheduleConfig:
     """Exposures each task's epochs are split into."""
     min_epochs: int = 3
     """Shortest exposure, in epochs."""
+    order: Literal["shuffled", "given"] = "shuffled"
+    """`shuffled`: exposures in a random order per replication (first fixed, SPEC §6); `given`:
+    the tasks in config order, that sequence repeated once per exposure (Supplement 1)."""
+    early_stopping: int = 0
+    """Patience of early stopping within an exposure (SPEC §8): the exposure ends once the
+    current task's test loss has not decreased for this many epochs in a row; 0 = off. The
+    exposure's remaining epochs then train nothing and record the stopped model's test loss,
+    so every curve keeps one value per scheduled epoch."""
 
     def __post_init__(self) -> None:
+        _check(
+            self.order in ("shuffled", "given"),
+            "schedule.order",
+            "'shuffled' or 'given'",
+            self.order,
+        )
+        _check(
+            self.early_stopping >= 0,
+            "schedule.early_stopping",
+            "an integer >= 0 (0 = off)",
+            self.early_stopping,
+        )
         _check(
             self.epochs_per_task >= 1,
             "schedule.epochs_per_task",
@@ -383,6 +403,41 @@ class ScheduleConfig:
             "schedule.min_epochs",
             f"exposures_per_task * min_epochs <= epochs_per_task ({self.exposures_per_task} * {self.min_epochs} > {self.epochs_per_task})",
             self.min_epochs,
+        )
+
+
+@dataclass(frozen=True)
+class AnalysisConfig:
+    """Supplement 1's labelling of pseudo-samples (SPEC §8)."""
+
+    samples_per_task: int = 10_000
+    """V latents (μ) of test frames per task that the KNN classifier and the UMAP are fitted on."""
+    pseudo_samples: int = 10_000
+    """Simulated z's labelled per iteration (drawn from the iteration's rehearsal rollouts)."""
+    knn_neighbors: int = 5
+    """k of the KNN classifier [decision]."""
+    umap_neighbors: int = 15
+    """UMAP n_neighbors [decision] (umap-learn's default)."""
+    umap_min_dist: float = 0.1
+    """UMAP min_dist [decision] (umap-learn's default)."""
+    umap_points: int = 2_000
+    """Pseudo-samples per iteration drawn in the UMAP figure (all of them are labelled)."""
+
+    def __post_init__(self) -> None:
+        for name in ("samples_per_task", "pseudo_samples", "knn_neighbors", "umap_points"):
+            value = getattr(self, name)
+            _check(value >= 1, f"analysis.{name}", "an integer >= 1", value)
+        _check(
+            self.umap_neighbors >= 2,
+            "analysis.umap_neighbors",
+            "an integer >= 2",
+            self.umap_neighbors,
+        )
+        _check(
+            0.0 <= self.umap_min_dist <= 1.0,
+            "analysis.umap_min_dist",
+            "a number in [0, 1]",
+            self.umap_min_dist,
         )
 
 
@@ -415,6 +470,7 @@ class ExperimentConfig:
     a2c: A2CConfig = field(default_factory=A2CConfig)
     rehearsal: RehearsalConfig = field(default_factory=RehearsalConfig)
     schedule: ScheduleConfig = field(default_factory=ScheduleConfig)
+    analysis: AnalysisConfig = field(default_factory=AnalysisConfig)
 
     def __post_init__(self) -> None:
         _check(self.preset in PRESETS, "preset", " | ".join(PRESETS), self.preset)
@@ -450,8 +506,44 @@ def _replace(config, **changes):
     return dataclasses.replace(config, **changes)
 
 
-def preset(name: str) -> ExperimentConfig:
-    """The complete config of preset `name` (smoke | cpu | paper)."""
+def preset(name: str, experiment: str = "main") -> ExperimentConfig:
+    """The complete config of preset `name` (smoke | cpu | paper) for `experiment` (main |
+    supp1 | supp2). A supplement starts from the main experiment's preset of the same name and
+    changes what SPEC §8 changes: V on 13 games, M only (no C), the supplement's schedule with
+    early stopping (patience 5) and its own run directory."""
+    _check(experiment in EXPERIMENTS, "experiment", " | ".join(EXPERIMENTS), experiment)
+    base = _main_preset(name)
+    if experiment == "main":
+        return base
+    small = name == "smoke"
+    tasks = SUPP1_GAMES if experiment == "supp1" else ALL_GAMES
+    schedule = _replace(
+        base.schedule,
+        exposures_per_task=1 if experiment == "supp1" else 2,
+        min_epochs=1 if small else 3,
+        order="given" if experiment == "supp1" else "shuffled",
+        early_stopping=1 if small else 5,
+    )
+    replications = {"supp1": 1, "supp2": {"smoke": 2, "cpu": 2, "paper": 10}[name]}[experiment]
+    analysis = base.analysis
+    if name == "cpu":
+        analysis = _replace(analysis, samples_per_task=2_000, pseudo_samples=5_000, umap_points=500)
+    if small:
+        analysis = _replace(analysis, samples_per_task=60, pseudo_samples=100, umap_points=50)
+    return _replace(
+        base,
+        experiment=experiment,
+        out=f"runs/{name}_{experiment}",
+        tasks=tasks,
+        vae_games=ALL_GAMES,
+        replications=replications,
+        a2c=_replace(base.a2c, enabled=False),
+        schedule=schedule,
+        analysis=analysis,
+    )
+
+
+def _main_preset(name: str) -> ExperimentConfig:
     if name == "paper":
         return ExperimentConfig(preset="paper", out="runs/paper", data_dir="data/paper")
     if name == "cpu":

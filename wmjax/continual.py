@@ -50,7 +50,7 @@ from wmjax.latents import Latents
 from wmjax.metrics import CONDITIONS
 from wmjax.models.mdn_rnn import MDNRNN
 from wmjax.rehearsal import Rollouts, Snapshot, make_generator, make_rehearsal_batch
-from wmjax.schedule import Exposure, default_first, make_schedule
+from wmjax.schedule import Exposure, default_first, given_schedule, make_schedule
 from wmjax.train_mdn import (
     MDNBatch,
     MDNTrainState,
@@ -98,6 +98,11 @@ def schedules_for(config: ExperimentConfig) -> list[list[Exposure]]:
         exposures_per_task=config.schedule.exposures_per_task,
         min_epochs=config.schedule.min_epochs,
     )
+    if config.schedule.order == "given":
+        return [
+            given_schedule(config.tasks, seed=replication_seed(config.seed, r), **sizes)
+            for r in range(config.replications)
+        ]
     first = default_first(config.tasks, **sizes)
     return [
         make_schedule(config.tasks, seed=replication_seed(config.seed, r), first=first, **sizes)
@@ -301,6 +306,37 @@ def _make_eval_fn(model: MDNRNN, chunk_size: int):
     return jax.jit(jax.vmap(per_member, in_axes=(0, None)))
 
 
+class EarlyStopping(NamedTuple):
+    """Early stopping within an exposure (`schedule.early_stopping`), per member."""
+
+    best: Any  # best test loss of the exposure's task so far in the exposure
+    bad_epochs: Any  # epochs in a row without a decrease below `best`
+    stopped: Any  # the exposure has stopped: its remaining epochs train nothing
+
+    @staticmethod
+    def fresh(n: int | None = None) -> EarlyStopping:
+        shape = () if n is None else (n,)
+        return EarlyStopping(
+            jnp.full(shape, jnp.inf, jnp.float32),
+            jnp.zeros(shape, jnp.int32),
+            jnp.zeros(shape, bool),
+        )
+
+
+def early_stopping_update(
+    state: EarlyStopping, loss: np.ndarray, active: np.ndarray, patience: int
+) -> EarlyStopping:
+    """After an epoch of the `active` members with test loss `loss` (of each member's current
+    task): a decrease below the best resets the count, anything else adds one; at `patience`
+    epochs in a row without a decrease the exposure stops. Inactive members are unchanged."""
+    best, bad = np.asarray(state.best), np.asarray(state.bad_epochs)
+    improved = loss < best
+    new_best = np.where(active & improved, loss, best).astype(np.float32)
+    new_bad = np.where(active, np.where(improved, 0, bad + 1), bad).astype(np.int32)
+    stopped = np.asarray(state.stopped) | (active & (new_bad >= patience))
+    return EarlyStopping(jnp.asarray(new_best), jnp.asarray(new_bad), jnp.asarray(stopped))
+
+
 class GroupState(NamedTuple):
     """A group's checkpointed state; every leaf has a leading member axis."""
 
@@ -308,6 +344,7 @@ class GroupState(NamedTuple):
     snapshot: Any  # M* parameters: the frozen copy from the last exposure boundary
     controller: Any = None  # C's ControllerState (None without the controller)
     controller_snapshot: Any = None  # C* parameters, frozen with M*
+    stopping: Any = None  # EarlyStopping of every member
 
 
 class ContinualRunner:
@@ -376,8 +413,9 @@ class ContinualRunner:
             key = jax.random.PRNGKey(replication_seed(self.config.seed, member.replication))
             states.append(init_mdn_state(self.model, self.optimizer, key, self.config.mdn.seq_len))
         train = _stack(states)
+        stopping = EarlyStopping.fresh(len(members))
         if self.controller_trainer is None:
-            return GroupState(train=train, snapshot=train.params)
+            return GroupState(train=train, snapshot=train.params, stopping=stopping)
         controller = _stack(
             [
                 self.controller_trainer.init(
@@ -388,7 +426,7 @@ class ContinualRunner:
                 for m in members
             ]
         )
-        return GroupState(train, train.params, controller, controller.params)
+        return GroupState(train, train.params, controller, controller.params, stopping)
 
     def param_template(self) -> Any:
         """A pytree shaped like one member's M parameters (to restore saved parameters into)."""
@@ -463,8 +501,6 @@ class ContinualRunner:
         pools = _stack([self._empty_pool(None if rehearses else 1) for _ in members])
         on_demand = self.config.rehearsal.generation == "on_demand"
 
-        rehearsal = self.config.rehearsal
-        mdn = self.config.mdn
         bar = tqdm(
             total=self.total_epochs,
             initial=start_epoch,
@@ -497,35 +533,24 @@ class ContinualRunner:
                         None if c_snapshot is None else _member(c_snapshot, i),
                     )
                     pools = _set_member(pools, i, _slim(pool))
-            real_by_rep: dict[int, MDNBatch] = {}
-            for member, pos in zip(members, positions, strict=True):
-                if member.replication not in real_by_rep:
-                    real_by_rep[member.replication] = real_epoch_batches(
-                        self.train_latents[pos.task],
-                        seed=self.config.seed,
-                        replication=member.replication,
-                        position=pos,
-                        n_steps=mdn.batches_per_epoch,
-                        batch_size=rehearsal.real_per_batch,
-                        seq_len=mdn.seq_len,
-                    )
-            real = _stack([real_by_rep[m.replication] for m in members])
-            use_sim = jnp.array(
-                [
-                    float(m.rehearses and p.exposure >= 1)
-                    for m, p in zip(members, positions, strict=True)
-                ]
-            )
-            keys = jnp.stack(
-                [
-                    epoch_key(self.config.seed, m.replication, p, purpose=0)
-                    for m, p in zip(members, positions, strict=True)
-                ]
-            )
-            epoch_fn = self._epoch_fns[bool(np.any(np.asarray(use_sim) > 0))]
-            train, train_losses = epoch_fn(train, real, pools, use_sim, keys)
+            stopping = jax.tree.map(jnp.asarray, state.stopping)
+            for i, pos in enumerate(positions):  # a new exposure: early stopping starts afresh
+                if pos.epoch_in_exposure == 0:
+                    stopping = _set_member(stopping, i, EarlyStopping.fresh())
+            active = ~np.asarray(stopping.stopped)
+            train, train_losses = self._train_epoch(members, positions, train, pools, active)
             scores = jax.device_get(self._eval_fn(train.params, self.test_segments))
-            state = GroupState(train, snapshot, state.controller, c_snapshot)
+            if self.config.schedule.early_stopping:
+                current = np.array(
+                    [
+                        scores["loss"][i][self.config.tasks.index(p.task)]
+                        for i, p in enumerate(positions)
+                    ]
+                )
+                stopping = early_stopping_update(
+                    stopping, current, active, self.config.schedule.early_stopping
+                )
+            state = GroupState(train, snapshot, state.controller, c_snapshot, stopping)
 
             record = {
                 "group": group_index,
@@ -536,7 +561,10 @@ class ContinualRunner:
                         "condition": m.condition,
                         "task": p.task,
                         "exposure": p.exposure,
-                        "train_loss": float(np.mean(np.asarray(train_losses[i]))),
+                        "trained": bool(active[i]),
+                        "train_loss": (
+                            float(np.mean(np.asarray(train_losses[i]))) if active[i] else None
+                        ),
                         "test_loss": [float(x) for x in scores["loss"][i]],
                         "test_terms": {
                             k: [float(x) for x in scores[k][i]] for k in ("gmm", "reward", "done")
@@ -556,7 +584,8 @@ class ContinualRunner:
                 max_to_keep=2,
             )
             bar.update(1)
-            bar.set_postfix(loss=f"{record['members'][0]['train_loss']:.3f}")
+            shown = record["members"][0]["train_loss"]
+            bar.set_postfix(loss="stopped" if shown is None else f"{shown:.3f}")
             self._summarize_exposure(members, positions, epoch, record)
         bar.close()
         for i, member in enumerate(members):  # the final parameters, for the figures
@@ -566,6 +595,55 @@ class ContinualRunner:
                 _member(state.train.params, i),
                 None if state.controller is None else _member(state.controller.params, i),
             )
+
+    def _train_epoch(
+        self,
+        members: Sequence[Member],
+        positions: Sequence[Position],
+        train: MDNTrainState,
+        pools: Rollouts,
+        active: np.ndarray,
+    ) -> tuple[MDNTrainState, Any]:
+        """One epoch of M for the group's `active` members (the others, early-stopped, keep
+        their state); returns the new state and the per-step train losses (None if none ran)."""
+        if not active.any():
+            return train, None
+        mdn, rehearsal = self.config.mdn, self.config.rehearsal
+        real_by_rep: dict[int, MDNBatch] = {}
+        for member, pos in zip(members, positions, strict=True):
+            if member.replication not in real_by_rep:
+                real_by_rep[member.replication] = real_epoch_batches(
+                    self.train_latents[pos.task],
+                    seed=self.config.seed,
+                    replication=member.replication,
+                    position=pos,
+                    n_steps=mdn.batches_per_epoch,
+                    batch_size=rehearsal.real_per_batch,
+                    seq_len=mdn.seq_len,
+                )
+        real = _stack([real_by_rep[m.replication] for m in members])
+        use_sim = jnp.array(
+            [
+                float(m.rehearses and p.exposure >= 1)
+                for m, p in zip(members, positions, strict=True)
+            ]
+        )
+        keys = jnp.stack(
+            [
+                epoch_key(self.config.seed, m.replication, p, purpose=0)
+                for m, p in zip(members, positions, strict=True)
+            ]
+        )
+        epoch_fn = self._epoch_fns[bool(np.any(np.asarray(use_sim) > 0))]
+        new_train, losses = epoch_fn(train, real, pools, use_sim, keys)
+        if active.all():
+            return new_train, losses
+        keep = jnp.asarray(active)
+        return jax.tree.map(
+            lambda new, old: jnp.where(keep.reshape((-1,) + (1,) * (new.ndim - 1)), new, old),
+            new_train,
+            train,
+        ), losses
 
     def _train_controllers(
         self, members: Sequence[Member], positions: Sequence[Position], state: GroupState
@@ -637,7 +715,9 @@ class ContinualRunner:
             )
             self.log(
                 f"[M] {member.name} exposure {pos.exposure + 1}/{len(schedule)} {pos.task} "
-                f"({schedule[pos.exposure].epochs} epochs, to epoch {epoch + 1}): test loss {losses}"
+                f"({schedule[pos.exposure].epochs} epochs, to epoch {epoch + 1}"
+                + (", stopped early" if not row["trained"] else "")
+                + f"): test loss {losses}"
             )
 
     def _save_exposure_params(
@@ -729,11 +809,13 @@ def collect_results(
     for r, schedule in enumerate(schedules):
         curves: dict[str, list] = {c: [None] * total for c in CONDITIONS}
         terms: dict[str, list] = {c: [None] * total for c in CONDITIONS}
+        trained: dict[str, list] = {c: [True] * total for c in CONDITIONS}
         for (_, epoch), record in records.items():
             for row in record["members"]:
                 if row["replication"] == r and epoch < total:
                     curves[row["condition"]][epoch] = row["test_loss"]
                     terms[row["condition"]][epoch] = row["test_terms"]
+                    trained[row["condition"]][epoch] = row.get("trained", True)
         missing = [c for c in CONDITIONS if any(v is None for v in curves[c])]
         if missing:
             raise RuntimeError(
@@ -744,6 +826,7 @@ def collect_results(
             "schedule": [{"task": e.task, "epochs": e.epochs} for e in schedule],
             "test_loss": curves,
             "test_terms": terms,
+            "trained": trained,  # False for the epochs early stopping skipped
         }
         if config.a2c.enabled:
             result["reward"] = {}

@@ -308,16 +308,19 @@ def figures_stage(
 
 
 def run_main(config: ExperimentConfig, log: Log = print, *, progress: bool = True) -> dict:
-    """Every stage of the main experiment (C included unless a2c.enabled is off); returns the
-    metrics."""
+    """Every stage of `config.experiment`: the main experiment (C included unless a2c.enabled
+    is off) or a supplement (M only; its analysis and figures from `wmjax.supplementary`).
+    Returns the metrics."""
     from wmjax.continual import ContinualRunner
     from wmjax.report import build_metrics, write_report
+    from wmjax.supplementary import check_dependencies, supp1_analysis, supp_figures
 
     if config.rehearsal.data_mode != "random":
         raise ConfigError(
             f"rehearsal.data_mode={config.rehearsal.data_mode!r} is not built yet: allowed 'random' "
             "(collecting M's data with M*/C* acting is not built)"
         )
+    check_dependencies(config)
     started = time.perf_counter()
     out = prepare_run_dir(config)
     timings: dict[str, float] = {}
@@ -348,7 +351,19 @@ def run_main(config: ExperimentConfig, log: Log = print, *, progress: bool = Tru
     replications = timed("continual", runner.run)
     metrics = build_metrics(config.tasks, replications)
     write_json_atomic(out / "metrics.json", metrics)
-    figures = timed("figures", lambda: figures_stage(config, out, metrics, vae_params, runner, log))
+    if config.experiment == "main":
+        figures = timed(
+            "figures", lambda: figures_stage(config, out, metrics, vae_params, runner, log)
+        )
+    else:
+        figures = timed("figures", lambda: supp_figures(config, out, metrics))
+        if config.experiment == "supp1":
+            entry, made = timed(
+                "analysis", lambda: supp1_analysis(config, out, runner, metrics, log)
+            )
+            metrics["supp1"] = entry
+            write_json_atomic(out / "metrics.json", metrics)
+            figures += made
     timings["total"] = time.perf_counter() - started
     write_json_atomic(out / "timings.json", timings)
     notes = [

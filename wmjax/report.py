@@ -61,6 +61,26 @@ def summary_table(summary: dict, tasks: Sequence[str], what: str = "loss") -> st
     return "\n".join(lines)
 
 
+def supp1_section(entry: dict) -> list[str]:
+    """Supplement 1: the Spearman correlation and the label proportions per iteration."""
+    rho = entry["spearman"]
+    games = entry["games"]
+    lines = [
+        "## Supplement 1: where the pseudo-samples fall (KNN labels, replication 0)",
+        "",
+        f"Spearman r between a task's share of an iteration's pseudo-samples and its test-loss "
+        f"increase in that iteration: **r = {_fmt(rho['r'], 1, 2)}, p = {_fmt(rho['p'], 1, 3)}**, "
+        f"n = {rho['n']} (paper: r = {entry['paper_spearman']['r']}, p = {entry['paper_spearman']['p']}).",
+        "",
+        "| iteration (task in training) | " + " | ".join(games) + " |",
+        "|---|" + "---|" * len(games),
+    ]
+    for k, row in enumerate(entry["label_proportions"]):
+        task = entry["iterations"][k + 1]
+        lines.append(f"| {k + 2} ({task}) | " + " | ".join(f"{x:.3f}" for x in row) + " |")
+    return lines + [""]
+
+
 def write_report(
     out_dir: str | os.PathLike,
     config: dict,
@@ -102,6 +122,8 @@ def write_report(
             summary_table(metrics["summary"]["percent_reward_clipped"], tasks, "reward"),
             "",
         ]
+    if "supp1" in metrics:
+        parts += supp1_section(metrics["supp1"])
     parts += ["## Figures", ""]
     for caption, relative in figures:
         parts += [f"**{caption}**", "", f"![{caption}]({relative})", ""]

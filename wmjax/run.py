@@ -1,4 +1,5 @@
-"""The one command of wmjax: `python -m wmjax.run --preset {smoke,cpu,paper} --seed S --out DIR`.
+"""The one command of wmjax: `python -m wmjax.run --preset {smoke,cpu,paper} --seed S --out DIR`,
+with `--experiment {main,supp1,supp2}` for the paper's main experiment or a supplement.
 
 Runs every stage of the chosen experiment in order (collect, V, encode, the continual loop,
 metrics, figures, report), skipping what the run directory or the dataset already holds, so the
@@ -16,15 +17,12 @@ from wmjax.data import DatasetError
 
 def main(argv: list[str] | None = None) -> int:
     config = parse_experiment(sys.argv[1:] if argv is None else argv)
+    from wmjax.analysis import MissingAnalysisDeps
     from wmjax.pipeline import run_main
 
-    if config.experiment != "main":
-        fail(
-            f"experiment={config.experiment!r} is not built yet: allowed main (supp1 and supp2 are open work)"
-        )
     try:
         run_main(config)
-    except ConfigError as error:
+    except (ConfigError, MissingAnalysisDeps) as error:
         fail(str(error))
     except DatasetError as error:
         fail(str(error), status=1)

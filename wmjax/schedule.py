@@ -111,6 +111,22 @@ def make_schedule(
     return [first] + [rest[i] for i in order]
 
 
+def given_schedule(
+    tasks: Sequence[str],
+    *,
+    epochs_per_task: int = 30,
+    exposures_per_task: int = 1,
+    min_epochs: int = 3,
+    seed: int,
+) -> list[Exposure]:
+    """The tasks in the given order, the whole sequence repeated `exposures_per_task` times;
+    each task's durations are drawn as in `make_schedule` (one exposure: all its epochs)."""
+    _check(tasks, epochs_per_task, exposures_per_task, min_epochs)
+    rng = np.random.default_rng(seed)
+    durations = {t: _durations(rng, epochs_per_task, exposures_per_task, min_epochs) for t in tasks}
+    return [Exposure(t, durations[t][k]) for k in range(exposures_per_task) for t in tasks]
+
+
 def exposure_spans(schedule: Sequence[Exposure]) -> list[tuple[str, int, int]]:
     """(task, first epoch, end epoch) of each exposure, epochs counted from 0 over the run."""
     spans, start = [], 0

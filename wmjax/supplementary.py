@@ -1,0 +1,214 @@
+"""The supplementary experiments' analysis and figures (SPEC §8), after the continual M loop.
+
+Both supplements run the main pipeline's stages with their own config (`preset(name, "supp1")`,
+`preset(name, "supp2")`: V on 13 games, M only, early stopping within exposures). What differs
+is read off the finished run:
+
+- Supplement 1 (replication 0, the six games in sequence): a KNN classifier fitted on V's μ of
+  test frames labelled by game assigns a game to `analysis.pseudo_samples` simulated z's of every
+  iteration after the first. Those are drawn from the very rollouts the `with_rehearsal` member
+  rehearsed on (the pool is regenerated from M*'s saved parameters with the same key). Then: the
+  label-proportion heatmap, a UMAP of the test latents with each iteration's pseudo-samples
+  projected into it, the loss-increase analysis (a task's share of an iteration's pseudo-samples
+  against its test-loss increase in that iteration, Spearman's r) and the loss after each task.
+- Both: the test-loss curves with one panel per game, the percent-loss bars and the four
+  paired-difference plots (total, transfer, preservation, reconsolidation; `metrics.json` holds
+  them as summary.percent_loss and summary.decompositions).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from wmjax import analysis, plots, plots_supp
+from wmjax.checkpoint import restore_checkpoint
+from wmjax.config import ExperimentConfig
+from wmjax.latents import Latents, load_latents
+from wmjax.schedule import Exposure, exposure_spans
+
+PAPER_SPEARMAN = {"r": -0.58, "p": 0.02}
+"""Supplement 1's loss-increase correlation as the paper reports it."""
+
+Figures = list[tuple[str, str]]
+
+
+def check_dependencies(config: ExperimentConfig) -> None:
+    """Fail before any work when supp1's analysis libraries are missing (MissingAnalysisDeps)."""
+    if config.experiment == "supp1":
+        for module in ("sklearn.neighbors", "scipy.stats", "umap"):
+            analysis._require(module)
+
+
+def _sample_test_latents(
+    latents: dict[str, Latents], tasks: list[str], per_task: int, seed: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Up to `per_task` test-frame μ's of every task (a fixed draw) and their task indices."""
+    rng = np.random.default_rng(seed)
+    xs, ys = [], []
+    for j, task in enumerate(tasks):
+        mu = latents[task].mu
+        pick = np.sort(rng.choice(len(mu), min(per_task, len(mu)), replace=False))
+        xs.append(mu[pick].astype(np.float32))
+        ys.append(np.full(len(pick), j, np.int64))
+    return np.concatenate(xs), np.concatenate(ys)
+
+
+def _pseudo_z(pool: Any, n: int, rng: np.random.Generator) -> np.ndarray:
+    """Up to `n` valid (unmasked) simulated z's of a pool, drawn uniformly."""
+    z = np.asarray(pool.z, np.float32)[np.asarray(pool.mask) > 0]
+    return z[np.sort(rng.choice(len(z), min(n, len(z)), replace=False))]
+
+
+def supp1_analysis(
+    config: ExperimentConfig,
+    out: Path,
+    runner: Any,
+    metrics: dict,
+    log: Callable[[str], None] = print,
+) -> tuple[dict, Figures]:
+    """Supplement 1's labelling, loss-increase analysis and figures; returns the `supp1` entry
+    of metrics.json and the (caption, relative path) figures."""
+    tasks = list(config.tasks)
+    settings = config.analysis
+    schedule = runner.schedules[0]
+    replication = metrics["replications"][0]
+    figures_dir = out / "figures"
+    test = {t: load_latents(out / "latents", t, "test") for t in tasks}
+    x_test, y_test = _sample_test_latents(test, tasks, settings.samples_per_task, config.seed + 3)
+    classifier = analysis.fit_knn(x_test, y_test, settings.knn_neighbors)
+
+    template = runner.param_template()
+    rng = np.random.default_rng([config.seed, 4])
+    labels: list[np.ndarray | None] = [None]
+    pseudo: list[np.ndarray] = []
+    for exposure in range(1, len(schedule)):
+        restored = restore_checkpoint(
+            out / "exposure_params" / "with_rehearsal", template, step=exposure - 1
+        )
+        if restored is None:
+            raise RuntimeError(f"M*'s parameters of iteration {exposure} are missing in {out}")
+        pool = runner.pseudo_samples(restored[1], 0, exposure)
+        z = _pseudo_z(pool, settings.pseudo_samples, rng)
+        pseudo.append(z)
+        labels.append(analysis.knn_label(classifier, z))
+    proportions = analysis.proportion_table(labels, len(tasks))
+
+    ends = [stop - 1 for _, _, stop in exposure_spans(schedule)]
+    after = {
+        c: analysis.losses_after_each_task(np.asarray(replication["test_loss"][c]), ends)
+        for c in ("with_rehearsal", "without_rehearsal")
+    }
+    order = [tasks.index(e.task) for e in schedule]
+    table = analysis.loss_increase_table(after["with_rehearsal"], proportions, order)
+    correlation = analysis.spearman(table["share"], table["loss_increase"])
+    log(
+        f"[supp1] Spearman r(share of pseudo-samples, loss increase) = {correlation['r']:.2f}, "
+        f"p = {correlation['p']:.3f}, n = {correlation['n']} (paper: r = -0.58, p = 0.02)"
+    )
+
+    reducer, embedding = analysis.umap_embed(
+        x_test,
+        seed=config.seed,
+        n_neighbors=settings.umap_neighbors,
+        min_dist=settings.umap_min_dist,
+    )
+    shown = [z[: settings.umap_points] for z in pseudo]
+    projected = [analysis.umap_project(reducer, z) for z in shown]
+
+    iterations = [f"iter {k + 1}: {schedule[k].task}" for k in range(1, len(schedule))]
+    made: Figures = []
+
+    def add(caption: str, path: Path) -> None:
+        made.append((caption, str(path.relative_to(out))))
+
+    add(
+        "Supplement 1: KNN labels of the pseudo-samples per iteration (share of each game; cells below 0.004 white)",
+        plots_supp.label_heatmap(
+            proportions[1:],
+            tasks,
+            figures_dir / "supp1_label_heatmap.png",
+            trained_tasks=[e.task for e in schedule[1:]],
+            iterations=list(range(2, len(schedule) + 1)),
+        ),
+    )
+    add(
+        "Supplement 1: UMAP of V's test latents by game, and each iteration's pseudo-samples projected into it",
+        plots_supp.umap_figure(
+            embedding,
+            y_test,
+            tasks,
+            projected,
+            figures_dir / "supp1_umap.png",
+            pseudo_labels=[lab[: settings.umap_points] for lab in labels[1:]],
+            titles=iterations,
+        ),
+    )
+    add(
+        "Supplement 1: a task's share of an iteration's pseudo-samples against its test-loss increase in that iteration",
+        plots_supp.loss_increase_scatter(
+            table, correlation, tasks, figures_dir / "supp1_loss_increase.png"
+        ),
+    )
+    add(
+        "Supplement 1: test loss after each task, % change from the task's own minimum (solid: with rehearsal, dashed: without)",
+        plots_supp.loss_after_each_task(
+            after["with_rehearsal"],
+            after["without_rehearsal"],
+            tasks,
+            figures_dir / "supp1_loss_after_each_task.png",
+            order,
+        ),
+    )
+    entry = {
+        "games": tasks,
+        "iterations": [e.task for e in schedule],
+        "label_proportions": proportions[1:].tolist(),
+        "loss_increase": {k: np.asarray(v).tolist() for k, v in table.items()},
+        "spearman": correlation,
+        "paper_spearman": PAPER_SPEARMAN,
+        "loss_after_each_iteration": {c: a.tolist() for c, a in after.items()},
+        "knn": {
+            "train_points": len(y_test),
+            "pseudo_samples_per_iteration": settings.pseudo_samples,
+        },
+    }
+    return entry, made
+
+
+def supp_figures(config: ExperimentConfig, out: Path, metrics: dict) -> Figures:
+    """Both supplements: loss curves with one panel per game (every replication), percent-loss
+    bars and the four paired-difference plots."""
+    tasks = list(config.tasks)
+    figures_dir = out / "figures"
+    made: Figures = []
+
+    def add(caption: str, path: Path) -> None:
+        made.append((caption, str(path.relative_to(out))))
+
+    for r, replication in enumerate(metrics["replications"]):
+        schedule = [Exposure(e["task"], e["epochs"]) for e in replication["schedule"]]
+        add(
+            f"Test loss of M per game, replication {r} (solid: with rehearsal, dashed: without; shaded: the game trains)",
+            plots_supp.task_panels(
+                np.asarray(replication["test_loss"]["with_rehearsal"]),
+                np.asarray(replication["test_loss"]["without_rehearsal"]),
+                tasks,
+                exposure_spans(schedule),
+                figures_dir / f"task_panels_rep{r}.png",
+            ),
+        )
+    summary = metrics["summary"]
+    add(
+        "Percent of total integrated test loss (mean ± SEM) and the paired difference with its 95% CI",
+        plots.percent_bars(summary["percent_loss"], tasks, figures_dir / "percent_loss.png"),
+    )
+    windows = {"total": summary["percent_loss"], **summary["decompositions"]}
+    add(
+        "Paired differences (with - without, 95% CI) of percent loss: total, transfer, preservation, reconsolidation",
+        plots.decomposition_plot(windows, tasks, figures_dir / "decompositions.png"),
+    )
+    return made
