@@ -322,6 +322,9 @@ class RehearsalConfig:
     """`stored`: n_rollouts generated once per exposure and kept; `on_demand`: afresh every epoch."""
     data_mode: Literal["random", "agent"] = "random"
     """Real M data: the stored random rollouts, or new ones collected by M*/C* acting [decision]."""
+    agent_rollouts: int = 900
+    """With data_mode 'agent': rollouts M*/C* collect for each exposure after the first (the
+    stored training rollouts per game at paper scale)."""
 
     def __post_init__(self) -> None:
         _check(self.n_rollouts >= 1, "rehearsal.n_rollouts", "an integer >= 1", self.n_rollouts)
@@ -350,6 +353,12 @@ class RehearsalConfig:
             "rehearsal.data_mode",
             "'random' or 'agent'",
             self.data_mode,
+        )
+        _check(
+            self.agent_rollouts >= 1,
+            "rehearsal.agent_rollouts",
+            "an integer >= 1",
+            self.agent_rollouts,
         )
 
 
@@ -491,6 +500,12 @@ class ExperimentConfig:
         )
         _check(self.replications >= 1, "replications", "an integer >= 1", self.replications)
         _check(
+            self.rehearsal.data_mode == "random" or self.a2c.enabled,
+            "rehearsal.data_mode",
+            "'random' when a2c.enabled is off ('agent' needs C* to act)",
+            self.rehearsal.data_mode,
+        )
+        _check(
             self.mdn.seq_len == self.rehearsal.length,
             "rehearsal.length",
             f"equal to mdn.seq_len ({self.mdn.seq_len}) so real and simulated segments share a batch",
@@ -561,6 +576,7 @@ def _main_preset(name: str) -> ExperimentConfig:
                 base.vae, epoch_samples=10_000, patience=3, max_epochs=8, test_samples=2_000
             ),
             mdn=_replace(base.mdn, eval_segments=256),
+            rehearsal=_replace(base.rehearsal, agent_rollouts=90),
             # C at the budget that fits the hour (README): 6,000 frames per exposure, 8 envs,
             # episodes capped at 500 steps so every game (crazy_climber too) ends episodes.
             a2c=_replace(
@@ -618,7 +634,12 @@ def _main_preset(name: str) -> ExperimentConfig:
                 distill_batch_rollouts=4,
             ),
             rehearsal=_replace(
-                base.rehearsal, n_rollouts=8, length=8, real_per_batch=4, sim_per_batch=4
+                base.rehearsal,
+                n_rollouts=8,
+                length=8,
+                real_per_batch=4,
+                sim_per_batch=4,
+                agent_rollouts=3,
             ),
             schedule=_replace(base.schedule, epochs_per_task=3, exposures_per_task=3, min_epochs=1),
         )

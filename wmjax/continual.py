@@ -391,6 +391,8 @@ class ContinualRunner:
             programs.epoch_fns,
             programs.eval_fn,
         )
+        self._agent_cache: dict[tuple[str, int], Latents] = {}
+        self._encoder = None
         self.controller_trainer = (
             compiled_controller(config.a2c, config.env, config.vae, self.model)
             if config.a2c.enabled
@@ -538,7 +540,13 @@ class ContinualRunner:
                 if pos.epoch_in_exposure == 0:
                     stopping = _set_member(stopping, i, EarlyStopping.fresh())
             active = ~np.asarray(stopping.stopped)
-            train, train_losses = self._train_epoch(members, positions, train, pools, active)
+            sources = [
+                self._real_latents(member, pos, _member(snapshot, i), c_snapshot, i)
+                for i, (member, pos) in enumerate(zip(members, positions, strict=True))
+            ]
+            train, train_losses = self._train_epoch(
+                members, positions, train, pools, active, sources
+            )
             scores = jax.device_get(self._eval_fn(train.params, self.test_segments))
             if self.config.schedule.early_stopping:
                 current = np.array(
@@ -596,6 +604,54 @@ class ContinualRunner:
                 None if state.controller is None else _member(state.controller.params, i),
             )
 
+    def _real_latents(
+        self, member: Member, pos: Position, mdn_snapshot: Any, c_snapshot: Any, index: int
+    ) -> Latents:
+        """The real data M trains on in this epoch: the task's stored random rollouts, or
+        (data_mode 'agent', after the first exposure) rollouts M*/C* play in the task,
+        collected once per exposure and member (`wmjax.agent_data`)."""
+        if self.config.rehearsal.data_mode != "agent" or pos.exposure == 0:
+            return self.train_latents[pos.task]
+        key = (member.name, pos.exposure)
+        if key not in self._agent_cache:
+            from wmjax.agent_data import collect_agent_latents
+
+            # one exposure's data per member at a time
+            self._agent_cache = {k: v for k, v in self._agent_cache.items() if k[0] != member.name}
+            seed = np.random.SeedSequence([self.config.seed, member.replication, pos.exposure, 3])
+            self._agent_cache[key] = collect_agent_latents(
+                self.controller_trainer,
+                pos.task,
+                controller_params=_member(c_snapshot, index),
+                vae_params=self.vae_params,
+                mdn_params=mdn_snapshot,
+                encode=self._encode_frames,
+                n_rollouts=self.config.rehearsal.agent_rollouts,
+                min_len=max(self.config.data.min_len, self.config.mdn.seq_len),
+                max_len=self.config.data.max_len,
+                seed=int(seed.generate_state(1)[0] % 2**31),
+                n_envs=self.config.a2c.n_envs,
+            )
+            self.log(
+                f"[data] {member.name} exposure {pos.exposure + 1} {pos.task}: "
+                f"{self.config.rehearsal.agent_rollouts} rollouts played by M*/C*"
+            )
+        return self._agent_cache[key]
+
+    def _encode_frames(self, frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        from wmjax.train_vae import encode_dataset, make_vae, make_vae_encoder
+
+        if self._encoder is None:
+            model = make_vae(self.config.vae)
+            self._encoder = (model, make_vae_encoder(model))
+        model, encoder = self._encoder
+        batch = min(self.config.vae.encode_batch, 256)
+        return next(
+            encode_dataset(
+                self.vae_params, [frames], model=model, batch_size=batch, encoder=encoder
+            )
+        )
+
     def _train_epoch(
         self,
         members: Sequence[Member],
@@ -603,17 +659,21 @@ class ContinualRunner:
         train: MDNTrainState,
         pools: Rollouts,
         active: np.ndarray,
+        sources: Sequence[Latents],
     ) -> tuple[MDNTrainState, Any]:
         """One epoch of M for the group's `active` members (the others, early-stopped, keep
         their state); returns the new state and the per-step train losses (None if none ran)."""
         if not active.any():
             return train, None
         mdn, rehearsal = self.config.mdn, self.config.rehearsal
-        real_by_rep: dict[int, MDNBatch] = {}
-        for member, pos in zip(members, positions, strict=True):
-            if member.replication not in real_by_rep:
-                real_by_rep[member.replication] = real_epoch_batches(
-                    self.train_latents[pos.task],
+        # the conditions of a replication share their real batches, except on agent data
+        agent = self.config.rehearsal.data_mode == "agent"
+        real_by_rep: dict[Any, MDNBatch] = {}
+        for member, pos, source in zip(members, positions, sources, strict=True):
+            key = (member.replication, member.condition if agent else None)
+            if key not in real_by_rep:
+                real_by_rep[key] = real_epoch_batches(
+                    source,
                     seed=self.config.seed,
                     replication=member.replication,
                     position=pos,
@@ -621,7 +681,9 @@ class ContinualRunner:
                     batch_size=rehearsal.real_per_batch,
                     seq_len=mdn.seq_len,
                 )
-        real = _stack([real_by_rep[m.replication] for m in members])
+        real = _stack(
+            [real_by_rep[(m.replication, m.condition if agent else None)] for m in members]
+        )
         use_sim = jnp.array(
             [
                 float(m.rehearses and p.exposure >= 1)

@@ -315,11 +315,6 @@ def run_main(config: ExperimentConfig, log: Log = print, *, progress: bool = Tru
     from wmjax.report import build_metrics, write_report
     from wmjax.supplementary import check_dependencies, supp1_analysis, supp_figures
 
-    if config.rehearsal.data_mode != "random":
-        raise ConfigError(
-            f"rehearsal.data_mode={config.rehearsal.data_mode!r} is not built yet: allowed 'random' "
-            "(collecting M's data with M*/C* acting is not built)"
-        )
     check_dependencies(config)
     started = time.perf_counter()
     out = prepare_run_dir(config)
