@@ -4,7 +4,15 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from wmjax.metrics import integrate, paired_difference, percent_shares, percent_summary, window
+from wmjax.metrics import (
+    integrate,
+    paired_difference,
+    percent_reward_summary,
+    percent_shares,
+    percent_summary,
+    reward_curve,
+    window,
+)
 from wmjax.schedule import Exposure
 
 
@@ -60,3 +68,32 @@ def test_percent_summary_structure_and_sum_to_one():
         assert (
             s["paired_diff"]["ci95"][0] <= s["paired_diff"]["mean"] <= s["paired_diff"]["ci95"][1]
         )
+
+
+def test_reward_curve_concatenates_a_tasks_windows_and_fills_gaps():
+    nan = float("nan")
+    entries = [
+        {"task": "a", "median_raw_score": [nan, 4.0]},
+        {"task": "b", "median_raw_score": [9.0, 9.0]},
+        {"task": "a", "median_raw_score": [nan, 2.0, nan]},
+    ]
+    # NaN before the first ended episode is 0; later gaps carry the previous window
+    np.testing.assert_array_equal(reward_curve(entries, "a"), [0.0, 4.0, 4.0, 2.0, 2.0])
+    np.testing.assert_array_equal(reward_curve(entries, "b"), [9.0, 9.0])
+    assert reward_curve(entries, "c").shape == (0,)
+
+
+def test_percent_reward_summary_by_hand():
+    def rep(with_scores, without_scores):
+        return {
+            "reward": {
+                "with_rehearsal": [{"task": "a", "median_raw_score": with_scores}],
+                "without_rehearsal": [{"task": "a", "median_raw_score": without_scores}],
+            }
+        }
+
+    reps = [rep([3.0, 3.0], [1.0, 1.0]), rep([1.0, 1.0], [1.0, 1.0]), rep([0.0], [0.0])]
+    summary = percent_reward_summary(reps, ["a"])["a"]
+    # shares with: 6/8 and 2/4; the all-zero replication has no share (NaN) and is left out
+    assert summary["with_rehearsal"]["mean"] == pytest.approx((0.75 + 0.5) / 2)
+    assert summary["paired_diff"]["mean"] == pytest.approx(((0.75 - 0.25) + 0.0) / 2)
