@@ -242,8 +242,8 @@ def reward_curves(
 ) -> Path:
     """C's reward over the run for one replication: one panel per task, the median reward of
     each window of its exposures at the window's position in the run's C frames (exposures
-    side by side), solid = with rehearsal, dashed = without; grey boxes mark the task's
-    exposures. Windows in which no episode ended are gaps."""
+    side by side), solid line and filled markers = with rehearsal, dashed and open markers =
+    without; grey boxes mark the task's exposures. Windows in which no episode ended are gaps."""
     colours = task_colours(tasks)
     n_exposures = len(replication["schedule"])
     fig, axes = plt.subplots(
@@ -258,21 +258,43 @@ def reward_curves(
                     color="0.88",
                     zorder=0,
                 )
-        for condition, style in (("with_rehearsal", "-"), ("without_rehearsal", "--")):
+        for condition, style, face in (
+            ("with_rehearsal", "-", colours[task]),
+            ("without_rehearsal", "--", "white"),
+        ):
             for exposure, entry in enumerate(replication["reward"][condition]):
                 if entry["task"] != task:
                     continue
                 x = exposure * frames_per_exposure + np.asarray(entry["end_frame"], float)
                 y = np.asarray(entry[field], float)
-                ax.plot(x, y, style, marker="o", markersize=3, color=colours[task], linewidth=1.6)
+                ax.plot(
+                    x,
+                    y,
+                    style,
+                    marker="o",
+                    markersize=5,
+                    markerfacecolor=face,
+                    color=colours[task],
+                    linewidth=1.6,
+                )
         ax.set_title(task, loc="left", fontsize=10)
         ax.set_ylabel(ylabel, fontsize=8)
         ax.grid(alpha=0.3)
     axes[-1, 0].set_xlabel(f"C frames over the run ({n_exposures} exposures)")
     axes[-1, 0].ticklabel_format(axis="x", style="sci", scilimits=(0, 3))
     handles = [
-        plt.Line2D([], [], color="k", linestyle="-", label="with rehearsal (distillation)"),
-        plt.Line2D([], [], color="k", linestyle="--", label="without rehearsal"),
+        plt.Line2D(
+            [], [], color="k", linestyle="-", marker="o", label="with rehearsal (distillation)"
+        ),
+        plt.Line2D(
+            [],
+            [],
+            color="k",
+            linestyle="--",
+            marker="o",
+            markerfacecolor="white",
+            label="without rehearsal",
+        ),
     ]
     fig.legend(handles=handles, loc="upper center", ncol=2, fontsize=8, bbox_to_anchor=(0.5, 1.02))
     fig.tight_layout(rect=(0, 0, 1, 0.96))
