@@ -124,7 +124,8 @@ def umap_figure(
     main.legend(fontsize=7, markerscale=max(1.0, 4.0 / point), loc="best", framealpha=0.8)
 
     for i, pseudo in enumerate(pseudo_embeddings):
-        ax = fig.add_subplot(grid[i % 2, 2 + i // 2], sharex=main, sharey=main)
+        row, column = divmod(i, small_columns)  # row-major: iterations read left to right
+        ax = fig.add_subplot(grid[row, 2 + column], sharex=main, sharey=main)
         ax.scatter(*test_embedding.T, s=point, color=GREY, rasterized=True)
         pseudo = np.asarray(pseudo, dtype=float).reshape(-1, 2)
         colour = "k" if pseudo_labels is None else colours[np.asarray(pseudo_labels[i], int)]
