@@ -541,7 +541,7 @@ class ContinualRunner:
                     stopping = _set_member(stopping, i, EarlyStopping.fresh())
             active = ~np.asarray(stopping.stopped)
             sources = [
-                self._real_latents(member, pos, _member(snapshot, i), c_snapshot, i)
+                self._real_latents(member, pos, snapshot, c_snapshot, i)
                 for i, (member, pos) in enumerate(zip(members, positions, strict=True))
             ]
             train, train_losses = self._train_epoch(
@@ -605,7 +605,7 @@ class ContinualRunner:
             )
 
     def _real_latents(
-        self, member: Member, pos: Position, mdn_snapshot: Any, c_snapshot: Any, index: int
+        self, member: Member, pos: Position, snapshot: Any, c_snapshot: Any, index: int
     ) -> Latents:
         """The real data M trains on in this epoch: the task's stored random rollouts, or
         (data_mode 'agent', after the first exposure) rollouts M*/C* play in the task,
@@ -624,7 +624,7 @@ class ContinualRunner:
                 pos.task,
                 controller_params=_member(c_snapshot, index),
                 vae_params=self.vae_params,
-                mdn_params=mdn_snapshot,
+                mdn_params=_member(snapshot, index),
                 encode=self._encode_frames,
                 n_rollouts=self.config.rehearsal.agent_rollouts,
                 min_len=max(self.config.data.min_len, self.config.mdn.seq_len),
