@@ -539,7 +539,7 @@ def preset(name: str, experiment: str = "main") -> ExperimentConfig:
         order="given" if experiment == "supp1" else "shuffled",
         early_stopping=1 if small else 5,
     )
-    replications = {"supp1": 1, "supp2": {"smoke": 2, "cpu": 2, "paper": 10}[name]}[experiment]
+    replications = {"supp1": 1, "supp2": {"smoke": 1, "cpu": 2, "paper": 10}[name]}[experiment]
     analysis = base.analysis
     if name == "cpu":
         analysis = _replace(analysis, samples_per_task=2_000, pseudo_samples=5_000, umap_points=500)
