@@ -263,6 +263,9 @@ def umap_embed(
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message=".*n_jobs.*")
         warnings.filterwarnings("ignore", message=".*disconnected.*")
+        # many identical frames (static screens) leave the k-NN graph without an eigengap;
+        # umap then falls back to a random initialisation, still fixed by random_state
+        warnings.filterwarnings("ignore", message=".*[Ss]pectral initialisation failed.*")
         embedding = reducer.fit_transform(latents)
     return reducer, np.asarray(embedding, dtype=float)
 
@@ -274,4 +277,5 @@ def umap_project(reducer, z: np.ndarray) -> np.ndarray:
         return np.zeros((0, 2))
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message=".*n_jobs.*")
+        warnings.filterwarnings("ignore", message=".*[Ss]pectral initialisation failed.*")
         return np.asarray(reducer.transform(z), dtype=float)
