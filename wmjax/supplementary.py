@@ -7,7 +7,8 @@ is read off the finished run:
 - Supplement 1 (replication 0, the six games in sequence): a KNN classifier fitted on V's μ of
   test frames labelled by game assigns a game to `analysis.pseudo_samples` simulated z's of every
   iteration after the first. Those are drawn from the very rollouts the `with_rehearsal` member
-  rehearsed on (the pool is regenerated from M*'s saved parameters with the same key). Then: the
+  rehearsed on (the pool is regenerated from M*'s saved parameters with the same key; with
+  `on_demand` generation, the pool of the iteration's first epoch). Then: the
   label-proportion heatmap, a UMAP of the test latents with each iteration's pseudo-samples
   projected into it, the loss-increase analysis (a task's share of an iteration's pseudo-samples
   against its test-loss increase in that iteration, Spearman's r) and the loss after each task.
