@@ -25,10 +25,6 @@ from wmjax.latents import Latents, from_rollouts
 from wmjax.models.mdn_rnn import zero_carry
 
 
-def _env_seeds(seed: int, n_envs: int) -> np.ndarray:
-    return np.random.SeedSequence([seed, 7]).generate_state(n_envs).astype(np.int64) % (2**31)
-
-
 def collect_agent_latents(
     trainer: Any,
     task: str,
@@ -47,7 +43,7 @@ def collect_agent_latents(
     (`trainer` from `make_controller_trainer`, its jitted `act`), encoded by `encode` (frames
     (T, 64, 64, 3) uint8 -> (μ, log σ²), e.g. a partial of `wmjax.train_vae.encode_dataset`).
     Rollouts are kept in the order they end."""
-    from wmjax.train_controller import ActorCarry
+    from wmjax.train_controller import ActorCarry, env_seeds
 
     carry = ActorCarry(zero_carry((n_envs,), trainer.mdn_model.hidden_size), jax.random.key(seed))
     kept: list[Rollout] = []
@@ -59,7 +55,7 @@ def collect_agent_latents(
     scores = np.zeros(n_envs)
     rejected = 0
     with VectorAtari(task, n_envs, env_config=trainer.env_config, max_steps=max_len) as env:
-        obs = env.reset(_env_seeds(seed, n_envs))
+        obs = env.reset(env_seeds([seed, 7], n_envs))  # not C's training seeds
         episode_start = np.ones(n_envs, bool)
         while len(kept) < n_rollouts:
             outputs, carry = trainer.act(

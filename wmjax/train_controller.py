@@ -409,9 +409,10 @@ def median_reward_windows(
 # ---- the trainer -------------------------------------------------------------------------------
 
 
-def _env_seeds(seed: int, n_envs: int) -> np.ndarray:
-    """One reset seed per env from `seed` (below 2**31: ALE takes C ints)."""
-    return np.random.SeedSequence(seed).generate_state(n_envs).astype(np.int64) % (2**31)
+def env_seeds(entropy: int | list[int], n_envs: int) -> np.ndarray:
+    """One reset seed per env from `entropy` (a seed or a list of ints; below 2**31: ALE
+    takes C ints)."""
+    return np.random.SeedSequence(entropy).generate_state(n_envs).astype(np.int64) % (2**31)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -575,7 +576,7 @@ def train_controller(
     with VectorAtari(
         task, n_envs, env_config=trainer.env_config, max_steps=trainer.max_episode_steps
     ) as env:
-        obs = env.reset(_env_seeds(seed, n_envs))
+        obs = env.reset(env_seeds(seed, n_envs))
         episode_start = np.ones(n_envs, bool)
         rewards = np.zeros((n_steps, n_envs), np.float32)
         dones = np.zeros((n_steps, n_envs), np.float32)
@@ -659,7 +660,7 @@ def random_policy_episodes(
     tracker = _EpisodeTracker(n_envs)
     previous = np.full(n_envs, -1, np.int32)
     with VectorAtari(task, n_envs, env_config=env_config, max_steps=max_episode_steps) as env:
-        env.reset(_env_seeds(seed, n_envs))
+        env.reset(env_seeds(seed, n_envs))
         for step in range(math.ceil(frames / n_envs)):
             actions = random_policy_actions(rng, previous, repeat_prob, env_config.n_actions)
             result = env.step(actions)
