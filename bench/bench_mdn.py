@@ -9,7 +9,7 @@ from collections.abc import Callable
 import jax
 import numpy as np
 
-from bench.common import time_call
+from bench.common import time_call, torch_available, torch_rates_in_subprocess
 from wmjax.models.mdn_rnn import MDNRNN
 from wmjax.train_mdn import MDNBatch, init_mdn_state, make_mdn_optimizer, make_mdn_train_step
 
@@ -52,12 +52,10 @@ def _jax_steps_per_s(batch_size: int) -> tuple[float, float]:
     return compile_s, STEPS_PER_CALL / median
 
 
-def _torch_step_factory(batch_size: int) -> Callable[[], None] | None:
-    """The same network, loss and clipped-Adam step in PyTorch (CPU), or None without torch."""
-    try:
-        import torch
-    except ImportError:
-        return None
+def _torch_step_factory(batch_size: int) -> Callable[[], None]:
+    """The same network, loss and clipped-Adam step in PyTorch (CPU)."""
+    import torch
+
     torch.manual_seed(0)
     lstm = torch.nn.LSTM(L, H, batch_first=True)
     head = torch.nn.Linear(H + A, 3 * G * L + 2)
@@ -99,25 +97,36 @@ def _torch_step_factory(batch_size: int) -> Callable[[], None] | None:
     return step
 
 
+def torch_steps_per_s(threads: int | None, batch_size: int) -> float:
+    """Torch's train steps/s at `threads` (None: its default); runs in a child process."""
+    import torch
+
+    if threads is not None:
+        torch.set_num_threads(threads)
+    torch_step = _torch_step_factory(batch_size)
+
+    def run_torch() -> None:
+        for _ in range(STEPS_PER_CALL):
+            torch_step()
+
+    _, median = time_call(run_torch, repeats=7, warmup=2)
+    return STEPS_PER_CALL / median
+
+
 def run(report) -> None:
     """JAX and PyTorch are timed back to back per batch size, so load from other processes on
-    the machine affects both sides of each ratio alike."""
+    the machine affects both sides of each ratio alike. Torch runs in a child process with its
+    default threads and with 1; the ratio is against the better."""
     for batch_size in (16, 32):
         compile_s, steps_per_s = _jax_steps_per_s(batch_size)
         report(f"train_steps_per_s_B{batch_size}", steps_per_s, "steps/s")
         if batch_size == 16:
             report("compile_s", compile_s, "s")
-
-        torch_step = _torch_step_factory(batch_size)
-        if torch_step is None:
+        if not torch_available():
             print("note: torch is not installed; skipping the PyTorch reference (vs_torch_*)")
             continue
-
-        def run_torch(torch_step=torch_step) -> None:
-            for _ in range(STEPS_PER_CALL):
-                torch_step()
-
-        _, median = time_call(run_torch, repeats=7, warmup=2)
-        torch_steps_per_s = STEPS_PER_CALL / median
-        report(f"torch_train_steps_per_s_B{batch_size}", torch_steps_per_s, "steps/s")
-        report(f"vs_torch_B{batch_size}", steps_per_s / torch_steps_per_s, "x")
+        rates = torch_rates_in_subprocess("bench.bench_mdn", "torch_steps_per_s", batch_size)
+        report(f"torch_train_steps_per_s_B{batch_size}", rates["default"], "steps/s")
+        report(f"torch_train_steps_per_s_1thread_B{batch_size}", rates["1"], "steps/s")
+        print(f"note: torch ran in a child process with {rates['threads']} threads and with 1")
+        report(f"vs_torch_B{batch_size}", steps_per_s / max(rates["default"], rates["1"]), "x")

@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from bench.common import time_call
+from bench.common import time_call, torch_available, torch_rates_in_subprocess
 from wmjax.losses import LOG_SIGMA_MAX, LOG_SIGMA_MIN
 from wmjax.models.controller import Controller
 from wmjax.models.mdn_rnn import MDNRNN, zero_carry
@@ -50,10 +50,8 @@ def _make_single_step(model: MDNRNN, controller: Controller):
 
 def _torch_generator(snapshot: Snapshot):
     """The same recurrence in PyTorch: batched over rollouts, a Python loop over steps."""
-    try:
-        import torch
-    except ImportError:
-        return None
+    import torch
+
     params = jax.tree.map(lambda x: torch.from_numpy(np.array(x)), snapshot.mdn_params["params"])
     cparams = jax.tree.map(
         lambda x: torch.from_numpy(np.array(x)), snapshot.controller_params["params"]
@@ -105,12 +103,24 @@ def _torch_generator(snapshot: Snapshot):
     return generate
 
 
+def torch_rollouts_per_s(threads: int | None, length: int) -> float:
+    """Torch's rollouts/s for N_ROLLOUTS of `length` at `threads` (None: its default), from the
+    same snapshot; runs in a child process."""
+    import torch
+
+    if threads is not None:
+        torch.set_num_threads(threads)
+    torch.manual_seed(0)
+    torch_generate = _torch_generator(_snapshot(MDNRNN(), Controller()))
+    _, torch_s = time_call(lambda: torch_generate(N_ROLLOUTS, length), repeats=2)
+    return N_ROLLOUTS / torch_s
+
+
 def run(report) -> None:
     model, controller = MDNRNN(), Controller()
     snapshot = _snapshot(model, controller)
     generate = make_generator(model, controller)
     single_step = _make_single_step(model, controller)
-    torch_generate = _torch_generator(snapshot)
 
     for length in LENGTHS:
         first, median = time_call(
@@ -159,10 +169,12 @@ def run(report) -> None:
         report(f"step_loop_rollouts_per_s_T{length}", step_rate, "rollouts/s")
         report(f"speedup_vs_step_loop_T{length}", rollouts_per_s / step_rate, "x")
 
-        # (c) batched PyTorch loop over steps
-        if torch_generate is None:
+        # (c) batched PyTorch loop over steps, in a child process (default threads and 1)
+        if not torch_available():
             print("note: torch is not installed; skipping vs_torch_*")
             continue
-        _, torch_s = time_call(lambda length=length: torch_generate(N_ROLLOUTS, length), repeats=2)
-        report(f"torch_rollouts_per_s_T{length}", N_ROLLOUTS / torch_s, "rollouts/s")
-        report(f"vs_torch_T{length}", rollouts_per_s * torch_s / N_ROLLOUTS, "x")
+        rates = torch_rates_in_subprocess("bench.bench_rehearsal", "torch_rollouts_per_s", length)
+        report(f"torch_rollouts_per_s_T{length}", rates["default"], "rollouts/s")
+        report(f"torch_rollouts_per_s_1thread_T{length}", rates["1"], "rollouts/s")
+        print(f"note: torch ran in a child process with {rates['threads']} threads and with 1")
+        report(f"vs_torch_T{length}", rollouts_per_s / max(rates["default"], rates["1"]), "x")

@@ -11,20 +11,15 @@ idle-spinning OpenMP threads do not slow the JAX timings.
 
 from __future__ import annotations
 
-import importlib.util
-import json
 import os
 import statistics
-import subprocess
-import sys
 import time
 from collections.abc import Callable
-from pathlib import Path
 
 import jax
 import numpy as np
 
-from bench.common import time_call
+from bench.common import time_call, torch_available, torch_rates_in_subprocess
 from wmjax.config import VAEConfig
 from wmjax.losses import KL_TOLERANCE
 from wmjax.models.vae import VAE
@@ -71,7 +66,7 @@ def _interleaved_medians(runs: dict[str, Callable[[], None]]) -> dict[str, float
     return {name: statistics.median(values) for name, values in durations.items()}
 
 
-def _torch_images_per_s(threads: int | None) -> float:
+def torch_images_per_s(threads: int | None) -> float:
     """Images/s of the same VAE training step (Adam, Ha's loss with KL floor) in PyTorch."""
     import torch
     from torch import nn
@@ -134,10 +129,10 @@ def run(report: Callable[[str, float, str], None]) -> None:
     report("train_images_per_s_plain", plain_rate, "images/s")
     report("speedup_fast_vs_plain", fast_rate / plain_rate, "x")
 
-    torch_rates = _torch_in_subprocess()
-    if torch_rates is None:
+    if not torch_available():
         print("note: torch is not installed; skipping the PyTorch reference (pip install torch)")
         return
+    torch_rates = torch_rates_in_subprocess("bench.bench_vae", "torch_images_per_s")
     # the fast JAX step again once torch's process (and its spinning OpenMP threads) is gone
     fast_again = BATCH / _interleaved_medians({"fast": step_fast})["fast"]
     report("torch_train_images_per_s", torch_rates["default"], "images/s")
@@ -150,24 +145,3 @@ def run(report: Callable[[str, float, str], None]) -> None:
     # against torch's better setting: under background load its 2 OpenMP threads can collapse
     best_torch = max(torch_rates["default"], torch_rates["1"])
     report("fast_vs_torch", fast_again / best_torch, "x")
-
-
-def _torch_in_subprocess() -> dict | None:
-    """Torch's images/s (default threads and 1 thread) measured in a child process, or None."""
-    if importlib.util.find_spec("torch") is None:
-        return None
-    code = "import json, bench.bench_vae as b; print(json.dumps(b.torch_rates()))"
-    root = Path(__file__).resolve().parents[1]
-    result = subprocess.run(
-        [sys.executable, "-c", code], cwd=root, capture_output=True, text=True, check=True
-    )
-    return json.loads(result.stdout.strip().splitlines()[-1])
-
-
-def torch_rates() -> dict:
-    """Torch's images/s with its default thread count, then with 1 thread (run in a child)."""
-    import torch
-
-    threads = torch.get_num_threads()
-    default = _torch_images_per_s(None)
-    return {"threads": threads, "default": default, "1": _torch_images_per_s(1)}

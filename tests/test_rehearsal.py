@@ -12,13 +12,14 @@ import pytest
 
 from wmjax.losses import mdn_loss
 from wmjax.models.controller import Controller
-from wmjax.models.mdn_rnn import MDNRNN
+from wmjax.models.mdn_rnn import MDNRNN, MDNOutputs
 from wmjax.rehearsal import (
     Rollouts,
     Snapshot,
     make_generator,
     make_rehearsal_batch,
     make_rollout_decoder,
+    mixture_from_noise,
     write_rollout_gif,
 )
 from wmjax.train_mdn import MDNBatch, MDNTrainState, make_mdn_optimizer, make_mdn_train_step
@@ -150,6 +151,37 @@ def test_temperature_sharpens_or_flattens_mixture_choice() -> None:
         snapshot = Snapshot(params, _init_controller())
         z = GENERATE(snapshot, jax.random.key(1), 500, 16, temperature=temperature).z
         np.testing.assert_allclose(np.mean(np.asarray(z) > 0.5), expected, atol=0.015)
+
+
+def _one_dim_mixture(pi_logits: np.ndarray, n: int) -> MDNOutputs:
+    """Head outputs for n draws of one latent dim whose component g has mean g and σ ≈ 0 (log σ
+    at the clamp's floor), so a draw's value is its component index."""
+    groups = pi_logits.shape[-1]
+    return MDNOutputs(
+        pi_logits=np.broadcast_to(pi_logits.astype(np.float32), (n, 1, groups)),
+        mu=np.broadcast_to(np.arange(groups, dtype=np.float32), (n, 1, groups)),
+        log_sigma=np.full((n, 1, groups), -50.0, np.float32),
+        reward=np.zeros(n, np.float32),
+        done_logit=np.zeros(n, np.float32),
+    )
+
+
+def test_inverse_cdf_draws_match_the_softmax_exactly() -> None:
+    """On an even grid of uniforms the component shares equal softmax(Π/τ) to within the grid
+    step, and u just below 1 (or cumulative probabilities that round short of 1) never gives an
+    index past the last component."""
+    logits = np.array([0.3, -1.0, 2.0, 0.0, -0.5])
+    n = 100_000
+    u = ((np.arange(n) + 0.5) / n).astype(np.float32)[:, None]  # (n, L = 1)
+    sample = jax.jit(mixture_from_noise)
+    for temperature in (1.0, 0.5):
+        z = sample(_one_dim_mixture(logits, n), u, np.zeros((n, 1), np.float32), temperature)
+        components = np.round(np.asarray(z)[:, 0]).astype(int)
+        probs = np.exp(logits / temperature) / np.exp(logits / temperature).sum()
+        np.testing.assert_allclose(np.bincount(components, minlength=5) / n, probs, atol=2e-5)
+    almost_one = np.full((1, 1), np.nextafter(np.float32(1), np.float32(0)))
+    top = sample(_one_dim_mixture(np.full(5, 40.0), 1), almost_one, np.zeros((1, 1)), 1.0)
+    assert float(top[0, 0]) == pytest.approx(4.0, abs=1e-3)
 
 
 def test_controller_that_prefers_one_action() -> None:

@@ -16,7 +16,10 @@ training semantics (h_t = LSTM(z_t, h_{t−1}); the head on [h_t, a_t] predicts 
 
 Sampling at temperature τ (as Ha & Schmidhuber's world models): per latent dim pick a mixture g
 from softmax(Π/τ), then z = μ_g + σ_g·sqrt(τ)·ε, σ = exp(clamp(log σ)) with the clamp of
-`wmjax.losses.gmm_nll`. τ = 1 samples the model's own mixture. τ must be > 0.
+`wmjax.losses.gmm_nll`. τ = 1 samples the model's own mixture. τ must be > 0. Categorical draws
+(mixtures, C*'s actions) invert the CDF at one uniform each, and all of a rollout's step noise is
+drawn before its scan (`StepNoise`): on the CPU this is about a quarter faster than splitting keys
+and drawing Gumbel noise at every step, for the same distributions.
 
 Dones: d_t is stored as a soft target. A done drawn from Bernoulli(d_t) ends the rollout: the step
 with the done stays valid (mask 1) and every later step is masked (mask 0). Rewards r_t are the
@@ -69,28 +72,72 @@ class Rollouts(NamedTuple):
     mask: jax.Array  # (N, T) float32, 1 up to and including the first sampled done
 
 
+def _inverse_cdf(logits: jax.Array, u: jax.Array) -> jax.Array:
+    """A draw from softmax(logits) over the last axis by inverting its CDF at u ~ U[0, 1) (one
+    uniform per draw, where the Gumbel trick needs one per category): the number of the first
+    K − 1 cumulative probabilities that are ≤ u, so rounding can never give index K."""
+    cdf = jnp.cumsum(jax.nn.softmax(logits, axis=-1), axis=-1)[..., :-1]
+    return jnp.sum(cdf <= u[..., None], axis=-1, dtype=jnp.int32)
+
+
+def mixture_from_noise(
+    outputs: MDNOutputs, u: jax.Array, eps: jax.Array, temperature: float | jax.Array
+) -> jax.Array:
+    """z from the MDN's mixture at `temperature` given the noise: u ~ U[0, 1) (..., L) picks the
+    mixture per latent dim (inverse CDF of softmax(Π/τ)), eps ~ N(0, 1) (..., L) the Gaussian:
+    z = μ_g + σ_g·sqrt(τ)·eps. (..., L, G) outputs -> (..., L)."""
+    component = _inverse_cdf(outputs.pi_logits / temperature, u)[..., None]
+
+    def pick(x: jax.Array) -> jax.Array:
+        return jnp.take_along_axis(x, component, axis=-1)[..., 0]
+
+    sigma = jnp.exp(clamp_log_sigma(pick(outputs.log_sigma))) * jnp.sqrt(temperature)
+    return pick(outputs.mu) + sigma * eps
+
+
 def sample_mixture(
     key: jax.Array, outputs: MDNOutputs, temperature: float | jax.Array
 ) -> jax.Array:
     """One z from the MDN's mixture per latent dim at `temperature`: (..., L, G) -> (..., L)."""
-    component_key, noise_key = jax.random.split(key)
-    component = jax.random.categorical(component_key, outputs.pi_logits / temperature, axis=-1)
-
-    def pick(x: jax.Array) -> jax.Array:
-        return jnp.take_along_axis(x, component[..., None], axis=-1)[..., 0]
-
-    sigma = jnp.exp(clamp_log_sigma(pick(outputs.log_sigma))) * jnp.sqrt(temperature)
-    mean = pick(outputs.mu)
-    return mean + sigma * jax.random.normal(noise_key, mean.shape, mean.dtype)
-
-
-def random_policy_action(key: jax.Array, previous_action: jax.Array, n_actions: int) -> jax.Array:
-    """SPEC §1's data policy: the previous action with probability 1/2, else uniform over A."""
-    repeat_key, draw_key = jax.random.split(key)
-    fresh = jax.random.randint(draw_key, previous_action.shape, 0, n_actions, jnp.int32)
-    return jnp.where(
-        jax.random.bernoulli(repeat_key, 0.5, previous_action.shape), previous_action, fresh
+    u_key, eps_key = jax.random.split(key)
+    shape = outputs.mu.shape[:-1]
+    u = jax.random.uniform(u_key, shape, outputs.mu.dtype)
+    return mixture_from_noise(
+        outputs, u, jax.random.normal(eps_key, shape, outputs.mu.dtype), temperature
     )
+
+
+class StepNoise(NamedTuple):
+    """The randomness of one rollout, drawn before its scan in one batched call per field (cheaper
+    on the CPU than splitting keys at every step); leading axis T."""
+
+    component: jax.Array  # (T, L) U[0, 1): the mixture of each latent dim
+    eps: jax.Array  # (T, L) N(0, 1): the Gaussian draw
+    action: jax.Array  # (T,) U[0, 1): C*'s action (inverse CDF), or the fresh random action
+    repeat: jax.Array  # (T,) U[0, 1): the random policy repeats its action when < 1/2
+    done: jax.Array  # (T,) U[0, 1): the rollout ends when < d_t
+
+
+def draw_step_noise(key: jax.Array, length: int, latent_dim: int) -> StepNoise:
+    """Independent noise for `length` steps of one rollout."""
+    keys = jax.random.split(key, 5)
+    uniform = functools.partial(jax.random.uniform, dtype=jnp.float32)
+    return StepNoise(
+        component=uniform(keys[0], (length, latent_dim)),
+        eps=jax.random.normal(keys[1], (length, latent_dim), jnp.float32),
+        action=uniform(keys[2], (length,)),
+        repeat=uniform(keys[3], (length,)),
+        done=uniform(keys[4], (length,)),
+    )
+
+
+def random_policy_action(
+    u_repeat: jax.Array, u_action: jax.Array, previous_action: jax.Array, n_actions: int
+) -> jax.Array:
+    """SPEC §1's data policy from two uniforms: the previous action when u_repeat < 1/2, else
+    action ⌊u_action·A⌋ (uniform over A)."""
+    fresh = jnp.minimum((u_action * n_actions).astype(jnp.int32), n_actions - 1)
+    return jnp.where(u_repeat < 0.5, previous_action, fresh)
 
 
 def make_generator(
@@ -101,6 +148,7 @@ def make_generator(
     architecture. Without `controller_model`, or for a snapshot whose controller_params is
     None, actions follow the random data policy."""
     n_actions = mdn_model.n_actions
+    latent_dim = mdn_model.latent_dim
 
     def generate(
         snapshot: Snapshot,
@@ -117,35 +165,35 @@ def make_generator(
         lstm_step = functools.partial(mdn_model.apply, mdn_params, method=MDNRNN.lstm_step)
         head = functools.partial(mdn_model.apply, mdn_params, method=MDNRNN.head)
 
-        def act(key: jax.Array, z_t: jax.Array, h_t: jax.Array, previous: jax.Array):
+        def act(noise: StepNoise, z_t: jax.Array, h_t: jax.Array, previous: jax.Array):
             if use_controller:
                 logits = controller_model.apply(controller_params, z_t, h_t).logits
-                return jax.random.categorical(key, logits).astype(jnp.int32), logits
+                return _inverse_cdf(logits, noise.action), logits
             zeros = jnp.zeros((n_actions,), jnp.float32)
-            return random_policy_action(key, previous, n_actions), zeros
+            return random_policy_action(noise.repeat, noise.action, previous, n_actions), zeros
 
         def rollout(key: jax.Array) -> Rollouts:
             seed_z_key, seed_action_key, first_z_key, steps_key = jax.random.split(key, 4)
-            seed_z = jax.random.normal(seed_z_key, (mdn_model.latent_dim,), jnp.float32)
+            seed_z = jax.random.normal(seed_z_key, (latent_dim,), jnp.float32)
             seed_action = jax.random.randint(seed_action_key, (), 0, n_actions, jnp.int32)
             carry = lstm_step(zero_carry((), mdn_model.hidden_size), seed_z)
             z_0 = sample_mixture(first_z_key, head(carry[1], seed_action), temperature)
             carry = lstm_step(carry, z_0)
 
-            def step(state, step_key):
+            def step(state, noise: StepNoise):
                 carry, z_t, previous_action, alive = state
-                action_key, z_key, done_key = jax.random.split(step_key, 3)
                 h_t = carry[1]
-                a_t, logits = act(action_key, z_t, h_t, previous_action)
+                a_t, logits = act(noise, z_t, h_t, previous_action)
                 outputs = head(h_t, a_t)
-                z_next = sample_mixture(z_key, outputs, temperature)
+                z_next = mixture_from_noise(outputs, noise.component, noise.eps, temperature)
                 d_t = jax.nn.sigmoid(outputs.done_logit)
-                done = jax.random.bernoulli(done_key, d_t)
+                done = (noise.done < d_t).astype(jnp.float32)
                 next_state = (lstm_step(carry, z_next), z_next, a_t, alive * (1.0 - done))
                 return next_state, Rollouts(z_t, a_t, outputs.reward, d_t, logits, h_t, alive)
 
             initial = (carry, z_0, seed_action, jnp.ones((), jnp.float32))
-            _, steps = jax.lax.scan(step, initial, jax.random.split(steps_key, length))
+            noise = draw_step_noise(steps_key, length, latent_dim)
+            _, steps = jax.lax.scan(step, initial, noise)
             return steps
 
         return jax.vmap(rollout)(jax.random.split(key, n_rollouts))
