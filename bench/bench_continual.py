@@ -34,7 +34,11 @@ def _latents(rng: np.random.Generator, n_rollouts: int = 20, length: int = 200) 
 
 
 def run(report) -> None:
-    config = dataclasses.replace(preset("cpu"), replications=REPLICATIONS)
+    cpu = preset("cpu")
+    # M's epochs only: C (on by default in `cpu`) is timed in the controller section
+    config = dataclasses.replace(
+        cpu, replications=REPLICATIONS, a2c=dataclasses.replace(cpu.a2c, enabled=False)
+    )
     rng = np.random.default_rng(0)
     latents = {t: _latents(rng) for t in config.tasks}
     with tempfile.TemporaryDirectory() as out:

@@ -188,3 +188,26 @@ def test_collect_cli_errors_are_one_line():
 def test_bytes_do_not_depend_on_the_number_of_envs(tiny_dataset, tmp_path):
     collect("riverraid", 5, tmp_path, **dict(TINY, n_envs=3))
     assert tree_digest(tiny_dataset / "riverraid") == tree_digest(tmp_path / "riverraid")
+
+
+def test_streamed_shard_arrays_are_the_bytes_np_save_writes(tmp_path):
+    """Shards are written piece by piece; the file must equal np.save of the concatenation, so
+    datasets collected either way hash and load alike."""
+    from wmjax.data import _Pieces, _save_npy
+
+    rng = np.random.default_rng(0)
+    cases = {
+        "frames": (
+            [rng.integers(0, 256, (n, 4, 4, 3), dtype=np.uint8) for n in (3, 1, 5)],
+            np.uint8,
+        ),
+        "rewards": ([rng.normal(size=n).astype(np.float32) for n in (2, 7)], np.float32),
+        "offsets": ([np.array([0, 2, 9])], np.int64),
+    }
+    for name, (pieces, dtype) in cases.items():
+        streamed, reference = tmp_path / f"{name}.npy", tmp_path / f"{name}_ref.npy"
+        with open(streamed, "wb") as handle:
+            _save_npy(handle, _Pieces(pieces, dtype))
+        np.save(reference, np.concatenate(pieces).astype(dtype), allow_pickle=False)
+        assert streamed.read_bytes() == reference.read_bytes(), name
+        np.testing.assert_array_equal(np.load(streamed, mmap_mode="r"), np.concatenate(pieces))

@@ -27,6 +27,7 @@ import os
 import shutil
 import zlib
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -125,7 +126,9 @@ def _accepted_rollouts(env: VectorAtari, settings: CollectSettings, first_attemp
     attempt = np.arange(first_attempt, first_attempt + n_envs)
     next_attempt = first_attempt + n_envs
     plans = np.stack([attempt_actions(settings, a) for a in attempt])
-    frames_buf = np.empty((n_envs, max_len, 64, 64, 3), dtype=np.uint8)
+    # one fresh frame buffer per attempt: a finished rollout hands over a view of it, no copy
+    frame_shape = obs.shape[1:]
+    frames_buf = [np.empty((max_len, *frame_shape), dtype=np.uint8) for _ in range(n_envs)]
     rewards_buf = np.empty((n_envs, max_len), dtype=np.float32)
     dones_buf = np.zeros((n_envs, max_len), dtype=np.float32)
     score = np.zeros(n_envs, dtype=np.float64)
@@ -137,7 +140,8 @@ def _accepted_rollouts(env: VectorAtari, settings: CollectSettings, first_attemp
         step = env.step(actions)
         rows = np.nonzero(~step.is_reset_step)[0]
         t = length[rows]
-        frames_buf[rows, t] = obs[rows]
+        for row, step_index in zip(rows.tolist(), t.tolist(), strict=True):
+            frames_buf[row][step_index] = obs[row]
         rewards_buf[rows, t] = step.reward[rows]
         dones_buf[rows, t] = step.terminated[rows]
         score[rows] += step.raw_reward[rows]
@@ -147,7 +151,7 @@ def _accepted_rollouts(env: VectorAtari, settings: CollectSettings, first_attemp
             n = int(length[i])
             if n >= settings.min_len:
                 finished[int(attempt[i])] = (
-                    frames_buf[i, :n].copy(),
+                    frames_buf[i][:n],
                     plans[i, :n].copy(),
                     rewards_buf[i, :n].copy(),
                     dones_buf[i, :n].copy(),
@@ -163,6 +167,7 @@ def _accepted_rollouts(env: VectorAtari, settings: CollectSettings, first_attemp
             attempt[i], next_attempt = next_attempt, next_attempt + 1
             plans[i] = attempt_actions(settings, int(attempt[i]))
             length[i], score[i], dones_buf[i] = 0, 0.0, 0.0
+            frames_buf[i] = np.empty((max_len, *frame_shape), dtype=np.uint8)
         obs = step.obs
         while cursor in finished:
             rollout = finished.pop(cursor)
@@ -172,26 +177,49 @@ def _accepted_rollouts(env: VectorAtari, settings: CollectSettings, first_attemp
             cursor += 1
 
 
-def _shard_arrays(rollouts: list[tuple]) -> dict:
+class _Pieces:
+    """An array kept as the pieces it concatenates along axis 0, written without joining them."""
+
+    def __init__(self, pieces: Sequence[np.ndarray], dtype) -> None:
+        self.pieces = [np.ascontiguousarray(p, dtype=dtype) for p in pieces]
+        self.dtype = np.dtype(dtype)
+        rest = self.pieces[0].shape[1:]
+        self.shape = (sum(len(p) for p in self.pieces), *rest)
+
+
+def _shard_arrays(rollouts: list[tuple]) -> dict[str, _Pieces]:
     lengths = np.array([len(r[1]) for r in rollouts], dtype=np.int64)
     return {
-        "frames": np.concatenate([r[0] for r in rollouts]),
-        "actions": np.concatenate([r[1] for r in rollouts]),
-        "rewards": np.concatenate([r[2] for r in rollouts]),
-        "dones": np.concatenate([r[3] for r in rollouts]),
-        "offsets": np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64),
-        "scores": np.array([r[4] for r in rollouts], dtype=np.float64),
+        "frames": _Pieces([r[0] for r in rollouts], np.uint8),
+        "actions": _Pieces([r[1] for r in rollouts], np.int32),
+        "rewards": _Pieces([r[2] for r in rollouts], np.float32),
+        "dones": _Pieces([r[3] for r in rollouts], np.float32),
+        "offsets": _Pieces([np.concatenate([[0], np.cumsum(lengths)])], np.int64),
+        "scores": _Pieces([np.array([r[4] for r in rollouts])], np.float64),
     }
 
 
-def _write_shard(game_dir: Path, name: str, arrays: dict, meta: dict) -> dict:
+def _save_npy(handle, array: _Pieces) -> None:
+    """The bytes `np.save` writes for the concatenation of the pieces (format 1.0 header, C
+    order), streamed piece by piece, so a shard's frames are never joined in memory."""
+    header = {
+        "descr": np.lib.format.dtype_to_descr(array.dtype),
+        "fortran_order": False,
+        "shape": array.shape,
+    }
+    np.lib.format.write_array_header_1_0(handle, header)
+    for piece in array.pieces:
+        handle.write(memoryview(piece).cast("B"))
+
+
+def _write_shard(game_dir: Path, name: str, arrays: dict[str, _Pieces], meta: dict) -> dict:
     tmp = game_dir / f"{name}.tmp"
     if tmp.exists():
         shutil.rmtree(tmp)
     tmp.mkdir(parents=True)
     for key in ARRAY_FILES:
         with open(tmp / f"{key}.npy", "wb") as handle:
-            np.save(handle, arrays[key], allow_pickle=False)
+            _save_npy(handle, arrays[key])
             handle.flush()
             os.fsync(handle.fileno())
     meta = dict(meta)
@@ -320,6 +348,10 @@ def collect(
         if todo
         else None
     )
+    # Shards are written by one background thread while the emulators step on (numpy's writes
+    # and hashlib release the GIL); at most one write is pending, so memory stays at two shards.
+    writer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="wmjax-shard-writer")
+    pending = None
     try:
         stream, first_attempt = None, 0
         for k, name in enumerate(shard_names):
@@ -340,11 +372,16 @@ def collect(
                 "shard": k,
                 "rollout_ids": [ids.start, ids.stop],
                 "attempts": [first_attempt, taken[-1][0] + 1],
-                "lengths": np.diff(arrays["offsets"]).tolist(),
+                "lengths": [len(rollout[1]) for _, rollout in taken],
             }
-            _write_shard(game_dir, name, arrays, meta)
+            if pending is not None:
+                pending.result()  # re-raises a failed write here
+            pending = writer.submit(_write_shard, game_dir, name, arrays, meta)
             first_attempt = taken[-1][0] + 1
+        if pending is not None:
+            pending.result()
     finally:
+        writer.shutdown(wait=True)
         bar.close()
         if env is not None:
             env.close()
