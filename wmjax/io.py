@@ -1,0 +1,87 @@
+"""The one place wmjax writes files that must survive a kill: atomic JSON/text files and
+append-only JSONL logs (append, torn-line repair, read).
+
+- `write_text_atomic` / `write_json_atomic`: write a temporary file beside the target, fsync it,
+  rename it over the target and fsync the folder, so a kill leaves either the old file or the new.
+- `append_jsonl`: one record per line, fsynced; `repair_jsonl` drops a last line a kill tore, so
+  the next record starts on a line of its own; `read_jsonl` skips a torn line.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+
+def fsync_dir(path: str | os.PathLike) -> None:
+    """Flush a folder's entries (a rename or a new file in it) to disk."""
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def write_text_fsynced(path: str | os.PathLike, text: str) -> None:
+    """Write `text` to `path` and fsync it (not atomic: for files inside a folder that is itself
+    renamed into place)."""
+    with open(path, "w") as handle:
+        handle.write(text)
+        handle.flush()
+        os.fsync(handle.fileno())
+
+
+def write_text_atomic(path: str | os.PathLike, text: str) -> None:
+    """Replace `path` by `text` atomically (temporary file, fsync, rename, fsync the folder)."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    write_text_fsynced(tmp, text)
+    os.replace(tmp, path)
+    fsync_dir(path.parent)
+
+
+def json_text(payload: Any, *, indent: int = 2) -> str:
+    """The JSON wmjax writes: sorted keys, numpy scalars as floats."""
+    return json.dumps(payload, indent=indent, sort_keys=True, default=float)
+
+
+def write_json_atomic(path: str | os.PathLike, payload: Any, *, indent: int = 2) -> None:
+    """Replace `path` by `payload` as JSON atomically (see `write_text_atomic`)."""
+    write_text_atomic(path, json_text(payload, indent=indent))
+
+
+def append_jsonl(path: str | os.PathLike, record: dict) -> None:
+    """Append `record` as one JSON line and fsync it."""
+    with open(path, "a") as handle:
+        handle.write(json.dumps(record, sort_keys=True) + "\n")
+        handle.flush()
+        os.fsync(handle.fileno())
+
+
+def repair_jsonl(path: str | os.PathLike) -> None:
+    """Drop a last line torn by a kill (no trailing newline), so appends start a fresh line."""
+    path = Path(path)
+    if not path.exists():
+        return
+    data = path.read_bytes()
+    if data and not data.endswith(b"\n"):
+        with open(path, "r+b") as handle:
+            handle.truncate(data.rfind(b"\n") + 1)
+            handle.flush()
+            os.fsync(handle.fileno())
+
+
+def read_jsonl(path: str | os.PathLike) -> Iterator[dict]:
+    """The records of a JSONL file in order; lines that do not parse (a torn last line) are
+    skipped. A missing file has no records."""
+    path = Path(path)
+    if not path.exists():
+        return
+    for line in path.read_text().splitlines():
+        try:
+            yield json.loads(line)
+        except json.JSONDecodeError:
+            continue

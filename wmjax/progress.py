@@ -1,0 +1,46 @@
+"""The one progress helper: every long loop of wmjax shows a tqdm bar made here, so bars look
+alike and `progress=False` silences them all."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from tqdm.auto import tqdm
+
+
+def progress_bar(
+    total: int | float | None,
+    desc: str,
+    *,
+    enabled: bool = True,
+    unit: str = "it",
+    initial: int = 0,
+    leave: bool = True,
+    unit_scale: bool = False,
+) -> tqdm:
+    """A bar over `total` steps of `unit`, disabled (a no-op with the same methods) unless
+    `enabled`."""
+    return tqdm(
+        total=total,
+        initial=initial,
+        desc=desc,
+        unit=unit,
+        unit_scale=unit_scale,
+        leave=leave,
+        disable=not enabled,
+        dynamic_ncols=True,
+    )
+
+
+def progress_iter(
+    iterable: Any, desc: str, *, enabled: bool = True, unit: str = "it", leave: bool = False
+):
+    """`iterable` wrapped in a bar (see `progress_bar`)."""
+    return tqdm(
+        iterable, desc=desc, unit=unit, leave=leave, disable=not enabled, dynamic_ncols=True
+    )
+
+
+def progress_write(message: str) -> None:
+    """Print a line without breaking the bars on screen."""
+    tqdm.write(message)
