@@ -35,6 +35,8 @@ import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 
+from wmjax.io import write_text_atomic
+
 MANIFEST_SUFFIX = ".integrity.json"
 FORMAT_VERSION = 1
 _MANIFEST_RE = re.compile(r"^(\d+)" + re.escape(MANIFEST_SUFFIX) + r"$")
@@ -105,20 +107,6 @@ def _file_digests(step_dir: Path) -> dict[str, str]:
 
 def _manifest_path(directory: Path, step: int) -> Path:
     return directory / f"{step}{MANIFEST_SUFFIX}"
-
-
-def _write_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w") as handle:
-        handle.write(text)
-        handle.flush()
-        os.fsync(handle.fileno())
-    os.replace(tmp, path)
-    dir_fd = os.open(path.parent, os.O_RDONLY)
-    try:
-        os.fsync(dir_fd)
-    finally:
-        os.close(dir_fd)
 
 
 def _complete_steps(directory: Path) -> list[int]:
@@ -220,7 +208,7 @@ def save_checkpoint(
         "metadata_sha256": hashlib.sha256(metadata_json.encode()).hexdigest(),
         "files": _file_digests(directory / str(step)),
     }
-    _write_atomic(_manifest_path(directory, step), json.dumps(manifest, indent=1))
+    write_text_atomic(_manifest_path(directory, step), json.dumps(manifest, indent=1))
 
     if max_to_keep is not None:
         for old_step in _complete_steps(directory)[:-max_to_keep]:
