@@ -1,5 +1,6 @@
-"""Section `continual`: wall time of one M epoch (cpu/paper sizes: 100 batches of 16 real
-segments of 32 steps, plus 16 simulated with rehearsal; H = 256, G = 5) with and without
+"""Section `continual`: wall time of one M epoch as the loop runs it, one compiled
+train-and-score call (cpu/paper sizes: 100 batches of 16 real segments of 32 steps, plus 16
+simulated with rehearsal; H = 256, G = 5; then the test loss of the three tasks) with and without
 rehearsal, and of R = 3 replications (both conditions each) run member by member in sequence
 vs one vmapped group per condition.
 Synthetic latents: the cost does not depend on what the latents hold."""
@@ -7,7 +8,6 @@ Synthetic latents: the cost does not depend on what the latents hold."""
 from __future__ import annotations
 
 import dataclasses
-import tempfile
 
 import jax
 import jax.numpy as jnp
@@ -15,8 +15,11 @@ import numpy as np
 
 from bench.common import time_call
 from wmjax.config import preset
-from wmjax.continual import ContinualRunner, Member, Position, _slim, _stack, real_epoch_batches
+from wmjax.continual import build_loop_programs, initial_state, pseudo_samples
+from wmjax.continual.core import member_slice, slim, stack_members
+from wmjax.continual.segments import fixed_test_segments, real_epoch_batches
 from wmjax.latents import Latents
+from wmjax.schedule import CONDITIONS, Member, Position
 
 REPLICATIONS = 3
 
@@ -41,43 +44,45 @@ def run(report) -> None:
     )
     rng = np.random.default_rng(0)
     latents = {t: _latents(rng) for t in config.tasks}
-    with tempfile.TemporaryDirectory() as out:
-        runner = ContinualRunner(config, latents, latents, out, progress=False, log=lambda _: None)
-        members = [
-            Member(r, c)
-            for r in range(REPLICATIONS)
-            for c in ("with_rehearsal", "without_rehearsal")
+    programs = build_loop_programs(config)
+    members = [Member(r, c) for r in range(REPLICATIONS) for c in CONDITIONS]
+    state = initial_state(programs, members)
+    pool = slim(pseudo_samples(programs, member_slice(state.snapshot, 0), 0, 1))
+    pos = Position(1, 0, config.tasks[0])
+    mdn = config.mdn
+    real = real_epoch_batches(
+        latents[pos.task],
+        seed=0,
+        replication=0,
+        position=pos,
+        n_steps=mdn.batches_per_epoch,
+        batch_size=config.rehearsal.real_per_batch,
+        seq_len=mdn.seq_len,
+    )
+    test_segments = stack_members(
+        [
+            fixed_test_segments(latents[t], mdn.eval_segments, mdn.seq_len, mdn.eval_seed + j)
+            for j, t in enumerate(config.tasks)
         ]
-        state = runner._initial_state(members)
-        pool = _slim(runner.pseudo_samples(jax.tree.map(lambda x: x[0], state.snapshot), 0, 1))
-        pos = Position(1, 0, config.tasks[0])
-        mdn = config.mdn
-        real = real_epoch_batches(
-            latents[pos.task],
-            seed=0,
-            replication=0,
-            position=pos,
-            n_steps=mdn.batches_per_epoch,
-            batch_size=config.rehearsal.real_per_batch,
-            seq_len=mdn.seq_len,
+    )
+
+    def epoch_of(n_members: int, with_sim: bool):
+        args = (
+            jax.tree.map(lambda x: x[:n_members], state.train),
+            stack_members([real] * n_members),
+            stack_members([pool] * n_members) if with_sim else None,
+            jnp.full((n_members,), float(with_sim)),
+            jnp.stack([jax.random.PRNGKey(i) for i in range(n_members)]),
+            jnp.ones((n_members,), bool),
+            test_segments,
         )
+        fn = programs.train_and_score[with_sim]
+        return lambda: jax.block_until_ready(fn(*args))
 
-        def epoch_of(n_members: int, with_sim: bool):
-            sub = jax.tree.map(lambda x: x[:n_members], state.train)
-            args = (
-                sub,
-                _stack([real] * n_members),
-                _stack([pool] * n_members),
-                jnp.full((n_members,), float(with_sim)),
-                jnp.stack([jax.random.PRNGKey(i) for i in range(n_members)]),
-            )
-            fn = runner._epoch_fns[with_sim]
-            return lambda: jax.block_until_ready(fn(*args))
-
-        compile_s, with_one = time_call(epoch_of(1, True), repeats=3)
-        _, without_one = time_call(epoch_of(1, False), repeats=3)
-        _, with_group = time_call(epoch_of(REPLICATIONS, True), repeats=3)
-        _, without_group = time_call(epoch_of(REPLICATIONS, False), repeats=3)
+    compile_s, with_one = time_call(epoch_of(1, True), repeats=3)
+    _, without_one = time_call(epoch_of(1, False), repeats=3)
+    _, with_group = time_call(epoch_of(REPLICATIONS, True), repeats=3)
+    _, without_group = time_call(epoch_of(REPLICATIONS, False), repeats=3)
     sequential = REPLICATIONS * (with_one + without_one)
     vmapped = with_group + without_group
     report("compile_s", compile_s, "s")

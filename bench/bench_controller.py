@@ -32,13 +32,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from wmjax.config import A2CConfig, VAEConfig
+from wmjax.controller import make_controller_trainer, random_policy_episodes, train_controller
+from wmjax.metrics import median_reward_windows
 from wmjax.models.mdn_rnn import MDNRNN
 from wmjax.models.vae import init_vae_params
-from wmjax.train_controller import (
-    make_controller_trainer,
-    median_reward_windows,
-    random_policy_episodes,
-)
 from wmjax.train_vae import make_vae
 
 GAME = "riverraid"
@@ -60,14 +57,28 @@ def run(report) -> None:
     initial = trainer.init(jax.random.key(SEED + 2))
 
     start = time.perf_counter()
-    trainer.train_exposure(
-        initial, GAME, vae_params, mdn_params, seed=SEED, frames=WARMUP_FRAMES, progress=False
+    train_controller(
+        trainer,
+        initial,
+        GAME,
+        vae_params,
+        mdn_params,
+        seed=SEED,
+        frames=WARMUP_FRAMES,
+        progress=False,
     )
     report("warmup_s", time.perf_counter() - start, "s")
 
     start = time.perf_counter()
-    _, episodes = trainer.train_exposure(
-        initial, GAME, vae_params, mdn_params, seed=SEED, frames=LEARN_FRAMES, progress=True
+    _, episodes = train_controller(
+        trainer,
+        initial,
+        GAME,
+        vae_params,
+        mdn_params,
+        seed=SEED,
+        frames=LEARN_FRAMES,
+        progress=True,
     )
     elapsed = time.perf_counter() - start
     report("a2c_frames_per_s", LEARN_FRAMES / elapsed, "frames/s")

@@ -21,7 +21,10 @@ import jax  # noqa: E402
 jax.config.update("jax_compilation_cache_dir", _CACHE)  # in case jax was imported earlier
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 
+import numpy as np  # noqa: E402
+
 from wmjax.data import collect  # noqa: E402
+from wmjax.latents import Latents  # noqa: E402
 
 TINY = dict(seed=0, min_len=20, max_len=40, rollouts_per_shard=2, n_envs=2, progress=False)
 
@@ -33,3 +36,23 @@ def tiny_dataset(tmp_path_factory):
     for game in ("riverraid", "tutankham"):
         collect(game, 5, out, **TINY)
     return out
+
+
+def _fake_latents(rng, offset, n_rollouts=5, length=24):
+    """`n_rollouts` encoded rollouts of `length` steps whose μ cluster around `offset`."""
+    lengths = np.full(n_rollouts, length)
+    frames = int(lengths.sum())
+    return Latents(
+        mu=(rng.standard_normal((frames, 32)) * 0.3 + offset).astype(np.float16),
+        logvar=np.full((frames, 32), -3.0, np.float16),
+        actions=rng.integers(0, 6, frames).astype(np.int32),
+        rewards=rng.choice([0.0, 1.0], frames).astype(np.float32),
+        dones=np.zeros(frames, np.float32),
+        offsets=np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64),
+    )
+
+
+@pytest.fixture(scope="session")
+def fake_latents():
+    """A maker of synthetic encoded datasets: fake_latents(rng, offset, n_rollouts=5, length=24)."""
+    return _fake_latents

@@ -34,9 +34,10 @@ def test_paper_preset_has_spec_numbers():
         c.mdn.hidden_size,
         c.mdn.n_mixtures,
         c.mdn.seq_len,
-        c.mdn.batch_size,
+        c.rehearsal.real_per_batch,
+        c.rehearsal.sim_per_batch,
         c.mdn.batches_per_epoch,
-    ) == (256, 5, 32, 16, 100)
+    ) == (256, 5, 32, 16, 16, 100)
     assert (c.schedule.epochs_per_task, c.schedule.exposures_per_task, c.schedule.min_epochs) == (
         30,
         3,
@@ -54,7 +55,7 @@ def test_paper_preset_has_spec_numbers():
 def test_cpu_preset_keeps_the_paper_m_schedule():
     c = preset("cpu")
     assert (c.schedule.epochs_per_task, c.schedule.exposures_per_task) == (30, 3)
-    assert (c.mdn.batches_per_epoch, c.mdn.batch_size) == (100, 16)
+    assert (c.mdn.batches_per_epoch, c.rehearsal.real_per_batch) == (100, 16)
     assert c.replications == 3
 
 

@@ -4,8 +4,10 @@ import numpy as np
 import pytest
 from scipy import stats
 
+from wmjax.controller import EpisodeLog
 from wmjax.metrics import (
     integrate,
+    median_reward_windows,
     paired_difference,
     percent_reward_summary,
     percent_shares,
@@ -97,3 +99,23 @@ def test_percent_reward_summary_by_hand():
     # shares with: 6/8 and 2/4; the all-zero replication has no share (NaN) and is left out
     assert summary["with_rehearsal"]["mean"] == pytest.approx((0.75 + 0.5) / 2)
     assert summary["paired_diff"]["mean"] == pytest.approx(((0.75 - 0.25) + 0.0) / 2)
+
+
+def test_median_reward_windows_on_a_hand_made_log() -> None:
+    log = EpisodeLog(
+        frame=np.array([10, 30, 100, 101, 150, 350]),
+        raw_score=np.array([100.0, 300.0, 200.0, 50.0, 70.0, 900.0]),
+        clipped_return=np.array([1.0, 3.0, 2.0, 5.0, 7.0, 9.0]),
+        length=np.array([10, 20, 70, 80, 40, 200]),
+    )
+    windows = median_reward_windows(log, 100, total_frames=400)
+    np.testing.assert_array_equal(windows.end_frame, [100, 200, 300, 400])
+    np.testing.assert_array_equal(windows.n_episodes, [3, 2, 0, 1])
+    np.testing.assert_allclose(windows.median_raw_score, [200.0, 60.0, np.nan, 900.0])
+    np.testing.assert_allclose(windows.median_clipped_return, [2.0, 6.0, np.nan, 9.0])
+    # default: windows up to the last episode; an empty log has no windows
+    assert len(median_reward_windows(log, 100).end_frame) == 4
+    empty = EpisodeLog(*(np.zeros(0, dtype) for dtype in (np.int64, float, float, np.int64)))
+    assert median_reward_windows(empty, 100).end_frame.shape == (0,)
+    with pytest.raises(ValueError):
+        median_reward_windows(log, 0)

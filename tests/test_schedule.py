@@ -1,9 +1,18 @@
+import dataclasses
 from collections import Counter
 
 import pytest
 
-from wmjax.config import ConfigError
-from wmjax.schedule import default_first, exposure_spans, make_schedule
+from wmjax.config import ConfigError, preset
+from wmjax.schedule import (
+    Position,
+    default_first,
+    exposure_spans,
+    make_schedule,
+    member_groups,
+    position,
+    schedules_for,
+)
 
 TASKS = ("riverraid", "tutankham", "crazy_climber")
 
@@ -52,3 +61,22 @@ def test_invalid_combination_is_a_config_error():
 def test_spans():
     spans = exposure_spans([("a", 3), ("b", 2), ("a", 4)])
     assert spans == [("a", 0, 3), ("b", 3, 5), ("a", 5, 9)]
+
+
+def test_position_and_member_groups():
+    config = preset("smoke")
+    schedule = schedules_for(config)[0]
+    assert position(schedule, 0) == Position(0, 0, schedule[0].task)
+    last = sum(e.epochs for e in schedule) - 1
+    assert position(schedule, last) == Position(
+        len(schedule) - 1, schedule[-1].epochs - 1, schedule[-1].task
+    )
+    with pytest.raises(IndexError):
+        position(schedule, last + 1)
+    assert len(member_groups(config)) == 2 * config.replications
+    vmapped = member_groups(dataclasses.replace(config, vmap_replications=True))
+    assert [{m.condition for m in group} for group in vmapped] == [
+        {"with_rehearsal"},
+        {"without_rehearsal"},
+    ]
+    assert all(len(group) == config.replications for group in vmapped)

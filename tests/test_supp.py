@@ -9,7 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from wmjax.config import ALL_GAMES, SUPP1_GAMES, preset
+from wmjax.config import ALL_GAMES, SUPP1_GAMES
+from wmjax.run import load_experiment
 
 
 def run_cli(experiment: str, out: Path, data: Path) -> subprocess.CompletedProcess:
@@ -39,7 +40,7 @@ def _report_figures_exist(out: Path) -> str:
 
 def test_supp1_outputs(runs):
     out = runs / "supp1"
-    config = preset("smoke", "supp1")
+    config = load_experiment("supp1").config("smoke")
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["tasks"] == list(SUPP1_GAMES)
     (rep,) = metrics["replications"]
@@ -71,7 +72,7 @@ def test_supp1_outputs(runs):
 
 def test_supp2_outputs(runs):
     out = runs / "supp2"
-    config = preset("smoke", "supp2")
+    config = load_experiment("supp2").config("smoke")
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["tasks"] == list(ALL_GAMES)
     assert len(metrics["replications"]) == config.replications

@@ -3,7 +3,7 @@
 Instead of the stored random-policy rollouts, an exposure after the first trains M on fresh
 rollouts of its task played by the frozen agent M*/C* (as Kaiser et al. 2019 collect with their
 current policy): every step, V encodes the frame, M*'s LSTM updates h (reset at episode starts)
-and C* samples the action (`wmjax.train_controller.make_act_fn`). Rollouts follow SPEC §1's
+and C* samples the action (`wmjax.controller.make_act_fn`). Rollouts follow SPEC §1's
 rules: at most `max_len` steps (then truncated, last done 0), rollouts shorter than `min_len`
 are dropped and another is played. Each kept rollout is encoded by V at once (μ, log σ² as
 float16), so memory holds latents, not frames.
@@ -19,6 +19,7 @@ from typing import Any
 import jax
 import numpy as np
 
+from wmjax.controller import ActorCarry, env_seeds
 from wmjax.data import DatasetError, Rollout
 from wmjax.envs import VectorAtari
 from wmjax.latents import Latents, from_rollouts
@@ -43,8 +44,6 @@ def collect_agent_latents(
     (`trainer` from `make_controller_trainer`, its jitted `act`), encoded by `encode` (frames
     (T, 64, 64, 3) uint8 -> (μ, log σ²), e.g. a partial of `wmjax.train_vae.encode_dataset`).
     Rollouts are kept in the order they end."""
-    from wmjax.train_controller import ActorCarry, env_seeds
-
     carry = ActorCarry(zero_carry((n_envs,), trainer.mdn_model.hidden_size), jax.random.key(seed))
     kept: list[Rollout] = []
     encoded: list[tuple[np.ndarray, np.ndarray]] = []

@@ -15,7 +15,7 @@ from typing import TypeVar
 
 import tyro
 
-from wmjax.config import EXPERIMENTS, PRESETS, ConfigError, ExperimentConfig, preset
+from wmjax.config import PRESETS, ConfigError, ExperimentConfig, preset
 
 T = TypeVar("T")
 
@@ -76,28 +76,38 @@ def parse(
     raise AssertionError("unreachable")
 
 
-def _peek(argv: Sequence[str], flag: str, default: str, allowed: Sequence[str]) -> str:
-    """The value of `--flag` in argv (or `default`), validated before tyro sees the rest."""
+def peek(argv: Sequence[str], flag: str, default: str, allowed: Sequence[str] | None = None) -> str:
+    """The value of `--flag` in argv (or `default`), validated against `allowed` (when given)
+    before tyro sees the rest."""
     value = default
     for i, arg in enumerate(argv):
         if arg == f"--{flag}" and i + 1 < len(argv):
             value = argv[i + 1]
         elif arg.startswith(f"--{flag}="):
             value = arg.split("=", 1)[1]
-    if value not in allowed:
+    if allowed is not None and value not in allowed:
         fail(f"{flag}={value!r} is invalid: allowed {' | '.join(allowed)}")
     return value
 
 
-def parse_experiment(argv: Sequence[str], *, prog: str = "python -m wmjax.run") -> ExperimentConfig:
-    """The run's config: the values of --preset for --experiment, then every other flag
-    overriding one field (nested fields as --vae.batch-size 64)."""
-    name = _peek(argv, "preset", "cpu", PRESETS)
-    experiment = _peek(argv, "experiment", "main", EXPERIMENTS)
+def preset_name(argv: Sequence[str]) -> str:
+    """The `--preset` of argv (default cpu), validated."""
+    return peek(argv, "preset", "cpu", PRESETS)
+
+
+def parse_experiment(
+    argv: Sequence[str],
+    *,
+    default: ExperimentConfig | None = None,
+    prog: str = "python -m wmjax.run",
+) -> ExperimentConfig:
+    """The run's config: `default` (the experiment's config of the --preset; by default the
+    main experiment's `preset(--preset)`), then every other flag overriding one field (nested
+    fields as --vae.batch-size 64)."""
     return parse(
         ExperimentConfig,
         argv,
-        default=preset(name, experiment),
+        default=preset(preset_name(argv)) if default is None else default,
         prog=prog,
         description="Run a wmjax experiment (presets: smoke | cpu | paper).",
     )

@@ -2,7 +2,8 @@
 
 Every number of SPEC.md is a field default of the `paper` preset; every SPEC [decision] is a field.
 Derived sizes are properties, never mutations. `preset(name)` returns a complete
-`ExperimentConfig`; the CLI (`wmjax.cli`) overrides any field of it from the command line.
+`ExperimentConfig` of the main experiment; an experiment definition (`experiments/*.py`) starts
+from it and changes what makes it that experiment; the CLI (`wmjax.cli`) overrides any field.
 
 Presets:
 - `smoke`: CI-sized, seconds to a minute, tiny data and networks; shows the plumbing works.
@@ -29,7 +30,6 @@ ALL_GAMES: tuple[str, ...] = SUPP1_GAMES + (
     "qbert",
 )
 PRESETS: tuple[str, ...] = ("smoke", "cpu", "paper")
-EXPERIMENTS: tuple[str, ...] = ("main", "supp1", "supp2")
 
 
 class ConfigError(ValueError):
@@ -205,9 +205,8 @@ class MDNConfig:
     n_mixtures: int = 5
     """G: Gaussian mixtures per latent dim [decision]."""
     seq_len: int = 32
-    """Steps per training segment (h = 0 at its start)."""
-    batch_size: int = 16
-    """Real segments per M training batch."""
+    """Steps per training segment (h = 0 at its start); a batch holds
+    `rehearsal.real_per_batch` real segments (and `rehearsal.sim_per_batch` simulated ones)."""
     batches_per_epoch: int = 100
     """M training batches per epoch."""
     learning_rate: float = 1e-3
@@ -223,7 +222,6 @@ class MDNConfig:
         _check(self.hidden_size >= 1, "mdn.hidden_size", "an integer >= 1", self.hidden_size)
         _check(self.n_mixtures >= 1, "mdn.n_mixtures", "an integer >= 1", self.n_mixtures)
         _check(self.seq_len >= 2, "mdn.seq_len", "an integer >= 2", self.seq_len)
-        _check(self.batch_size >= 1, "mdn.batch_size", "an integer >= 1", self.batch_size)
         _check(
             self.batches_per_epoch >= 1,
             "mdn.batches_per_epoch",
@@ -456,8 +454,9 @@ class ExperimentConfig:
 
     preset: Literal["smoke", "cpu", "paper"] = "cpu"
     """The preset these values started from (recorded in the run directory)."""
-    experiment: Literal["main", "supp1", "supp2"] = "main"
-    """The paper's main experiment, or supplementary experiment 1 or 2 (SPEC §8)."""
+    experiment: str = "main"
+    """The experiment definition this run follows: a file of `experiments/` (main | supp1 |
+    supp2: the paper's main experiment and supplements 1 and 2) or a path to one."""
     seed: int = 0
     """Master seed: data, V, schedules and every replication derive from it."""
     out: str = "runs/cpu"
@@ -484,7 +483,7 @@ class ExperimentConfig:
     def __post_init__(self) -> None:
         _check(self.preset in PRESETS, "preset", " | ".join(PRESETS), self.preset)
         _check(
-            self.experiment in EXPERIMENTS, "experiment", " | ".join(EXPERIMENTS), self.experiment
+            bool(self.experiment), "experiment", "a name in experiments/ or a path", self.experiment
         )
         _check(self.seed >= 0, "seed", "an integer >= 0", self.seed)
         _check(bool(self.out), "out", "a non-empty path", self.out)
@@ -521,44 +520,8 @@ def _replace(config, **changes):
     return dataclasses.replace(config, **changes)
 
 
-def preset(name: str, experiment: str = "main") -> ExperimentConfig:
-    """The complete config of preset `name` (smoke | cpu | paper) for `experiment` (main |
-    supp1 | supp2). A supplement starts from the main experiment's preset of the same name and
-    changes what SPEC §8 changes: V on 13 games, M only (no C), the supplement's schedule with
-    early stopping (patience 5) and its own run directory."""
-    _check(experiment in EXPERIMENTS, "experiment", " | ".join(EXPERIMENTS), experiment)
-    base = _main_preset(name)
-    if experiment == "main":
-        return base
-    small = name == "smoke"
-    tasks = SUPP1_GAMES if experiment == "supp1" else ALL_GAMES
-    schedule = _replace(
-        base.schedule,
-        exposures_per_task=1 if experiment == "supp1" else 2,
-        min_epochs=1 if small else 3,
-        order="given" if experiment == "supp1" else "shuffled",
-        early_stopping=1 if small else 5,
-    )
-    replications = {"supp1": 1, "supp2": {"smoke": 1, "cpu": 2, "paper": 10}[name]}[experiment]
-    analysis = base.analysis
-    if name == "cpu":
-        analysis = _replace(analysis, samples_per_task=2_000, pseudo_samples=5_000, umap_points=500)
-    if small:
-        analysis = _replace(analysis, samples_per_task=60, pseudo_samples=100, umap_points=50)
-    return _replace(
-        base,
-        experiment=experiment,
-        out=f"runs/{name}_{experiment}",
-        tasks=tasks,
-        vae_games=ALL_GAMES,
-        replications=replications,
-        a2c=_replace(base.a2c, enabled=False),
-        schedule=schedule,
-        analysis=analysis,
-    )
-
-
-def _main_preset(name: str) -> ExperimentConfig:
+def preset(name: str) -> ExperimentConfig:
+    """The complete config of preset `name` (smoke | cpu | paper) of the main experiment."""
     if name == "paper":
         return ExperimentConfig(preset="paper", out="runs/paper", data_dir="data/paper")
     if name == "cpu":
@@ -618,7 +581,6 @@ def _main_preset(name: str) -> ExperimentConfig:
                 hidden_size=32,
                 n_mixtures=2,
                 seq_len=8,
-                batch_size=4,
                 batches_per_epoch=2,
                 eval_segments=8,
             ),

@@ -47,9 +47,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from wmjax.batches import EXACT_LOGVAR, MDNBatch
 from wmjax.losses import clamp_log_sigma
 from wmjax.models.mdn_rnn import MDNRNN, MDNOutputs, zero_carry
-from wmjax.train_mdn import EXACT_LOGVAR, MDNBatch
 
 
 @flax.struct.dataclass
@@ -140,13 +140,13 @@ def random_policy_action(
     return jnp.where(u_repeat < 0.5, previous_action, fresh)
 
 
-def make_generator(
+def make_generate_fn(
     mdn_model: MDNRNN, controller_model: Any | None = None
 ) -> Callable[..., Rollouts]:
-    """Build `generate(snapshot, key, n_rollouts, length, *, temperature=1.0) -> Rollouts`, one
-    jitted function (n_rollouts and length static, temperature traced) for this M (and C)
-    architecture. Without `controller_model`, or for a snapshot whose controller_params is
-    None, actions follow the random data policy."""
+    """The pure generator `generate(snapshot, key, n_rollouts, length, *, temperature=1.0) ->
+    Rollouts` (not jitted: `make_generator` jits it; the continual loop vmaps it over members
+    first). Without `controller_model`, or for a snapshot whose controller_params is None,
+    actions follow the random data policy."""
     n_actions = mdn_model.n_actions
     latent_dim = mdn_model.latent_dim
 
@@ -198,7 +198,18 @@ def make_generator(
 
         return jax.vmap(rollout)(jax.random.split(key, n_rollouts))
 
-    compiled = jax.jit(generate, static_argnames=("n_rollouts", "length"))
+    return generate
+
+
+def make_generator(
+    mdn_model: MDNRNN, controller_model: Any | None = None
+) -> Callable[..., Rollouts]:
+    """Build `generate(snapshot, key, n_rollouts, length, *, temperature=1.0) -> Rollouts`, one
+    jitted function (n_rollouts and length static, temperature traced) for this M (and C)
+    architecture (`make_generate_fn`)."""
+    compiled = jax.jit(
+        make_generate_fn(mdn_model, controller_model), static_argnames=("n_rollouts", "length")
+    )
 
     def generate_rollouts(
         snapshot: Snapshot,

@@ -7,7 +7,8 @@ import os
 from collections.abc import Sequence
 from pathlib import Path
 
-from wmjax.metrics import CONDITIONS, percent_reward_summary, percent_summary
+from wmjax.metrics import percent_reward_summary, percent_summary
+from wmjax.schedule import CONDITIONS
 
 
 def build_metrics(

@@ -1,27 +1,68 @@
-"""The one command of wmjax: `python -m wmjax.run --preset {smoke,cpu,paper} --seed S --out DIR`,
-with `--experiment {main,supp1,supp2}` for the paper's main experiment or a supplement.
+"""The one command of wmjax: `python -m wmjax.run --experiment {main,supp1,supp2}
+--preset {smoke,cpu,paper} --seed S --out DIR`.
 
-Runs every stage of the chosen experiment in order (collect, V, encode, the continual loop,
-metrics, figures, report), skipping what the run directory or the dataset already holds, so the
-same command resumes a killed run. Any config field can be overridden (`--help` lists them).
+An experiment is a Python file of `experiments/` (or any path to one) that defines
+`config(preset_name) -> ExperimentConfig` (what makes it that experiment) and
+`run(config, *, log, progress) -> metrics` (its stages, analysis and figures); this entry loads
+it by path, builds the config from its preset with every other flag overriding one field
+(`--help` lists them), and runs it. Each stage skips what the run directory or the dataset
+already holds, so the same command resumes a killed run.
 """
 
 from __future__ import annotations
 
+import importlib.util
 import sys
+from pathlib import Path
+from types import ModuleType
 
-from wmjax.cli import fail, parse_experiment
+from wmjax.analysis import MissingAnalysisDeps
+from wmjax.cli import fail, parse_experiment, peek, preset_name
 from wmjax.config import ConfigError
 from wmjax.data import DatasetError
 
+EXPERIMENTS_DIR = Path(__file__).resolve().parent.parent / "experiments"
+"""The paper's experiment definitions (main, supp1, supp2), beside the package."""
+
+
+def experiment_path(name: str) -> Path:
+    """The file of experiment `name`: `experiments/<name>.py`, or `name` itself if it is a path
+    to a .py file; a ConfigError naming the known experiments otherwise."""
+    if name.endswith(".py"):
+        path = Path(name)
+    else:
+        path = EXPERIMENTS_DIR / f"{name}.py"
+    if not path.is_file():
+        known = sorted(p.stem for p in EXPERIMENTS_DIR.glob("*.py") if not p.stem.startswith("_"))
+        raise ConfigError(
+            f"experiment={name!r} is invalid: allowed {' | '.join(known)} (files in "
+            f"{EXPERIMENTS_DIR}) or a path to an experiment .py file"
+        )
+    return path
+
+
+def load_experiment(name: str) -> ModuleType:
+    """Load the experiment definition `name` (see `experiment_path`) as a module."""
+    path = experiment_path(name)
+    spec = importlib.util.spec_from_file_location(f"wmjax_experiment_{path.stem}", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    for hook in ("config", "run"):
+        if not callable(getattr(module, hook, None)):
+            raise ConfigError(f"experiment={name!r} is invalid: {path} defines no {hook}()")
+    return module
+
 
 def main(argv: list[str] | None = None) -> int:
-    config = parse_experiment(sys.argv[1:] if argv is None else argv)
-    from wmjax.analysis import MissingAnalysisDeps
-    from wmjax.pipeline import run_main
-
+    argv = list(sys.argv[1:] if argv is None else argv)
+    preset = preset_name(argv)
     try:
-        run_main(config)
+        experiment = load_experiment(peek(argv, "experiment", "main"))
+    except ConfigError as error:
+        fail(str(error))
+    config = parse_experiment(argv, default=experiment.config(preset))
+    try:
+        experiment.run(config)
     except (ConfigError, MissingAnalysisDeps) as error:
         fail(str(error))
     except DatasetError as error:

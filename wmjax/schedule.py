@@ -1,20 +1,29 @@
-"""The task-exposure schedule of the continual experiment (SPEC §6).
+"""The task-exposure schedule of the continual experiment (SPEC §6), and who follows it.
 
 Each task gets `epochs_per_task` M-epochs split into `exposures_per_task` exposures: exposure k
 (of the n the task has left) lasts a uniform integer in [min_epochs, floor(epochs_left / n)],
 the last one takes the rest. All exposures are shuffled, except the first, which is the same task
 and duration for every seed of a run.
+
+A *member* is one (replication, condition) pair; every replication has its own schedule
+(`schedules_for`), shared by its two paired conditions. `position` says where a global epoch
+falls in a schedule.
 """
 
 from __future__ import annotations
 
 import zlib
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
 
-from wmjax.config import ConfigError
+from wmjax.config import ConfigError, ExperimentConfig
+from wmjax.rng import replication_seed
+
+CONDITIONS = ("with_rehearsal", "without_rehearsal")
+"""The paired conditions of every replication."""
 
 
 class Exposure(NamedTuple):
@@ -134,3 +143,66 @@ def exposure_spans(schedule: Sequence[Exposure]) -> list[tuple[str, int, int]]:
         spans.append((task, start, start + epochs))
         start += epochs
     return spans
+
+
+class Position(NamedTuple):
+    """Where a global epoch falls in a schedule."""
+
+    exposure: int
+    epoch_in_exposure: int
+    task: str
+
+
+def position(schedule: Sequence[Exposure], epoch: int) -> Position:
+    """The exposure, the epoch within it and the task of global epoch `epoch` (from 0)."""
+    start = 0
+    for index, (task, epochs) in enumerate(schedule):
+        if epoch < start + epochs:
+            return Position(index, epoch - start, task)
+        start += epochs
+    raise IndexError(f"epoch {epoch} is past the schedule's {start} epochs")
+
+
+def schedules_for(config: ExperimentConfig) -> list[list[Exposure]]:
+    """Every replication's exposure order; the first exposure is shared by all of them."""
+    sizes = dict(
+        epochs_per_task=config.schedule.epochs_per_task,
+        exposures_per_task=config.schedule.exposures_per_task,
+        min_epochs=config.schedule.min_epochs,
+    )
+    if config.schedule.order == "given":
+        return [
+            given_schedule(config.tasks, seed=replication_seed(config.seed, r), **sizes)
+            for r in range(config.replications)
+        ]
+    first = default_first(config.tasks, **sizes)
+    return [
+        make_schedule(config.tasks, seed=replication_seed(config.seed, r), first=first, **sizes)
+        for r in range(config.replications)
+    ]
+
+
+@dataclass(frozen=True)
+class Member:
+    """One (replication, condition) of the experiment."""
+
+    replication: int
+    condition: str
+
+    @property
+    def rehearses(self) -> bool:
+        return self.condition == "with_rehearsal"
+
+    @property
+    def name(self) -> str:
+        return f"rep{self.replication}.{self.condition}"
+
+
+def member_groups(config: ExperimentConfig) -> list[list[Member]]:
+    """Members that train together as one program over a member axis: with `vmap_replications`
+    one group per condition (all replications), else one group per member. A group never mixes
+    conditions, so the group without rehearsal trains on its real batches alone (no masked
+    simulated half to compute)."""
+    if config.vmap_replications:
+        return [[Member(r, c) for r in range(config.replications)] for c in CONDITIONS]
+    return [[Member(r, c)] for r in range(config.replications) for c in CONDITIONS]

@@ -1,8 +1,8 @@
 """The supplementary experiments' analysis and figures (SPEC §8), after the continual M loop.
 
-Both supplements run the main pipeline's stages with their own config (`preset(name, "supp1")`,
-`preset(name, "supp2")`: V on 13 games, M only, early stopping within exposures). What differs
-is read off the finished run:
+Both supplements run the main experiment's stages with their own config (`experiments/supp1.py`,
+`experiments/supp2.py`: V on 13 games, M only, early stopping within exposures). What differs
+is read off the finished run directory and the loop's programs:
 
 - Supplement 1 (replication 0, the six games in sequence): a KNN classifier fitted on V's μ of
   test frames labelled by game assigns a game to `analysis.pseudo_samples` simulated z's of every
@@ -28,8 +28,10 @@ import numpy as np
 from wmjax import analysis, plots, plots_supp
 from wmjax.checkpoint import restore_checkpoint
 from wmjax.config import ExperimentConfig
+from wmjax.continual import LoopPrograms, param_template, pseudo_samples
 from wmjax.latents import Latents, load_latents
-from wmjax.schedule import Exposure, exposure_spans
+from wmjax.rng import SUPP1_TEST_LATENTS_OFFSET, RunStream, run_rng
+from wmjax.schedule import Exposure, exposure_spans, schedules_for
 
 PAPER_SPEARMAN = {"r": -0.58, "p": 0.02}
 """Supplement 1's loss-increase correlation as the paper reports it."""
@@ -37,11 +39,10 @@ PAPER_SPEARMAN = {"r": -0.58, "p": 0.02}
 Figures = list[tuple[str, str]]
 
 
-def check_dependencies(config: ExperimentConfig) -> None:
+def check_dependencies() -> None:
     """Fail before any work when supp1's analysis libraries are missing (MissingAnalysisDeps)."""
-    if config.experiment == "supp1":
-        for module in ("sklearn.neighbors", "scipy.stats", "umap"):
-            analysis._require(module)
+    for module in ("sklearn.neighbors", "scipy.stats", "umap"):
+        analysis._require(module)
 
 
 def _sample_test_latents(
@@ -67,7 +68,7 @@ def _pseudo_z(pool: Any, n: int, rng: np.random.Generator) -> np.ndarray:
 def supp1_analysis(
     config: ExperimentConfig,
     out: Path,
-    runner: Any,
+    programs: LoopPrograms,
     metrics: dict,
     log: Callable[[str], None] = print,
 ) -> tuple[dict, Figures]:
@@ -75,15 +76,17 @@ def supp1_analysis(
     of metrics.json and the (caption, relative path) figures."""
     tasks = list(config.tasks)
     settings = config.analysis
-    schedule = runner.schedules[0]
+    schedule = schedules_for(config)[0]
     replication = metrics["replications"][0]
     figures_dir = out / "figures"
     test = {t: load_latents(out / "latents", t, "test") for t in tasks}
-    x_test, y_test = _sample_test_latents(test, tasks, settings.samples_per_task, config.seed + 3)
+    x_test, y_test = _sample_test_latents(
+        test, tasks, settings.samples_per_task, config.seed + SUPP1_TEST_LATENTS_OFFSET
+    )
     classifier = analysis.fit_knn(x_test, y_test, settings.knn_neighbors)
 
-    template = runner.param_template()
-    rng = np.random.default_rng([config.seed, 4])
+    template = param_template(programs)
+    rng = run_rng(config.seed, RunStream.SUPP1_PSEUDO_SAMPLES)
     labels: list[np.ndarray | None] = [None]
     pseudo: list[np.ndarray] = []
     for exposure in range(1, len(schedule)):
@@ -92,7 +95,7 @@ def supp1_analysis(
         )
         if restored is None:
             raise RuntimeError(f"M*'s parameters of iteration {exposure} are missing in {out}")
-        pool = runner.pseudo_samples(restored[1], 0, exposure)
+        pool = pseudo_samples(programs, restored[1], 0, exposure)
         z = _pseudo_z(pool, settings.pseudo_samples, rng)
         pseudo.append(z)
         labels.append(analysis.knn_label(classifier, z))

@@ -1,7 +1,6 @@
 """Training and evaluation of M (SPEC §3): jitted entry points built by `make_*` factories.
 
-One batch container serves real and simulated segments: `MDNBatch(mu, logvar, actions, rewards,
-dones, mask)`. The train step draws z = μ + exp(½ log σ²)·ε afresh inside the step (SPEC §2);
+One batch container serves real and simulated segments: `wmjax.batches.MDNBatch`. The train step draws z = μ + exp(½ log σ²)·ε afresh inside the step (SPEC §2);
 segments whose z is given exactly (simulated rollouts, or a fixed evaluation draw) carry
 mu = z and logvar = −inf (σ = 0), built by `exact_batch`. So one compiled step takes real-only
 batches (B = 16) and rehearsal batches (16 real + 16 simulated, B = 32) alike, one compile per
@@ -20,36 +19,14 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from wmjax.batches import MDNBatch
 from wmjax.losses import MDN_TERMS, mdn_loss, mdn_loss_sums
-
-EXACT_LOGVAR = -jnp.inf
-"""log σ² of a latent given exactly: the step's draw μ + 0·ε returns μ."""
-
-
-class MDNBatch(NamedTuple):
-    """Segments for M. mu, logvar (B, T, L) (float16 or float32); actions (B, T) int (uint8 ok);
-    rewards (B, T) clipped; dones (B, T) in [0, 1] (soft for simulated); mask (B, T) 1 = valid."""
-
-    mu: jax.Array
-    logvar: jax.Array
-    actions: jax.Array
-    rewards: jax.Array
-    dones: jax.Array
-    mask: jax.Array
 
 
 class MDNTrainState(NamedTuple):
     params: Any
     opt_state: Any
     step: jax.Array  # () int32
-
-
-def exact_batch(
-    z: jax.Array, actions: jax.Array, rewards: jax.Array, dones: jax.Array, mask: jax.Array
-) -> MDNBatch:
-    """A batch whose latents are exactly z (B, T, L): mu = z, logvar = −inf."""
-    z = jnp.asarray(z, jnp.float32)
-    return MDNBatch(z, jnp.full_like(z, EXACT_LOGVAR), actions, rewards, dones, mask)
 
 
 def _draw_z(mu: jax.Array, logvar: jax.Array, key: jax.Array) -> jax.Array:

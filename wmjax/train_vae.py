@@ -2,7 +2,8 @@
 checkpoint after every epoch (resumable), and encoding rollouts to (μ, log σ²) (SPEC §2).
 
 Compiled entry points, each made once by a factory and closed over the module and optimizer:
-`make_vae_train_step`, `make_vae_eval_step`, `make_vae_encoder`. Frames cross the jit boundary
+`make_vae_train_step`, `make_vae_eval_step`, `make_vae_encoder`; `make_vae_programs` builds
+all of them once for a run and is passed to what needs them. Frames cross the jit boundary
 as uint8 (B, 64, 64, 3) and become floats in [0, 1] inside. Shape legend: B batch, T time
 (frames of one rollout), L latent dims.
 """
@@ -10,7 +11,6 @@ as uint8 (B, 64, 64, 3) and become floats in [0, 1] inside. Shape legend: B batc
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 import time
 from collections.abc import Callable, Iterable, Iterator
@@ -21,11 +21,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-from tqdm.auto import tqdm
 
 from wmjax.checkpoint import latest_step, restore_checkpoint, save_checkpoint
 from wmjax.losses import make_vae_loss
-from wmjax.models.vae import IMAGE_SHAPE, VAE, init_vae_params
+from wmjax.models.vae import IMAGE_SHAPE, VAE, init_vae_params, to_unit_float
+from wmjax.progress import progress_bar, progress_write
 
 CHECKPOINT_SUBDIR = "vae"
 _PROGRESS_EVERY = 20  # steps between progress-bar updates (each one waits for the device)
@@ -84,13 +84,6 @@ def init_vae_train_state(
     return VAETrainState(params, opt_state, jnp.zeros((), jnp.int32), train_key)
 
 
-def _to_unit_float(images: jax.Array) -> jax.Array:
-    """uint8 frames → float32 in [0, 1]; float frames pass through."""
-    if images.dtype == jnp.uint8:
-        return images.astype(jnp.float32) / 255.0
-    return images.astype(jnp.float32)
-
-
 def mean_over_chunks(
     loss_fn: Callable, params: Any, images: jax.Array, key: jax.Array, chunks: int
 ) -> tuple[jax.Array, dict[str, jax.Array]]:
@@ -131,7 +124,7 @@ def make_vae_train_step(
     def step(state: VAETrainState, frames: jax.Array) -> tuple[VAETrainState, dict[str, jax.Array]]:
         key, sample_key = jax.random.split(state.key)
         grad_fn = jax.value_and_grad(chunked_loss, has_aux=True)
-        (loss, aux), grads = grad_fn(state.params, _to_unit_float(frames), sample_key)
+        (loss, aux), grads = grad_fn(state.params, to_unit_float(frames), sample_key)
         updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
         return VAETrainState(params, opt_state, state.step + 1, key), {"loss": loss, **aux}
@@ -151,7 +144,7 @@ def make_vae_eval_step(
         params: Any, frames: jax.Array, weights: jax.Array, key: jax.Array, index: jax.Array
     ) -> dict[str, jax.Array]:
         sample_key = jax.random.fold_in(key, index)
-        loss, aux = loss_fn(params, _to_unit_float(frames), sample_key, weights)
+        loss, aux = loss_fn(params, to_unit_float(frames), sample_key, weights)
         count = jnp.sum(weights)
         sums = {"loss": loss * count, **{name: value * count for name, value in aux.items()}}
         return {**sums, "count": count}
@@ -221,16 +214,28 @@ def _host_copy(tree: Any) -> Any:
     return jax.tree.map(np.array, jax.device_get(tree))
 
 
-@functools.lru_cache(maxsize=8)
-def _vae_functions(
-    model: VAE, learning_rate: float, kl_tolerance: float | None
-) -> tuple[optax.GradientTransformation, Callable, Callable]:
-    """(optimizer, train step, eval step), built once per process for each distinct setting."""
-    optimizer = make_vae_optimizer(learning_rate)
-    return (
+class VAEPrograms(NamedTuple):
+    """V's module, optimizer and compiled entry points for one `VAEConfig`."""
+
+    model: VAE
+    optimizer: optax.GradientTransformation
+    train_step: Callable
+    eval_step: Callable
+    encoder: Callable
+
+
+def make_vae_programs(cfg: Any) -> VAEPrograms:
+    """Build V, Adam and every jitted program of V once (pass the result to `train_vae` and
+    `encode_dataset`, so a run compiles each once)."""
+    model = make_vae(cfg)
+    optimizer = make_vae_optimizer(cfg.learning_rate)
+    kl_tolerance = kl_tolerance_of(cfg)
+    return VAEPrograms(
+        model,
         optimizer,
         make_vae_train_step(model, optimizer, kl_tolerance),
         make_vae_eval_step(model, kl_tolerance),
+        make_vae_encoder(model),
     )
 
 
@@ -242,6 +247,7 @@ def train_vae(
     test_frames: np.ndarray,
     seed: int = 0,
     progress: bool = True,
+    programs: VAEPrograms | None = None,
 ) -> VAETrainResult:
     """Train V on `frames_source` (all tasks' training frames, sampled uniformly: fully
     interleaved) with early stopping on the loss over a fixed subset of `test_frames`.
@@ -254,12 +260,12 @@ def train_vae(
     A checkpoint (train state, best parameters, history) is written to
     `workdir/vae/<epoch>` after every epoch, and a call with the same `workdir` resumes from
     the last one (an already finished run returns at once). Batch indices depend only on
-    (seed, epoch), so a resumed run sees the batches an uninterrupted run would.
+    (seed, epoch), so a resumed run sees the batches an uninterrupted run would. `programs`
+    (default: built here) come from `make_vae_programs(cfg)`.
     """
-    model = make_vae(cfg)
-    optimizer, train_step, eval_step = _vae_functions(
-        model, cfg.learning_rate, kl_tolerance_of(cfg)
-    )
+    programs = make_vae_programs(cfg) if programs is None else programs
+    model, optimizer = programs.model, programs.optimizer
+    train_step, eval_step = programs.train_step, programs.eval_step
     checkpoint_dir = Path(workdir).absolute() / CHECKPOINT_SUBDIR
     test_frames = _fixed_test_subset(test_frames, cfg.test_samples, seed)
     if len(test_frames) == 0:
@@ -295,9 +301,7 @@ def train_vae(
     while not should_stop():
         epoch += 1
         indices = _epoch_indices(num_frames, steps_per_epoch, cfg.batch_size, seed, epoch)
-        bar = tqdm(
-            total=steps_per_epoch, desc=f"V epoch {epoch}", disable=not progress, leave=False
-        )
+        bar = progress_bar(steps_per_epoch, f"V epoch {epoch}", enabled=progress, leave=False)
         train_losses = []
         for step_index, batch_indices in enumerate(indices):
             frames = np.asarray(frames_source[batch_indices])
@@ -339,7 +343,7 @@ def train_vae(
             }
         )
         if progress:
-            tqdm.write(
+            progress_write(
                 f"V epoch {epoch}: train {record['history'][-1]['train_loss']:.2f} "
                 f"test {test['loss']:.2f} (recon {test['reconstruction']:.2f}, kl {test['kl']:.2f}) "
                 f"{images_per_s:.0f} images/s"
@@ -369,7 +373,7 @@ def make_vae_encoder(model: VAE) -> Callable[[Any, jax.Array], tuple[jax.Array, 
     """`jax.jit`ted `(params, frames (B, 64, 64, 3) uint8) -> (μ, log σ²)`, each (B, L) float16."""
 
     def encode(params: Any, frames: jax.Array) -> tuple[jax.Array, jax.Array]:
-        mu, logvar = model.apply(params, _to_unit_float(frames), method=VAE.encode)
+        mu, logvar = model.apply(params, to_unit_float(frames), method=VAE.encode)
         return mu.astype(jnp.float16), logvar.astype(jnp.float16)
 
     return jax.jit(encode)

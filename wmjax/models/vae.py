@@ -167,6 +167,13 @@ def _conv_transpose(formulation: Formulation, features: int, kernel_size: int) -
     return FastConvTranspose(features, kernel_size)
 
 
+def to_unit_float(images: jax.Array) -> jax.Array:
+    """uint8 frames → float32 in [0, 1]; float frames pass through (as float32)."""
+    if images.dtype == jnp.uint8:
+        return images.astype(jnp.float32) / 255.0
+    return images.astype(jnp.float32)
+
+
 def sample_latent(key: jax.Array, mu: jax.Array, logvar: jax.Array) -> jax.Array:
     """Reparameterised draw z = μ + exp(½ log σ²)·ε, ε ~ N(0, I) from `key`; shapes (..., L)."""
     eps = jax.random.normal(key, mu.shape, mu.dtype)

@@ -1,6 +1,6 @@
-"""C: n-step returns, the A2C and distillation losses against independent references (with and
-without jit), RMSprop against PyTorch's, acting shapes and carry resets, the reward-window metric,
-and the training loop (one compile across tasks, same seed → same episodes, checkpoints)."""
+"""C's pure level (wmjax.controller.a2c) and its losses: n-step returns, the A2C and
+distillation losses against independent references (with and without jit), and the optimizer
+(RMSprop) against PyTorch's."""
 
 from __future__ import annotations
 
@@ -14,27 +14,12 @@ import optax
 import pytest
 from scipy import special
 
-from wmjax.checkpoint import restore_checkpoint, save_checkpoint
 from wmjax.config import A2CConfig
+from wmjax.controller import A2CBatch, DistillBatch, make_controller_optimizer
 from wmjax.losses import a2c_loss, controller_distillation_loss, nstep_returns
 from wmjax.models.controller import Controller
-from wmjax.models.mdn_rnn import MDNRNN, zero_carry
-from wmjax.models.vae import VAE, init_vae_params
-from wmjax.rehearsal import Rollouts
-from wmjax.train_controller import (
-    A2CBatch,
-    ActorCarry,
-    ControllerState,
-    DistillBatch,
-    EpisodeLog,
-    make_controller_optimizer,
-    make_controller_trainer,
-    make_distill_step,
-    median_reward_windows,
-)
 
 L, H, A, HIDDEN = 32, 32, 6, 32  # latent, M's LSTM, actions, C's hidden layer (tiny)
-N_ENVS = 2
 CONTROLLER = Controller(n_actions=A, hidden_size=HIDDEN)
 
 
@@ -192,21 +177,6 @@ class DistillationLossTest(chex.TestCase):
         loss_garbage, _ = self.variant(loss_fn)(params, pool._replace(teacher_logits=garbage))
         np.testing.assert_allclose(loss, loss_garbage, rtol=1e-6)
 
-    def test_distillation_toward_a_fixed_teacher_reduces_the_loss(self) -> None:
-        optimizer = optax.chain(optax.clip_by_global_norm(5.0), optax.rmsprop(1e-3, 0.99, 1e-5))
-        distill = make_distill_step(CONTROLLER, optimizer, tau=0.01, batch_rollouts=4)
-        params = _controller_params()
-        state = ControllerState(params, (), optimizer.init(params), jnp.zeros((), jnp.int32))
-        pool = _distill_pool(2)
-        loss_fn = functools.partial(controller_distillation_loss, model=CONTROLLER, tau=0.01)
-        before, _ = loss_fn(state.params, pool)
-        for phase in range(3):
-            state, metrics = distill(state, pool, jax.random.split(jax.random.key(phase), 10))
-        after, _ = loss_fn(state.params, pool)
-        chex.assert_shape(metrics["loss"], (10,))
-        assert float(after) < 0.5 * float(before), (float(before), float(after))
-        assert distill._cache_size() == 1
-
 
 # ---- optimizer ---------------------------------------------------------------------------------
 
@@ -229,159 +199,3 @@ def test_rmsprop_matches_pytorch() -> None:
         torch.nn.utils.clip_grad_norm_([torch_param], a2c.grad_clip)
         torch_optimizer.step()
     np.testing.assert_allclose(value, torch_param.detach().numpy(), rtol=1e-5, atol=1e-6)
-
-
-# ---- acting ------------------------------------------------------------------------------------
-
-
-@pytest.fixture(scope="module")
-def world():
-    """A tiny trainer (C and M with 32 units, 2 envs, 5-step rollouts) and frozen V, M params."""
-    a2c = A2CConfig(
-        hidden_size=HIDDEN,
-        n_envs=N_ENVS,
-        frames_per_exposure=300,
-        distill_every=100,
-        distill_frames=64,
-        reward_window=100,
-    )
-    vae = VAE(latent_dim=L)
-    mdn = MDNRNN(latent_dim=L, hidden_size=H, n_mixtures=2)
-    vae_params = init_vae_params(vae, jax.random.PRNGKey(0))
-    mdn_params = mdn.init(jax.random.key(1), jnp.zeros((1, 2, L)), jnp.zeros((1, 2), jnp.int32))
-    trainer = make_controller_trainer(a2c, vae, mdn, max_episode_steps=40, distill_batch_rollouts=4)
-    return trainer, vae_params, mdn_params
-
-
-def test_act_shapes_and_carry_reset(world) -> None:
-    trainer, vae_params, mdn_params = world
-    state = trainer.init(jax.random.key(0))
-    frames = np.random.default_rng(0).integers(0, 256, (N_ENVS, 64, 64, 3), dtype=np.uint8)
-    rng = np.random.default_rng(1)
-    lstm = tuple(jnp.asarray(rng.normal(size=(N_ENVS, H)), jnp.float32) for _ in range(2))
-    carry = ActorCarry(lstm, jax.random.key(2))
-    outputs, new_carry = trainer.act(
-        state.params, vae_params, mdn_params, carry, frames, np.array([True, False])
-    )
-    chex.assert_shape(outputs.actions, (N_ENVS,))
-    chex.assert_shape(outputs.logits, (N_ENVS, A))
-    chex.assert_shape(outputs.value, (N_ENVS,))
-    chex.assert_shape(outputs.z, (N_ENVS, L))
-    chex.assert_shape(outputs.h, (N_ENVS, H))
-    chex.assert_shape(new_carry.lstm, ((N_ENVS, H), (N_ENVS, H)))
-    assert outputs.actions.dtype == jnp.int32
-    assert np.all((np.asarray(outputs.actions) >= 0) & (np.asarray(outputs.actions) < A))
-    # env 0 started an episode: its h is LSTM(z, 0); env 1 kept its carry
-    fresh = ActorCarry(zero_carry((N_ENVS,), H), jax.random.key(2))
-    from_zero, _ = trainer.act(
-        state.params, vae_params, mdn_params, fresh, frames, np.array([True, True])
-    )
-    np.testing.assert_allclose(outputs.h[0], from_zero.h[0], rtol=1e-6, atol=1e-6)
-    assert not np.allclose(outputs.h[1], from_zero.h[1])
-    # z is V's posterior mean μ
-    mu, _ = trainer.vae_model.apply(vae_params, frames / 255.0, method=VAE.encode)
-    np.testing.assert_allclose(outputs.z, mu, rtol=1e-4, atol=1e-5)
-    # `policy` on act's features is act's last stage
-    again, _ = trainer.policy(state.params, outputs.z, outputs.h, carry)
-    np.testing.assert_allclose(again.logits, outputs.logits, rtol=1e-6, atol=1e-6)
-    np.testing.assert_array_equal(again.actions, outputs.actions)
-
-
-def _pseudo_samples(n: int = 6, steps: int = 8) -> Rollouts:
-    rng = np.random.default_rng(7)
-    z, h = _features(7, (n, steps))
-    return Rollouts(
-        z=z,
-        actions=rng.integers(0, A, (n, steps)).astype(np.int32),
-        rewards=np.zeros((n, steps), np.float32),
-        dones=np.zeros((n, steps), np.float32),
-        policy_logits=rng.normal(size=(n, steps, A)).astype(np.float32),
-        h=h,
-        mask=np.ones((n, steps), np.float32),
-    )
-
-
-@pytest.fixture(scope="module")
-def exposures(world):
-    """Three exposures from the same initial state: riverraid (seed 0), tutankham with
-    distillation (seed 1), riverraid (seed 0) again; with the compile counts after each."""
-    trainer, vae_params, mdn_params = world
-    initial = trainer.init(jax.random.key(0))
-    runs, caches = [], []
-    for task, seed, pseudo in (
-        ("riverraid", 0, None),
-        ("tutankham", 1, _pseudo_samples()),
-        ("riverraid", 0, None),
-    ):
-        runs.append(
-            trainer.train_exposure(
-                initial,
-                task,
-                vae_params,
-                mdn_params,
-                seed=seed,
-                pseudo_samples=pseudo,
-                progress=False,
-            )
-        )
-        caches.append(
-            {
-                name: getattr(trainer, name)._cache_size()
-                for name in ("act", "policy", "a2c_step", "distill_step")
-            }
-        )
-    return initial, runs, caches
-
-
-def test_no_recompilation_across_tasks(exposures) -> None:
-    _, runs, caches = exposures
-    assert caches[0] == {"act": 1, "policy": 1, "a2c_step": 1, "distill_step": 0}
-    assert caches[1] == {"act": 1, "policy": 1, "a2c_step": 1, "distill_step": 1}
-    assert caches[2] == caches[1]
-    state, _ = runs[1]
-    assert int(state.step) == 30  # 300 frames / (2 envs · 5 steps)
-
-
-def test_episode_log_and_determinism(exposures) -> None:
-    initial, runs, _ = exposures
-    (state_a, log_a), (state_b, log_b), (state_c, log_c) = runs
-    assert len(log_a.frame) >= 2  # episodes truncated at 40 steps
-    assert np.all(np.diff(log_a.frame) >= 0) and np.all(log_a.frame <= 300)
-    assert np.all(log_a.length <= 40) and np.all(log_a.length >= 1)
-    for field in EpisodeLog._fields:  # same seed and state: the same numbers
-        np.testing.assert_array_equal(getattr(log_a, field), getattr(log_c, field))
-    chex.assert_trees_all_equal(state_a.params, state_c.params)
-    assert not jax.tree.all(jax.tree.map(np.array_equal, state_a.params, initial.params))
-    assert isinstance(log_a.to_dict()["raw_score"], list)
-
-
-def test_controller_state_checkpoint_round_trip(exposures, tmp_path) -> None:
-    _, runs, _ = exposures
-    state, _ = runs[1]
-    save_checkpoint(tmp_path / "controller", 1, state, {"task": "tutankham"})
-    step, restored, metadata = restore_checkpoint(tmp_path / "controller", state)
-    assert step == 1 and metadata == {"task": "tutankham"}
-    chex.assert_trees_all_equal(jax.device_get(restored), jax.device_get(state))
-
-
-# ---- the reward metric -------------------------------------------------------------------------
-
-
-def test_median_reward_windows_on_a_hand_made_log() -> None:
-    log = EpisodeLog(
-        frame=np.array([10, 30, 100, 101, 150, 350]),
-        raw_score=np.array([100.0, 300.0, 200.0, 50.0, 70.0, 900.0]),
-        clipped_return=np.array([1.0, 3.0, 2.0, 5.0, 7.0, 9.0]),
-        length=np.array([10, 20, 70, 80, 40, 200]),
-    )
-    windows = median_reward_windows(log, 100, total_frames=400)
-    np.testing.assert_array_equal(windows.end_frame, [100, 200, 300, 400])
-    np.testing.assert_array_equal(windows.n_episodes, [3, 2, 0, 1])
-    np.testing.assert_allclose(windows.median_raw_score, [200.0, 60.0, np.nan, 900.0])
-    np.testing.assert_allclose(windows.median_clipped_return, [2.0, 6.0, np.nan, 9.0])
-    # default: windows up to the last episode; an empty log has no windows
-    assert len(median_reward_windows(log, 100).end_frame) == 4
-    empty = EpisodeLog(*(np.zeros(0, dtype) for dtype in (np.int64, float, float, np.int64)))
-    assert median_reward_windows(empty, 100).end_frame.shape == (0,)
-    with pytest.raises(ValueError):
-        median_reward_windows(log, 0)

@@ -1,0 +1,180 @@
+"""The loop's shell end to end on synthetic latents (M only; C's phase is tested in test_run):
+paired conditions, determinism, vmapped groups, resume after a crash, on-demand generation,
+early stopping, and that no compiled entry point retraces across exposures."""
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+import wmjax.continual.shell as shell
+from wmjax.config import ScheduleConfig, preset
+from wmjax.continual import build_loop_programs, run_continual
+from wmjax.schedule import schedules_for
+
+
+@pytest.fixture(scope="module")
+def setup(fake_latents):
+    smoke = preset("smoke")  # M only here: C's part of the loop is tested in test_run
+    config = dataclasses.replace(smoke, a2c=dataclasses.replace(smoke.a2c, enabled=False))
+    rng = np.random.default_rng(0)
+    train = {t: fake_latents(rng, i) for i, t in enumerate(config.tasks)}
+    test = {t: fake_latents(rng, i, 2) for i, t in enumerate(config.tasks)}
+    return config, train, test
+
+
+@pytest.fixture(scope="module")
+def programs_for():
+    """One builder per config for the module (the way a run shares its compiled programs)."""
+    built = {}
+
+    def get(config):
+        if config not in built:
+            built[config] = build_loop_programs(config)
+        return built[config]
+
+    return get
+
+
+@pytest.fixture(scope="module")
+def run(setup, programs_for):
+    _, train, test = setup
+
+    def run_config(config, out):
+        return run_continual(
+            programs_for(config), train, test, out, progress=False, log=lambda _: None
+        )
+
+    return run_config
+
+
+@pytest.fixture(scope="module")
+def reference(setup, run, tmp_path_factory):
+    """The uninterrupted results of the smoke config, computed once for the module."""
+    return run(setup[0], tmp_path_factory.mktemp("reference"))
+
+
+def test_paired_conditions_deterministic_and_vmapped_equal(setup, run, reference, tmp_path):
+    config = setup[0]
+    again = run(config, tmp_path / "a")
+    vmapped = run(dataclasses.replace(config, vmap_replications=True), tmp_path / "c")
+    first_epochs = schedules_for(config)[0][0].epochs
+    for rep, rep_again, rep_vmapped in zip(reference, again, vmapped, strict=True):
+        with_curve = np.array(rep["test_loss"]["with_rehearsal"])
+        without_curve = np.array(rep["test_loss"]["without_rehearsal"])
+        assert with_curve.shape == (9, 3)
+        # the first exposure never rehearses: both conditions are identical there
+        np.testing.assert_array_equal(with_curve[:first_epochs], without_curve[:first_epochs])
+        assert not np.array_equal(with_curve, without_curve)
+        assert rep == rep_again
+        np.testing.assert_allclose(
+            np.array(rep_vmapped["test_loss"]["with_rehearsal"]), with_curve, rtol=1e-4
+        )
+    log_lines = (tmp_path / "a" / "log.jsonl").read_text().splitlines()
+    assert len(log_lines) == 9 * 2 * config.replications
+    conditions = {json.loads(line)["members"][0]["condition"] for line in log_lines}
+    assert conditions == {"with_rehearsal", "without_rehearsal"}
+
+
+def crash_after_saves(monkeypatch, n):
+    """Make the shell's n-th checkpoint save raise right after writing (a kill mid-run)."""
+    real_save = shell.save_checkpoint
+    calls = {"n": 0}
+
+    def crashing_save(*args, **kwargs):
+        real_save(*args, **kwargs)
+        calls["n"] += 1
+        if calls["n"] == n:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(shell, "save_checkpoint", crashing_save)
+    return lambda: monkeypatch.setattr(shell, "save_checkpoint", real_save)
+
+
+@pytest.mark.parametrize("crash_at", [3, 8, 14])
+def test_resume_after_a_crash_repeats_exactly(
+    setup, run, reference, tmp_path, monkeypatch, crash_at
+):
+    config = setup[0]
+    out = tmp_path / "resumed"
+    restore = crash_after_saves(monkeypatch, crash_at)
+    with pytest.raises(KeyboardInterrupt):
+        run(config, out)
+    restore()
+    with open(out / "log.jsonl", "a") as handle:
+        handle.write('{"torn')  # a line cut by the kill
+    assert run(config, out) == reference
+
+
+def test_on_demand_generation_differs_and_resumes(setup, run, tmp_path, monkeypatch):
+    config = setup[0]
+    # exposures of 2 epochs, so that a fresh draw per epoch differs from the stored pool
+    two_epoch = ScheduleConfig(epochs_per_task=6, exposures_per_task=3, min_epochs=2)
+    config = dataclasses.replace(config, replications=1, schedule=two_epoch)
+    stored = run(config, tmp_path / "stored")
+    on_demand = dataclasses.replace(config.rehearsal, generation="on_demand")
+    config = dataclasses.replace(config, rehearsal=on_demand)
+    reference = run(config, tmp_path / "ref")
+    assert reference != stored  # fresh pseudo-samples every epoch change the with-rehearsal curves
+    restore = crash_after_saves(monkeypatch, 6)
+    with pytest.raises(KeyboardInterrupt):
+        run(config, tmp_path / "resumed")
+    restore()
+    assert run(config, tmp_path / "resumed") == reference
+
+
+def test_early_stopped_epochs_train_nothing(setup, run, tmp_path):
+    config = setup[0]
+    config = dataclasses.replace(
+        config,
+        replications=1,
+        mdn=dataclasses.replace(config.mdn, learning_rate=0.3),  # unstable: stops early
+        schedule=ScheduleConfig(
+            epochs_per_task=6, exposures_per_task=1, min_epochs=1, order="given", early_stopping=1
+        ),
+    )
+    (rep,) = run(config, tmp_path)
+    stopped_somewhere = False
+    start = 0
+    for exposure in rep["schedule"]:
+        j = config.tasks.index(exposure["task"])
+        for condition in ("with_rehearsal", "without_rehearsal"):
+            trained = rep["trained"][condition][start : start + exposure["epochs"]]
+            losses = np.array(rep["test_loss"][condition][start : start + exposure["epochs"]])
+            if all(trained):
+                continue
+            stopped_somewhere = True
+            first = trained.index(False)
+            assert first >= 2 and not any(trained[first:])  # stopped for the rest
+            assert losses[first - 1, j] >= losses[: first - 1, j].min()  # no decrease: patience 1
+            np.testing.assert_array_equal(
+                losses[first:], np.repeat(losses[first - 1 : first], len(losses) - first, 0)
+            )
+        start += exposure["epochs"]
+    assert stopped_somewhere, "no exposure stopped early: the test checks nothing"
+
+
+def test_entry_points_trace_once_across_exposures(setup, tmp_path, monkeypatch):
+    """Nine exposures (three per task) of both groups, killed and resumed from the checkpoint
+    on disk: every compiled entry point of the loop (epoch train-and-score, evaluation, pool
+    generation, freeze) is traced once."""
+    config, train, test = setup
+    config = dataclasses.replace(config, replications=1)
+    programs = build_loop_programs(config)
+
+    def run_once():
+        return run_continual(programs, train, test, tmp_path, progress=False, log=lambda _: None)
+
+    restore = crash_after_saves(monkeypatch, 5)
+    with pytest.raises(KeyboardInterrupt):
+        run_once()
+    restore()
+    results = run_once()
+    assert len(results[0]["schedule"]) == 9
+    counts = dict(programs.trace_counts)
+    once = ("begin_epoch", "make_pools", "train_and_score[with_sim=True]")
+    assert {name: counts.get(name) for name in once} == dict.fromkeys(once, 1)
+    # without rehearsal (and in the first exposure): one trace, whatever the group's pools
+    assert counts["train_and_score[with_sim=False]"] == 1
+    assert counts.get("score", 0) <= 1  # only traced when early stopping leaves no member

@@ -1,0 +1,43 @@
+"""The continual-learning loop (SPEC §5, §6), by level:
+
+- `plan`: what each member does in an epoch, from the schedules alone (no JAX);
+- `core`: the member-stacked group state and the compiled programs over the member axis,
+  built once per run by `build_loop_programs`;
+- `segments`: the host-side real and test segments;
+- `phases`: the exposure phases that step real emulators (C's training, agent data);
+- `shell`: restore, loop, logs, checkpoints, progress (`run_continual`);
+- `results`: the per-replication curves read back from the run directory.
+"""
+
+from wmjax.continual.core import (
+    EarlyStopping,
+    GroupState,
+    LoopPrograms,
+    build_loop_programs,
+    controller_template,
+    early_stopping_update,
+    initial_state,
+    param_template,
+    pseudo_samples,
+)
+from wmjax.continual.plan import MemberPlan, plan_epoch
+from wmjax.continual.results import collect_results, read_log, read_rewards
+from wmjax.continual.shell import run_continual
+
+__all__ = [
+    "EarlyStopping",
+    "GroupState",
+    "LoopPrograms",
+    "MemberPlan",
+    "build_loop_programs",
+    "collect_results",
+    "controller_template",
+    "early_stopping_update",
+    "initial_state",
+    "param_template",
+    "plan_epoch",
+    "pseudo_samples",
+    "read_log",
+    "read_rewards",
+    "run_continual",
+]

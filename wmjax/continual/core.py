@@ -1,0 +1,399 @@
+"""The pure core of the continual loop: a member-stacked group state and the compiled programs
+that advance it, built once per run by `build_loop_programs` (no process-wide caches).
+
+A group's state (`GroupState`) holds, with a leading member axis on every leaf, M's train state,
+M* (the snapshot frozen at the last exposure boundary), C's state and C* when the controller is
+enabled, and early stopping. Per epoch the shell (`wmjax.continual.shell`) calls, with the
+member-axis masks of the epoch's plan (`wmjax.continual.plan`):
+
+1. `begin_epoch(state, freezes, new_exposure)`: M*, C* := M, C for the members that start an
+   exposure after the first; early stopping restarts for those that start any exposure;
+2. `make_pools(M*, C*, keys, regenerates, pools)`: the members' pools of simulated rollouts,
+   regenerated from M*/C* where the plan says so (`jax.vmap` over members of the generator,
+   itself a `vmap` over rollouts of a `lax.scan` over time);
+3. `train_and_score[rehearses](train, real, pools, use_sim, keys, active, test_segments)`: one
+   epoch of M for every active member (`lax.scan` over its batches; with rehearsal a batch is
+   the real segments followed by simulated rollouts, masked out where use_sim is 0), then every
+   member's test loss on every task; or `score(params, test_segments)` when no member trains.
+
+Every selection between members is a `jnp.where` over the member axis, so each program
+compiles once for a group's shapes, whatever the exposure or epoch.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections import Counter
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from wmjax.batches import MDNBatch
+from wmjax.config import ExperimentConfig
+from wmjax.continual.plan import MemberPlan
+from wmjax.controller import ControllerTrainer, make_controller_trainer
+from wmjax.models.mdn_rnn import MDNRNN
+from wmjax.rehearsal import (
+    Rollouts,
+    Snapshot,
+    make_generate_fn,
+    make_generator,
+    make_rehearsal_batch,
+)
+from wmjax.rng import EpochStream, ReplicationStream, epoch_key, replication_seed
+from wmjax.schedule import Member
+from wmjax.train_mdn import (
+    MDNTrainState,
+    init_mdn_state,
+    make_mdn_evaluator,
+    make_mdn_optimizer,
+    make_mdn_train_step,
+)
+from wmjax.train_vae import VAEPrograms, make_vae_programs
+
+
+class EarlyStopping(NamedTuple):
+    """Early stopping within an exposure (`schedule.early_stopping`), per member."""
+
+    best: Any  # best test loss of the exposure's task so far in the exposure
+    bad_epochs: Any  # epochs in a row without a decrease below `best`
+    stopped: Any  # the exposure has stopped: its remaining epochs train nothing
+
+    @staticmethod
+    def fresh(n: int | None = None) -> EarlyStopping:
+        shape = () if n is None else (n,)
+        return EarlyStopping(
+            jnp.full(shape, jnp.inf, jnp.float32),
+            jnp.zeros(shape, jnp.int32),
+            jnp.zeros(shape, bool),
+        )
+
+
+def early_stopping_update(
+    state: EarlyStopping, loss: np.ndarray, active: np.ndarray, patience: int
+) -> EarlyStopping:
+    """After an epoch of the `active` members with test loss `loss` (of each member's current
+    task): a decrease below the best resets the count, anything else adds one; at `patience`
+    epochs in a row without a decrease the exposure stops. Inactive members are unchanged."""
+    best, bad = np.asarray(state.best), np.asarray(state.bad_epochs)
+    improved = loss < best
+    new_best = np.where(active & improved, loss, best).astype(np.float32)
+    new_bad = np.where(active, np.where(improved, 0, bad + 1), bad).astype(np.int32)
+    stopped = np.asarray(state.stopped) | (active & (new_bad >= patience))
+    return EarlyStopping(jnp.asarray(new_best), jnp.asarray(new_bad), jnp.asarray(stopped))
+
+
+class GroupState(NamedTuple):
+    """A group's checkpointed state; every leaf has a leading member axis."""
+
+    train: MDNTrainState
+    snapshot: Any  # M* parameters: the frozen copy from the last exposure boundary
+    controller: Any = None  # C's ControllerState (None without the controller)
+    controller_snapshot: Any = None  # C* parameters, frozen with M*
+    stopping: Any = None  # EarlyStopping of every member
+
+
+# ---- member-axis helpers -------------------------------------------------------------------
+
+
+def stack_members(trees: Sequence[Any]) -> Any:
+    """One pytree with a leading member axis from one pytree per member."""
+    return jax.tree.map(lambda *xs: jnp.stack(xs), *trees)
+
+
+def member_slice(stacked: Any, index: int) -> Any:
+    """Member `index` of a member-stacked pytree."""
+    return jax.tree.map(lambda s: s[index], stacked)
+
+
+def set_member(stacked: Any, index: int, tree: Any) -> Any:
+    """`stacked` with member `index` replaced by `tree` (host-side phases only)."""
+    return jax.tree.map(lambda s, x: s.at[index].set(x), stacked, tree)
+
+
+def select_members(mask: jax.Array, new: Any, old: Any) -> Any:
+    """Per member, `new` where `mask` (bool, (members,)) else `old`: a `jnp.where` per leaf."""
+
+    def pick(a: jax.Array, b: jax.Array) -> jax.Array:
+        return jnp.where(mask.reshape((-1,) + (1,) * (a.ndim - 1)), a, b)
+
+    return jax.tree.map(pick, new, old)
+
+
+def slim(rollouts: Rollouts) -> Rollouts:
+    """The fields M's rehearsal batches use (h and π are for C's distillation)."""
+    n, t = rollouts.actions.shape[-2:]
+    empty = jnp.zeros((*rollouts.actions.shape[:-2], n, t, 0), jnp.float32)
+    return rollouts._replace(h=empty, policy_logits=empty)
+
+
+# ---- the compiled programs -----------------------------------------------------------------
+
+
+@dataclass(frozen=True, eq=False)
+class LoopPrograms:
+    """Every module and compiled program of the continual loop for one config; built once by
+    `build_loop_programs` and passed to the shell, the figures, the analysis and the bench."""
+
+    config: ExperimentConfig
+    model: MDNRNN
+    optimizer: Any
+    controller: ControllerTrainer | None  # C's trainer (None without the controller)
+    vae_encoder: Callable | None  # V's jitted encoder, for data_mode 'agent'
+    vae_model: Any
+    generate: Callable[..., Rollouts]  # one snapshot's pool (figures, analysis, C's phase)
+    begin_epoch: Callable[[GroupState, jax.Array, jax.Array], GroupState]
+    make_pools: Callable[..., Rollouts]
+    train_and_score: dict[bool, Callable]  # keyed by: does any member rehearse this epoch
+    score: Callable[[Any, MDNBatch], dict]
+    trace_counts: Counter  # traces of each compiled entry point so far (a retrace shows here)
+
+
+def build_loop_programs(
+    config: ExperimentConfig, *, vae: VAEPrograms | None = None
+) -> LoopPrograms:
+    """Build M, its optimizer, C's trainer (when `a2c.enabled`) and every jitted program of the
+    loop once; `vae` (V's programs, built here by default) gives C and the agent data V. Each
+    compiled entry point counts its traces in `trace_counts` (the tests' check that nothing
+    retraces across exposures, epochs or a resume)."""
+    mdn, rehearsal = config.mdn, config.rehearsal
+    model = MDNRNN(
+        latent_dim=config.vae.latent_dim, hidden_size=mdn.hidden_size, n_mixtures=mdn.n_mixtures
+    )
+    optimizer = make_mdn_optimizer(mdn.learning_rate, mdn.grad_clip)
+    vae = make_vae_programs(config.vae) if vae is None else vae
+    controller = (
+        make_controller_trainer(config.a2c, vae.model, model, env_config=config.env)
+        if config.a2c.enabled
+        else None
+    )
+    controller_model = None if controller is None else controller.controller_model
+
+    trace_counts: Counter = Counter()
+
+    def traced(name: str, fn: Callable) -> Callable:
+        """`fn`, jitted, counting in `trace_counts[name]` each time JAX traces it."""
+
+        @functools.wraps(fn)
+        def counted(*args):
+            trace_counts[name] += 1
+            return fn(*args)
+
+        return jax.jit(counted)
+
+    generate_fn = make_generate_fn(model, controller_model)
+
+    def make_pools(
+        mdn_params: Any, controller_params: Any, keys: jax.Array, regenerates: jax.Array, pools
+    ) -> Rollouts:
+        temperature = jnp.asarray(rehearsal.temperature, jnp.float32)
+
+        def one(params: Any, c_params: Any, key: jax.Array) -> Rollouts:
+            snapshot = Snapshot(params, c_params)
+            return slim(
+                generate_fn(
+                    snapshot, key, rehearsal.n_rollouts, rehearsal.length, temperature=temperature
+                )
+            )
+
+        fresh = jax.vmap(one)(mdn_params, controller_params, keys)
+        return select_members(regenerates, fresh, pools)
+
+    evaluate = make_mdn_evaluator(model, chunk_size=min(128, mdn.eval_segments))
+
+    def score(params: Any, segments: MDNBatch) -> dict:
+        per_member = lambda p: jax.vmap(lambda seg: evaluate(p, seg))(segments)  # noqa: E731
+        return jax.vmap(per_member)(params)
+
+    epochs = {
+        with_sim: _make_member_epoch(
+            model, optimizer, rehearsal.real_per_batch, rehearsal.sim_per_batch, with_sim
+        )
+        for with_sim in (True, False)
+    }
+
+    def make_train_and_score(member_epoch: Callable) -> Callable:
+        def train_and_score(train, real, pools, use_sim, keys, active, segments):
+            in_axes = (0, 0, None if pools is None else 0, 0, 0)
+            epoch = jax.vmap(member_epoch, in_axes=in_axes)
+            new_train, losses = epoch(train, real, pools, use_sim, keys)
+            new_train = select_members(active, new_train, train)
+            return new_train, losses, score(new_train.params, segments)
+
+        return train_and_score
+
+    return LoopPrograms(
+        config=config,
+        model=model,
+        optimizer=optimizer,
+        controller=controller,
+        vae_encoder=vae.encoder if config.rehearsal.data_mode == "agent" else None,
+        vae_model=vae.model,
+        generate=make_generator(model, controller_model),
+        begin_epoch=traced("begin_epoch", begin_epoch),
+        make_pools=traced("make_pools", make_pools),
+        train_and_score={
+            with_sim: traced(f"train_and_score[with_sim={with_sim}]", make_train_and_score(fn))
+            for with_sim, fn in epochs.items()
+        },
+        score=traced("score", score),
+        trace_counts=trace_counts,
+    )
+
+
+def _make_member_epoch(model: MDNRNN, optimizer: Any, n_real: int, n_sim: int, with_sim: bool):
+    """`(state, real, pool, use_sim, key) -> (state, losses)` of one member: one epoch as a
+    `lax.scan` over its steps. With `with_sim`, each batch is the real segments followed by
+    `n_sim` rollouts from the member's pool (masked out where use_sim is 0); without, the real
+    segments alone (pool and use_sim unused: pass pool None)."""
+    train_step = make_mdn_train_step(model, optimizer)
+
+    def member_epoch(
+        state: MDNTrainState, real: MDNBatch, pool: Rollouts, use_sim: jax.Array, key: jax.Array
+    ):
+        def body(state, inputs):
+            real_step, step_key = inputs
+            pick_key, z_key = jax.random.split(step_key)
+            if with_sim:
+                batch = make_rehearsal_batch(real_step, pool, pick_key, n_sim=n_sim)
+                batch = batch._replace(mask=batch.mask.at[n_real:].multiply(use_sim))
+            else:
+                batch = real_step
+            state, metrics = train_step(state, batch, z_key)
+            return state, metrics["loss"]
+
+        keys = jax.random.split(key, real.actions.shape[0])
+        return jax.lax.scan(body, state, (real, keys))
+
+    return member_epoch
+
+
+def begin_epoch(state: GroupState, freezes: jax.Array, new_exposure: jax.Array) -> GroupState:
+    """Freeze M*, C* := M, C where `freezes`; restart early stopping where `new_exposure`."""
+    snapshot = select_members(freezes, state.train.params, state.snapshot)
+    c_snapshot = state.controller_snapshot
+    if state.controller is not None:
+        c_snapshot = select_members(freezes, state.controller.params, c_snapshot)
+    n = freezes.shape[0]
+    stopping = select_members(new_exposure, EarlyStopping.fresh(n), state.stopping)
+    return state._replace(snapshot=snapshot, controller_snapshot=c_snapshot, stopping=stopping)
+
+
+# ---- states, keys and pools ----------------------------------------------------------------
+
+
+def initial_state(programs: LoopPrograms, members: Sequence[Member]) -> GroupState:
+    """The group's state before its first epoch: both conditions of a replication start from
+    the same M (and C) parameters, drawn from the replication's seed."""
+    config = programs.config
+    keys = [jax.random.PRNGKey(replication_seed(config.seed, m.replication)) for m in members]
+    train = stack_members(
+        [init_mdn_state(programs.model, programs.optimizer, k, config.mdn.seq_len) for k in keys]
+    )
+    stopping = EarlyStopping.fresh(len(members))
+    if programs.controller is None:
+        return GroupState(train=train, snapshot=train.params, stopping=stopping)
+    controller = stack_members(
+        [
+            programs.controller.init(
+                jax.random.fold_in(
+                    jax.random.key(replication_seed(config.seed, m.replication)),
+                    ReplicationStream.CONTROLLER_INIT,
+                )
+            )
+            for m in members
+        ]
+    )
+    return GroupState(train, train.params, controller, controller.params, stopping)
+
+
+def param_template(programs: LoopPrograms) -> Any:
+    """A pytree shaped like one member's M parameters (to restore saved parameters into)."""
+    key = jax.random.PRNGKey(0)
+    state = init_mdn_state(programs.model, programs.optimizer, key, programs.config.mdn.seq_len)
+    return state.params
+
+
+def controller_template(programs: LoopPrograms) -> Any:
+    """A pytree shaped like one member's C parameters (None without the controller)."""
+    if programs.controller is None:
+        return None
+    return programs.controller.init(jax.random.key(0)).params
+
+
+def pool_key(config: ExperimentConfig, replication: int, exposure: int, draw: int) -> jax.Array:
+    """The key of the pool M*/C* generate for `exposure` of `replication` (draw 0 when stored,
+    the epoch in the exposure with on-demand generation)."""
+    return epoch_key(config.seed, replication, exposure, draw, EpochStream.POOL)
+
+
+def pseudo_samples(
+    programs: LoopPrograms,
+    snapshot_params: Any,
+    replication: int,
+    exposure: int,
+    draw: int = 0,
+    controller_params: Any = None,
+) -> Rollouts:
+    """The simulated rollouts (all fields) M* (acting with C* when `controller_params` are
+    given, else the random data policy) generates for `exposure`: exactly the pool the
+    with-rehearsal member trained on, as the same key regenerates it."""
+    rehearsal = programs.config.rehearsal
+    return programs.generate(
+        Snapshot(snapshot_params, controller_params),
+        pool_key(programs.config, replication, exposure, draw),
+        rehearsal.n_rollouts,
+        rehearsal.length,
+        temperature=rehearsal.temperature,
+    )
+
+
+def empty_pools(config: ExperimentConfig, members: Sequence[Member]) -> Rollouts:
+    """Zero pools for a group (one rollout each where no member rehearses: never read)."""
+    n = config.rehearsal.n_rollouts if any(m.rehearses for m in members) else 1
+    t, latent = config.rehearsal.length, config.vae.latent_dim
+    zeros = jnp.zeros((len(members), n, t), jnp.float32)
+    empty = jnp.zeros((len(members), n, t, 0), jnp.float32)
+    return Rollouts(
+        z=jnp.zeros((len(members), n, t, latent), jnp.float32),
+        actions=jnp.zeros((len(members), n, t), jnp.int32),
+        rewards=zeros,
+        dones=zeros,
+        policy_logits=empty,
+        h=empty,
+        mask=zeros,
+    )
+
+
+def pool_keys(
+    config: ExperimentConfig, members: Sequence[Member], plans: Sequence[MemberPlan]
+) -> jax.Array:
+    """Every member's pool key for this epoch (member axis first)."""
+    return jnp.stack(
+        [
+            pool_key(config, m.replication, p.position.exposure, p.draw)
+            for m, p in zip(members, plans, strict=True)
+        ]
+    )
+
+
+def train_keys(
+    config: ExperimentConfig, members: Sequence[Member], plans: Sequence[MemberPlan]
+) -> jax.Array:
+    """Every member's key for M's training steps this epoch (member axis first)."""
+    return jnp.stack(
+        [
+            epoch_key(
+                config.seed,
+                m.replication,
+                p.position.exposure,
+                p.position.epoch_in_exposure,
+                EpochStream.M_TRAIN,
+            )
+            for m, p in zip(members, plans, strict=True)
+        ]
+    )

@@ -1,0 +1,171 @@
+"""The host-side phases of an exposure, which step real emulators: C's training at the end of
+every exposure (SPEC §4, §6), and with `rehearsal.data_mode = 'agent'` the real rollouts M*/C*
+play for M after the first exposure (`wmjax.agent_data`).
+
+C's phase, per member whose exposure ends with the epoch: train C on the exposure's task in
+real envs (`wmjax.controller.train_controller`), acting on V's z and the just-trained M's h;
+with rehearsal (after the first exposure) C also distills from C* on the exposure's
+pseudo-samples, which M*/C* generated (the very rollouts M rehearsed on: the same key
+regenerates them, so the pool is never stored twice). Env seeds and action draws come from
+(seed, replication, exposure) alone, so the two conditions stay paired.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from wmjax.agent_data import collect_agent_latents
+from wmjax.continual.core import GroupState, LoopPrograms, member_slice, pseudo_samples, set_member
+from wmjax.continual.plan import MemberPlan
+from wmjax.continual.results import REWARDS_LOG
+from wmjax.controller import train_controller
+from wmjax.io import append_jsonl
+from wmjax.latents import Latents
+from wmjax.metrics import median_reward_windows
+from wmjax.rng import ExposureStream, exposure_seed
+from wmjax.schedule import Member
+from wmjax.train_vae import encode_dataset
+
+
+def train_controllers(
+    programs: LoopPrograms,
+    members: Sequence[Member],
+    plans: Sequence[MemberPlan],
+    state: GroupState,
+    *,
+    vae_params: Any,
+    out: Path,
+    n_exposures: Callable[[Member], int],
+    log: Callable[[str], None],
+    progress: bool,
+) -> GroupState:
+    """C's phase for every member whose exposure ends with this epoch (module docstring);
+    appends each exposure's episodes and reward windows to `out/rewards.jsonl`."""
+    config, controller = programs.config, state.controller
+    for i, (member, plan) in enumerate(zip(members, plans, strict=True)):
+        if not plan.ends_exposure:
+            continue
+        pos = plan.position
+        pseudo = None
+        if plan.rehearses:  # M*/C*'s rollouts of this exposure
+            pseudo = pseudo_samples(
+                programs,
+                member_slice(state.snapshot, i),
+                member.replication,
+                pos.exposure,
+                0,
+                member_slice(state.controller_snapshot, i),
+            )
+        c_state, episodes = train_controller(
+            programs.controller,
+            member_slice(controller, i),
+            pos.task,
+            vae_params,
+            member_slice(state.train.params, i),
+            seed=exposure_seed(
+                config.seed, member.replication, pos.exposure, ExposureStream.CONTROLLER
+            ),
+            pseudo_samples=pseudo,
+            progress=progress,
+        )
+        controller = set_member(controller, i, c_state)
+        entry = reward_entry(programs, member, plan, episodes)
+        append_jsonl(out / REWARDS_LOG, entry)
+        medians = np.asarray(entry["median_raw_score"], float)
+        shown = f"{np.nanmedian(medians):.0f}" if np.isfinite(medians).any() else "n/a"
+        log(
+            f"[C] {member.name} exposure {pos.exposure + 1}/{n_exposures(member)} {pos.task}: "
+            f"{config.a2c.frames_per_exposure:,} frames, {len(episodes.frame)} episodes, "
+            f"median raw score {shown}" + (" (distilled from C*)" if pseudo is not None else "")
+        )
+    return state._replace(controller=controller)
+
+
+def reward_entry(programs: LoopPrograms, member: Member, plan: MemberPlan, episodes) -> dict:
+    """The `rewards.jsonl` record of one member's exposure: its episodes and median windows."""
+    a2c = programs.config.a2c
+    windows = median_reward_windows(episodes, a2c.reward_window, a2c.frames_per_exposure)
+    return {
+        "replication": member.replication,
+        "condition": member.condition,
+        "exposure": plan.position.exposure,
+        "task": plan.position.task,
+        "end_frame": windows.end_frame.tolist(),
+        "median_raw_score": windows.median_raw_score.tolist(),
+        "median_clipped_return": windows.median_clipped_return.tolist(),
+        "n_episodes": windows.n_episodes.tolist(),
+        "episodes": episodes.to_dict(),
+    }
+
+
+class RealData:
+    """The real data M trains on per member and epoch: the task's stored random rollouts, or
+    (data_mode 'agent', after the first exposure) rollouts M*/C* play in the task, collected
+    once per exposure and member and kept while that exposure lasts."""
+
+    def __init__(
+        self,
+        programs: LoopPrograms,
+        train_latents: dict[str, Latents],
+        vae_params: Any,
+        log: Callable[[str], None],
+    ) -> None:
+        self.programs = programs
+        self.train_latents = train_latents
+        self.vae_params = vae_params
+        self.log = log
+        self._played: dict[tuple[str, int], Latents] = {}
+
+    def sources(
+        self, members: Sequence[Member], plans: Sequence[MemberPlan], state: GroupState
+    ) -> list[Latents]:
+        """One Latents per member for this epoch."""
+        return [
+            self._source(m, p, state, i)
+            for i, (m, p) in enumerate(zip(members, plans, strict=True))
+        ]
+
+    def _source(self, member: Member, plan: MemberPlan, state: GroupState, index: int) -> Latents:
+        config, pos = self.programs.config, plan.position
+        if config.rehearsal.data_mode != "agent" or pos.exposure == 0:
+            return self.train_latents[pos.task]
+        key = (member.name, pos.exposure)
+        if key not in self._played:
+            # one exposure's data per member at a time
+            self._played = {k: v for k, v in self._played.items() if k[0] != member.name}
+            self._played[key] = collect_agent_latents(
+                self.programs.controller,
+                pos.task,
+                controller_params=member_slice(state.controller_snapshot, index),
+                vae_params=self.vae_params,
+                mdn_params=member_slice(state.snapshot, index),
+                encode=self._encode_frames,
+                n_rollouts=config.rehearsal.agent_rollouts,
+                min_len=max(config.data.min_len, config.mdn.seq_len),
+                max_len=config.data.max_len,
+                seed=exposure_seed(
+                    config.seed, member.replication, pos.exposure, ExposureStream.AGENT_DATA
+                ),
+                n_envs=config.a2c.n_envs,
+            )
+            self.log(
+                f"[data] {member.name} exposure {pos.exposure + 1} {pos.task}: "
+                f"{config.rehearsal.agent_rollouts} rollouts played by M*/C*"
+            )
+        return self._played[key]
+
+    def _encode_frames(self, frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        config = self.programs.config
+        return next(
+            encode_dataset(
+                self.vae_params,
+                [frames],
+                model=self.programs.vae_model,
+                batch_size=min(config.vae.encode_batch, 256),
+                encoder=self.programs.vae_encoder,
+            )
+        )

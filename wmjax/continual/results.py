@@ -1,0 +1,82 @@
+"""The continual loop's results, read back from its run directory: M's per-epoch records
+(`log.jsonl`) and C's per-exposure records (`rewards.jsonl`), as per-replication curves."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from pathlib import Path
+
+from wmjax.config import ExperimentConfig
+from wmjax.io import read_jsonl
+from wmjax.rng import replication_seed
+from wmjax.schedule import CONDITIONS, Exposure, schedules_for
+
+EPOCH_LOG = "log.jsonl"
+REWARDS_LOG = "rewards.jsonl"
+
+
+def _keyed(path: Path, fields: Sequence[str]) -> dict[tuple, dict]:
+    """The records of an append-only JSONL file keyed by their `fields`; a line repeated by a
+    resumed run (identical by construction) counts once, a torn last line is ignored."""
+    return {tuple(record[f] for f in fields): record for record in read_jsonl(path)}
+
+
+def read_rewards(out_dir: str | os.PathLike) -> dict[tuple[int, str, int], dict]:
+    """C's per-exposure entries keyed by (replication, condition, exposure)."""
+    return _keyed(Path(out_dir) / REWARDS_LOG, ("replication", "condition", "exposure"))
+
+
+def read_log(out_dir: str | os.PathLike) -> dict[tuple[int, int], dict]:
+    """M's per-epoch metrics keyed by (group, epoch)."""
+    return _keyed(Path(out_dir) / EPOCH_LOG, ("group", "epoch"))
+
+
+def collect_results(
+    out_dir: str | os.PathLike,
+    config: ExperimentConfig,
+    schedules: Sequence[Sequence[Exposure]] | None = None,
+) -> list[dict]:
+    """Per replication: {seed, schedule, test_loss: {condition: [[loss of task j after epoch i]]},
+    test_terms, trained, and C's reward entries when the controller is enabled}."""
+    schedules = schedules_for(config) if schedules is None else schedules
+    records = read_log(out_dir)
+    rewards = read_rewards(out_dir) if config.a2c.enabled else {}
+    total = sum(e.epochs for e in schedules[0])
+    replications = []
+    for r, schedule in enumerate(schedules):
+        curves: dict[str, list] = {c: [None] * total for c in CONDITIONS}
+        terms: dict[str, list] = {c: [None] * total for c in CONDITIONS}
+        trained: dict[str, list] = {c: [True] * total for c in CONDITIONS}
+        for (_, epoch), record in records.items():
+            for row in record["members"]:
+                if row["replication"] == r and epoch < total:
+                    curves[row["condition"]][epoch] = row["test_loss"]
+                    terms[row["condition"]][epoch] = row["test_terms"]
+                    trained[row["condition"]][epoch] = row.get("trained", True)
+        missing = [c for c in CONDITIONS if any(v is None for v in curves[c])]
+        if missing:
+            raise RuntimeError(
+                f"replication {r} has no logged epochs for {missing}; the run is incomplete"
+            )
+        result = {
+            "seed": replication_seed(config.seed, r),
+            "schedule": [{"task": e.task, "epochs": e.epochs} for e in schedule],
+            "test_loss": curves,
+            "test_terms": terms,
+            "trained": trained,  # False for the epochs early stopping skipped
+        }
+        if config.a2c.enabled:
+            result["reward"] = {}
+            for c in CONDITIONS:
+                entries = [rewards.get((r, c, e)) for e in range(len(schedule))]
+                if any(x is None for x in entries):
+                    raise RuntimeError(
+                        f"replication {r} ({c}) lacks C's reward for some exposures; the run is incomplete"
+                    )
+                result["reward"][c] = [
+                    {k: v for k, v in x.items() if k not in ("replication", "condition")}
+                    for x in entries
+                ]
+        replications.append(result)
+    return replications

@@ -1,0 +1,229 @@
+"""C's host env loop (SPEC §4): one exposure of A2C (with distillation from C*) in real envs,
+driving a `ControllerTrainer`'s compiled programs, and the random-policy baseline.
+
+Real env semantics (`wmjax.envs.VectorAtari`, next-step autoreset): the step after an episode
+end only resets that env (its action is ignored). Such steps are stored with mask 0 and are in
+no loss; the frame they return starts the new episode, so the LSTM carry is zeroed before it.
+An episode ends at game over (SPEC §1) or at `max_episode_steps`; both cut the returns (no
+bootstrap at a time limit, as in the DeepRL reference). The bootstrap value V(s_n) of a rollout
+comes from one more `act` call on the frame after its last step, with the same (pre-update)
+parameters; its carry is kept and its features [z_n, h_n] become the next rollout's first step,
+where `make_policy_fn` (C and the action draw only) samples a_n with the updated parameters. So
+every frame goes through V and M exactly once and the rollouts stay exactly on-policy (DeepRL,
+baselines and purejaxrl instead re-run the whole network on s_n, here +20% of V's work).
+
+Frames: a frame is one agent step of one env (SPEC §4), reset steps included; an exposure runs
+ceil(frames / (N·n)) rollouts of N envs × n steps. Frame indices in the episode log count from
+the exposure's start.
+
+Distillation [decision]: for every `distill_every` real frames, after the rollout that completes
+them, one phase of ≈ `distill_frames` simulated frames: round(distill_frames / (B·S))
+minibatches (at least 1) of B = 16 pseudo-rollouts × S steps (16 × 32 = 512 frames, the
+simulated half of M's rehearsal batch, SPEC §5), each drawn uniformly without replacement from
+the exposure's pool; the loss is `controller_distillation_loss` (masked KL to softmax(π*/τ)),
+on its own RMSprop statistics (`wmjax.controller.a2c`).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from wmjax.config import EnvConfig
+from wmjax.controller.a2c import (
+    MAX_EPISODE_STEPS,
+    A2CRollout,
+    ActorCarry,
+    ActOutputs,
+    ControllerState,
+    EpisodeLog,
+    distill_pool,
+    env_seeds,
+)
+from wmjax.controller.programs import ControllerTrainer
+from wmjax.envs import StepResult, VectorAtari, random_policy_actions
+from wmjax.models.mdn_rnn import zero_carry
+from wmjax.progress import progress_bar
+
+_PROGRESS_EVERY = 25  # rollouts between progress-bar refreshes
+
+
+# ---- episodes ----------------------------------------------------------------------------------
+
+
+class _EpisodeTracker:
+    """Host-side running sums per env; records an episode at game over or time limit."""
+
+    def __init__(self, n_envs: int) -> None:
+        self.raw = np.zeros(n_envs)
+        self.clipped = np.zeros(n_envs)
+        self.length = np.zeros(n_envs, np.int64)
+        self.records: list[tuple[int, float, float, int]] = []
+
+    def update(self, result: StepResult, frame: int) -> None:
+        self.raw += result.raw_reward  # 0 at reset steps
+        self.clipped += result.reward
+        self.length += ~result.is_reset_step
+        for env in np.flatnonzero(result.terminated | result.truncated):
+            self.records.append(
+                (frame, float(self.raw[env]), float(self.clipped[env]), int(self.length[env]))
+            )
+            self.raw[env] = self.clipped[env] = 0.0
+            self.length[env] = 0
+
+    def log(self) -> EpisodeLog:
+        columns = list(zip(*self.records, strict=True)) if self.records else [(), (), (), ()]
+        dtypes = (np.int64, np.float64, np.float64, np.int64)
+        return EpisodeLog(*(np.asarray(c, d) for c, d in zip(columns, dtypes, strict=True)))
+
+    def recent_median(self, since_frame: int) -> float:
+        """Median raw score of the episodes ending after `since_frame` (NaN if none)."""
+        scores = [raw for frame, raw, _, _ in self.records if frame > since_frame]
+        return float(np.median(scores)) if scores else float("nan")
+
+
+# ---- the exposure loop -------------------------------------------------------------------------
+
+
+def train_controller(
+    trainer: ControllerTrainer,
+    state: ControllerState,
+    task: str,
+    vae_params: Any,
+    mdn_params: Any,
+    *,
+    seed: int,
+    pseudo_samples: Any | None = None,
+    frames: int | None = None,
+    progress: bool = True,
+) -> tuple[ControllerState, EpisodeLog]:
+    """One exposure of C to `task`: A2C over `a2c.n_envs` fresh `VectorAtari` envs for
+    ceil(frames / (N·n)) rollouts of n = a2c.n_steps steps, with V (`vae_params`) and M
+    (`mdn_params`) frozen. With `pseudo_samples` (Rollouts of M*/C*), a distillation phase
+    follows every `a2c.distill_every` real frames (module docstring); they must come from a
+    snapshot with C* (without one their policy_logits are zeros, a uniform teacher).
+
+    `seed` fixes everything random here: the envs' reset seeds, action sampling and
+    distillation minibatches (same state and seed → the same episode log). Returns the new
+    state and the exposure's `EpisodeLog`. The progress bar shows frames, frames/s and the
+    median raw score of the episodes that ended in the last `a2c.reward_window` frames."""
+    a2c = trainer.a2c
+    n_envs, n_steps = a2c.n_envs, a2c.n_steps
+    frames = a2c.frames_per_exposure if frames is None else frames
+    rollout_frames = n_envs * n_steps
+    n_rollouts = max(1, math.ceil(frames / rollout_frames))
+
+    act_key, distill_key = jax.random.split(jax.random.key(seed))
+    pool = distill_pool(pseudo_samples) if pseudo_samples is not None else None
+    if pool is not None:
+        n_minibatches = trainer.distill_minibatches(pool.z.shape[1])
+
+    tracker = _EpisodeTracker(n_envs)
+    bar = progress_bar(
+        n_rollouts * rollout_frames,
+        f"C {task}",
+        enabled=progress,
+        unit="frame",
+        leave=False,
+        unit_scale=True,
+    )
+    frame = frames_since_distill = distill_phases = 0
+    carry = ActorCarry(zero_carry((n_envs,), trainer.mdn_model.hidden_size), act_key)
+    with VectorAtari(
+        task, n_envs, env_config=trainer.env_config, max_steps=trainer.max_episode_steps
+    ) as env:
+        obs = env.reset(env_seeds(seed, n_envs))
+        episode_start = np.ones(n_envs, bool)
+        rewards = np.zeros((n_steps, n_envs), np.float32)
+        dones = np.zeros((n_steps, n_envs), np.float32)
+        mask = np.zeros((n_steps, n_envs), np.float32)
+        observed: ActOutputs | None = None
+        for rollout_index in range(n_rollouts):
+            # ---- act for n steps, storing [z_t, h_t] of each step
+            features_z, features_h, actions = [], [], []
+            for t in range(n_steps):
+                if t == 0 and observed is not None:  # s_0 went through V and M as a bootstrap
+                    outputs, carry = trainer.policy(state.params, observed.z, observed.h, carry)
+                else:
+                    outputs, carry = trainer.act(
+                        state.params, vae_params, mdn_params, carry, obs, episode_start
+                    )
+                result = env.step(np.asarray(outputs.actions))
+                frame += n_envs
+                tracker.update(result, frame)
+                features_z.append(outputs.z)
+                features_h.append(outputs.h)
+                actions.append(outputs.actions)
+                rewards[t] = result.reward
+                dones[t] = result.terminated | result.truncated
+                mask[t] = ~result.is_reset_step
+                obs, episode_start = result.obs, result.is_reset_step
+            # ---- bootstrap V(s_n) with the same parameters; s_n's features start the next rollout
+            bootstrap, carry = trainer.act(
+                state.params, vae_params, mdn_params, carry, obs, episode_start
+            )
+            observed = bootstrap
+            rollout = A2CRollout(
+                jnp.stack(features_z),
+                jnp.stack(features_h),
+                jnp.stack(actions),
+                rewards.copy(),
+                dones.copy(),
+                mask.copy(),
+                bootstrap.value,
+            )
+            state, _ = trainer.a2c_step(state, rollout)
+
+            # ---- distillation from C* every distill_every real frames
+            frames_since_distill += rollout_frames
+            if pool is not None and frames_since_distill >= a2c.distill_every:
+                frames_since_distill -= a2c.distill_every
+                keys = jax.random.split(
+                    jax.random.fold_in(distill_key, distill_phases), n_minibatches
+                )
+                state, _ = trainer.distill_step(state, pool, keys)
+                distill_phases += 1
+
+            if progress and (
+                (rollout_index + 1) % _PROGRESS_EVERY == 0 or rollout_index + 1 == n_rollouts
+            ):
+                bar.set_postfix(
+                    median_score=f"{tracker.recent_median(frame - a2c.reward_window):.0f}",
+                    episodes=len(tracker.records),
+                )
+                bar.update(frame - bar.n)
+    bar.close()
+    return state, tracker.log()
+
+
+# ---- baseline ----------------------------------------------------------------------------------
+
+
+def random_policy_episodes(
+    task: str,
+    frames: int,
+    *,
+    n_envs: int,
+    seed: int,
+    repeat_prob: float = 0.5,
+    env_config: EnvConfig = EnvConfig(),
+    max_episode_steps: int = MAX_EPISODE_STEPS,
+) -> EpisodeLog:
+    """The episode log of SPEC §1's random data policy on `n_envs` envs of `task` for
+    ceil(frames / n_envs) vector steps, counted as C's training counts frames (the yardstick
+    of C's learning: same envs, same frames)."""
+    rng = np.random.default_rng(seed)
+    tracker = _EpisodeTracker(n_envs)
+    previous = np.full(n_envs, -1, np.int32)
+    with VectorAtari(task, n_envs, env_config=env_config, max_steps=max_episode_steps) as env:
+        env.reset(env_seeds(seed, n_envs))
+        for step in range(math.ceil(frames / n_envs)):
+            actions = random_policy_actions(rng, previous, repeat_prob, env_config.n_actions)
+            result = env.step(actions)
+            tracker.update(result, (step + 1) * n_envs)
+            previous = np.where(result.is_reset_step, -1, actions).astype(np.int32)
+    return tracker.log()

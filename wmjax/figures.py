@@ -1,0 +1,173 @@
+"""The figures of SPEC §7 for an experiment with both conditions and every task in each
+replication, read from the run directory (metrics, M's and C's parameters after each exposure)
+and the loop's programs: loss curves, percent-loss bars, decompositions, reward curves and
+bars, reconstruction grids and the GIFs of simulated rollouts."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from wmjax import plots
+from wmjax.checkpoint import restore_checkpoint
+from wmjax.config import ExperimentConfig
+from wmjax.continual import LoopPrograms, controller_template, param_template, pseudo_samples
+from wmjax.data import load_split
+from wmjax.latents import load_latents
+from wmjax.models.vae import VAE
+from wmjax.rehearsal import make_rollout_decoder, rollout_gif_name, write_rollout_gif
+from wmjax.schedule import CONDITIONS, schedules_for
+
+Figures = list[tuple[str, str]]
+
+
+def _mixture_mean(outputs) -> jax.Array:
+    """E[z_{t+1}] under the MDN: sum_g softmax(Π)_g μ_g, per latent dim."""
+    return jnp.sum(jax.nn.softmax(outputs.pi_logits, axis=-1) * outputs.mu, axis=-1)
+
+
+def _adder(out: Path, made: Figures) -> Callable[[str, Path], None]:
+    def add(caption: str, path: Path) -> None:
+        made.append((caption, str(path.relative_to(out))))
+
+    return add
+
+
+def summary_figures(config: ExperimentConfig, out: Path, metrics: dict) -> Figures:
+    """Loss curves per replication, percent-loss bars, decompositions, and C's reward curves
+    and bars when the run has them."""
+    figures_dir = out / "figures"
+    tasks = list(config.tasks)
+    made: Figures = []
+    add = _adder(out, made)
+    for r, replication in enumerate(metrics["replications"]):
+        add(
+            f"Test loss of M per task, replication {r} (solid: with rehearsal, dashed: without; grey: the task trains)",
+            plots.loss_curves(replication, tasks, figures_dir / f"loss_curves_rep{r}.png"),
+        )
+    add(
+        "Percent of total integrated test loss (mean ± SEM) and the paired difference with its 95% CI",
+        plots.percent_bars(
+            metrics["summary"]["percent_loss"], tasks, figures_dir / "percent_loss.png"
+        ),
+    )
+    windows = {"total": metrics["summary"]["percent_loss"], **metrics["summary"]["decompositions"]}
+    add(
+        "Supplement-2 decompositions: paired differences of percent loss per window",
+        plots.decomposition_plot(windows, tasks, figures_dir / "decompositions.png"),
+    )
+    if "percent_reward" in metrics["summary"]:
+        for r, replication in enumerate(metrics["replications"]):
+            add(
+                f"C's median episode score per {config.a2c.reward_window:,}-frame window, replication {r} (solid: with rehearsal and distillation, dashed: without; grey: the task's exposures)",
+                plots.reward_curves(
+                    replication,
+                    tasks,
+                    figures_dir / f"reward_curves_rep{r}.png",
+                    frames_per_exposure=config.a2c.frames_per_exposure,
+                ),
+            )
+        add(
+            "Percent of total integrated median score of C (mean ± SEM) and the paired difference with its 95% CI",
+            plots.percent_bars(
+                metrics["summary"]["percent_reward"],
+                tasks,
+                figures_dir / "percent_reward.png",
+                what="reward",
+            ),
+        )
+    return made
+
+
+def exposure_params(out: Path, programs: LoopPrograms, n_exposures: int) -> dict | None:
+    """Replication 0's M parameters after each exposure, per condition (None if incomplete)."""
+    template = param_template(programs)
+    restored = {
+        condition: [
+            restore_checkpoint(out / "exposure_params" / condition, template, step=e)
+            for e in range(n_exposures)
+        ]
+        for condition in CONDITIONS
+    }
+    if any(r is None for rs in restored.values() for r in rs):
+        return None
+    return {condition: [r[1] for r in rs] for condition, rs in restored.items()}
+
+
+def model_figures(
+    config: ExperimentConfig,
+    out: Path,
+    programs: LoopPrograms,
+    vae_params: Any,
+    log: Callable[[str], None] = print,
+) -> Figures:
+    """Reconstruction grids (M's one-step predictions decoded by V after each exposure) and the
+    GIFs of the simulated rollouts M*/C* rehearsed with, from replication 0."""
+    figures_dir = out / "figures"
+    tasks = list(config.tasks)
+    made: Figures = []
+    add = _adder(out, made)
+    schedule = schedules_for(config)[0]
+    params = exposure_params(out, programs, len(schedule))
+    if params is None:
+        log("[figures] exposure parameters incomplete: reconstruction grids and GIFs skipped")
+        return made
+    vae_model = programs.vae_model
+    decoder = make_rollout_decoder(lambda p, z: vae_model.apply(p, z, method=VAE.decode))
+    steps = min(8, config.mdn.seq_len)
+    predict = jax.jit(lambda p, z, a: _mixture_mean(programs.model.apply(p, z, a)[0]))
+    for task in tasks:
+        latents = load_latents(out / "latents", task, "test")
+        take = min(steps + 1, int(latents.lengths[0]))
+        z = latents.mu[:take].astype(np.float32)[None]
+        actions = latents.actions[:take][None]
+        grids = {}
+        for condition in ("without_rehearsal", "with_rehearsal"):
+            predicted = np.stack(
+                [np.asarray(predict(p, z, actions))[0, : take - 1] for p in params[condition]]
+            )
+            grids[condition] = np.asarray(decoder(vae_params, jnp.asarray(predicted)))
+        real_frames = np.asarray(load_split(config.data_dir, task, "test")[0].frames[1:take])
+        path = plots.reconstruction_grid(
+            grids["without_rehearsal"],
+            grids["with_rehearsal"],
+            real_frames,
+            figures_dir / f"reconstruction_{task}.png",
+            title=f"{task}: one-step predictions of M after each exposure",
+        )
+        add(
+            f"{task}: M's one-step predictions decoded by V after each exposure (left: without rehearsal, middle: with, right: real)",
+            path,
+        )
+    c_template = controller_template(programs)
+    for exposure in range(1, len(schedule)):
+        c_params = None
+        if c_template is not None:  # the GIFs show what M*/C* rehearsed
+            c_params = restore_checkpoint(
+                out / "exposure_controller" / "with_rehearsal", c_template, step=exposure - 1
+            )[1]
+        pool = pseudo_samples(
+            programs, params["with_rehearsal"][exposure - 1], 0, exposure, 0, c_params
+        )
+        frames = np.asarray(decoder(vae_params, pool.z[:16]))
+        path = write_rollout_gif(
+            figures_dir / "gifs",
+            exposure + 1,
+            schedule[exposure].task,
+            frames,
+            np.asarray(pool.mask[:16]),
+        )
+        if exposure == 1:
+            add(
+                f"Simulated rollouts used for rehearsal (iteration {exposure + 1}, task {schedule[exposure].task}); every iteration is in figures/gifs/ as m.X.Y.gif",
+                path,
+            )
+    log(
+        f"[figures] reconstruction grids and {len(schedule) - 1} GIFs ({rollout_gif_name(2, schedule[1].task)} ...) in {figures_dir}"
+    )
+    return made

@@ -1,0 +1,261 @@
+"""The stages of an experiment, each a function of (config, run directory): collect, V, encode,
+the continual loop with its metrics, then the experiment's own analysis and figures, and the
+report. Each stage skips what the run directory (or the dataset) already holds, so the same
+command resumes a killed run. `run_experiment` runs them in order for an experiment definition
+(`experiments/*.py`), which supplies its analysis as a hook.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from wmjax.config import ConfigError, ExperimentConfig
+from wmjax.continual import LoopPrograms, build_loop_programs, run_continual
+from wmjax.data import FrameIndex, collect, is_complete, load_split
+from wmjax.io import write_json_atomic
+from wmjax.latents import Latents, from_rollouts, has_latents, load_latents, save_latents
+from wmjax.progress import progress_iter
+from wmjax.report import build_metrics, write_report
+from wmjax.rng import RunStream, run_rng
+from wmjax.train_vae import VAEPrograms, encode_dataset, make_vae_programs, train_vae
+
+Log = Callable[[str], None]
+Figures = list[tuple[str, str]]
+
+LOCATION_FIELDS = ("out", "data_dir")
+"""Where a run lives may change (a moved folder); everything else must match to resume."""
+
+
+def prepare_run_dir(config: ExperimentConfig) -> Path:
+    """Create the run directory with its resolved config, or check that an existing one was
+    made with the same config (resuming under another config is refused)."""
+    out = Path(config.out).absolute()
+    path = out / "config.json"
+    wanted = json.loads(json.dumps(config.to_dict()))
+    if path.exists():
+        recorded = json.loads(path.read_text())
+        changed = [f for f in _changed_fields(recorded, wanted) if f not in LOCATION_FIELDS]
+        if changed:
+            raise ConfigError(
+                f"out={str(out)!r} holds a run with another config (changed: {', '.join(changed)}); "
+                "resume with the same options, or choose another --out"
+            )
+        return out
+    out.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(path, wanted)
+    return out
+
+
+def _changed_fields(a: dict, b: dict, prefix: str = "") -> list[str]:
+    changed = []
+    for key in sorted(set(a) | set(b)):
+        if isinstance(a.get(key), dict) and isinstance(b.get(key), dict):
+            changed += _changed_fields(a[key], b[key], f"{prefix}{key}.")
+        elif a.get(key) != b.get(key):
+            changed.append(prefix + key)
+    return changed
+
+
+# ---- stages ----------------------------------------------------------------------------------
+
+
+def collect_stage(config: ExperimentConfig, log: Log = print) -> None:
+    """Collect every game V and M need, skipping games whose dataset is complete."""
+    data = config.data
+    for game in dict.fromkeys(config.vae_games + config.tasks):
+        expected = dict(
+            n_rollouts=data.rollouts_per_game,
+            seed=config.seed,
+            min_len=data.min_len,
+            max_len=data.max_len,
+        )
+        if is_complete(config.data_dir, game, **expected):
+            log(f"[collect] {game}: complete in {config.data_dir}, skipped")
+            continue
+        collect(
+            game,
+            data.rollouts_per_game,
+            config.data_dir,
+            seed=config.seed,
+            min_len=data.min_len,
+            max_len=data.max_len,
+            repeat_prob=data.repeat_prob,
+            rollouts_per_shard=data.rollouts_per_shard,
+            train_fraction=data.train_fraction,
+            n_envs=data.n_envs,
+            env_config=config.env,
+        )
+
+
+def vae_stage(
+    config: ExperimentConfig,
+    out: Path,
+    vae: VAEPrograms,
+    log: Log = print,
+    *,
+    progress: bool = True,
+) -> Any:
+    """Train V on every V game's training frames, fully interleaved (resumes; returns at once
+    when already trained). Returns V's best parameters."""
+    train_index = FrameIndex([load_split(config.data_dir, g, "train") for g in config.vae_games])
+    test_index = FrameIndex([load_split(config.data_dir, g, "test") for g in config.vae_games])
+    rng = run_rng(config.seed, RunStream.VAE_TEST_FRAMES)
+    n_test = min(test_index.n_frames, config.vae.test_samples)
+    test_frames = test_index.get(np.sort(rng.choice(test_index.n_frames, n_test, replace=False)))
+    log(
+        f"[V] {train_index.n_frames:,} training frames of {len(config.vae_games)} games, {n_test:,} test frames"
+    )
+    result = train_vae(
+        config.vae,
+        train_index,
+        out,
+        test_frames=test_frames,
+        seed=config.seed,
+        progress=progress,
+        programs=vae,
+    )
+    log(
+        f"[V] best test loss {result.best_test_loss:.2f} at epoch {result.best_epoch} of {result.epochs}"
+    )
+    return result.params
+
+
+def encode_stage(
+    config: ExperimentConfig,
+    out: Path,
+    vae: VAEPrograms,
+    vae_params: Any,
+    games,
+    log: Log = print,
+    *,
+    progress: bool = True,
+) -> None:
+    """Encode every rollout of `games` (train and test) to μ, log σ² (float16) under
+    `out/latents/`, once."""
+    directory = out / "latents"
+    for game in games:
+        for split in ("train", "test"):
+            if has_latents(directory, game, split):
+                continue
+            rollouts = load_split(config.data_dir, game, split)
+            shown = progress_iter(
+                rollouts, f"encode {game} {split}", enabled=progress, unit="rollout"
+            )
+            encoded = list(
+                encode_dataset(
+                    vae_params,
+                    (r.frames for r in shown),
+                    model=vae.model,
+                    batch_size=config.vae.encode_batch,
+                    encoder=vae.encoder,
+                )
+            )
+            save_latents(directory, game, split, from_rollouts(rollouts, encoded))
+        log(f"[encode] {game}: latents in {directory}")
+
+
+def load_task_latents(out: Path, tasks, split: str) -> dict[str, Latents]:
+    """The encoded `split` of every task, from `out/latents/`."""
+    return {task: load_latents(out / "latents", task, split) for task in tasks}
+
+
+def continual_stage(
+    config: ExperimentConfig,
+    out: Path,
+    programs: LoopPrograms,
+    vae_params: Any,
+    log: Log = print,
+    *,
+    progress: bool = True,
+) -> dict:
+    """The continual loop over every member (resumable), then `metrics.json`; returns it."""
+    replications = run_continual(
+        programs,
+        load_task_latents(out, config.tasks, "train"),
+        load_task_latents(out, config.tasks, "test"),
+        out,
+        vae_params=vae_params,
+        progress=progress,
+        log=log,
+    )
+    metrics = build_metrics(config.tasks, replications)
+    write_json_atomic(out / "metrics.json", metrics)
+    return metrics
+
+
+# ---- an experiment, end to end -------------------------------------------------------------
+
+
+@dataclass
+class FinishedRun:
+    """What an experiment's analysis hook reads: the run directory and what the stages built."""
+
+    config: ExperimentConfig
+    out: Path
+    metrics: dict  # the hook may add entries (they are written to metrics.json after it)
+    vae: VAEPrograms
+    vae_params: Any
+    programs: LoopPrograms
+    log: Log
+    timings: dict[str, float]
+
+    def timed(self, name: str, fn: Callable[[], Any]) -> Any:
+        """`fn()`, its wall time recorded as stage `name` in timings.json."""
+        start = time.perf_counter()
+        value = fn()
+        self.timings[name] = time.perf_counter() - start
+        return value
+
+
+def run_experiment(
+    config: ExperimentConfig,
+    analyze: Callable[[FinishedRun], Figures],
+    *,
+    log: Log = print,
+    progress: bool = True,
+) -> dict:
+    """Every stage for `config`: collect, V, encode, the continual loop and its metrics, then
+    `analyze` (the experiment's figures and analysis: (caption, relative path) figures), and
+    the report. Returns the metrics."""
+    started = time.perf_counter()
+    out = prepare_run_dir(config)
+    vae = make_vae_programs(config.vae)
+    run = FinishedRun(config, out, {}, vae, None, build_loop_programs(config, vae=vae), log, {})
+    run.timed("collect", lambda: collect_stage(config, log))
+    run.vae_params = run.timed("vae", lambda: vae_stage(config, out, vae, log, progress=progress))
+    run.timed(
+        "encode",
+        lambda: encode_stage(
+            config, out, vae, run.vae_params, config.tasks, log, progress=progress
+        ),
+    )
+    run.metrics = run.timed(
+        "continual",
+        lambda: continual_stage(config, out, run.programs, run.vae_params, log, progress=progress),
+    )
+    figures = analyze(run)
+    write_json_atomic(out / "metrics.json", run.metrics)
+    run.timings["total"] = time.perf_counter() - started
+    write_json_atomic(out / "timings.json", run.timings)
+    notes = [
+        (
+            f"C trained for {config.a2c.frames_per_exposure:,} frames per exposure "
+            f"({config.a2c.n_envs} envs, episodes capped at {config.a2c.max_episode_steps:,} steps)."
+            if config.a2c.enabled
+            else "M-only run (a2c.enabled is off): no controller, pseudo-samples act randomly."
+        ),
+        "Stage times of this invocation (s): "
+        + ", ".join(f"{k} {v:.0f}" for k, v in run.timings.items())
+        + " (a resumed run only counts what it did).",
+    ]
+    write_report(out, dataclasses.asdict(config), run.metrics, figures, notes)
+    log(f"[run] done in {run.timings['total']:.0f} s: {out / 'report.md'}")
+    return run.metrics
