@@ -12,27 +12,18 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 import pytest
+from controller_helpers import (
+    CONTROLLER,
+    A,
+    controller_params,
+    distill_pool,
+    features,
+)
 from scipy import special
 
 from wmjax.config import A2CConfig
-from wmjax.controller import A2CBatch, DistillBatch, make_controller_optimizer
+from wmjax.controller import A2CBatch, make_controller_optimizer
 from wmjax.losses import a2c_loss, controller_distillation_loss, nstep_returns
-from wmjax.models.controller import Controller
-
-L, H, A, HIDDEN = 32, 32, 6, 32  # latent, M's LSTM, actions, C's hidden layer (tiny)
-CONTROLLER = Controller(n_actions=A, hidden_size=HIDDEN)
-
-
-def _controller_params(seed: int = 0):
-    return CONTROLLER.init(jax.random.key(seed), jnp.zeros((1, L)), jnp.zeros((1, H)))
-
-
-def _features(seed: int, shape: tuple[int, ...]):
-    rng = np.random.default_rng(seed)
-    z = rng.normal(size=(*shape, L)).astype(np.float32)
-    h = rng.uniform(-1, 1, size=(*shape, H)).astype(np.float32)
-    return z, h
-
 
 # ---- n-step returns -----------------------------------------------------------------------------
 
@@ -77,7 +68,7 @@ class NStepReturnsTest(chex.TestCase):
 
 def _a2c_batch(params, seed: int = 1, shape=(5, 3), zero_advantage: bool = False) -> A2CBatch:
     rng = np.random.default_rng(seed)
-    z, h = _features(seed, shape)
+    z, h = features(seed, shape)
     actions = rng.integers(0, A, size=shape).astype(np.int32)
     mask = (rng.uniform(size=shape) > 0.2).astype(np.float32)
     if zero_advantage:
@@ -96,7 +87,7 @@ def _numpy_entropy(logits, mask) -> float:
 class A2CLossTest(chex.TestCase):
     @chex.variants(with_jit=True, without_jit=True)
     def test_zero_advantage_leaves_value_and_entropy_terms(self) -> None:
-        params = _controller_params()
+        params = controller_params()
         batch = _a2c_batch(params, zero_advantage=True)
         loss_fn = functools.partial(a2c_loss, model=CONTROLLER)
         loss, terms = self.variant(loss_fn)(params, batch)
@@ -119,7 +110,7 @@ class A2CLossTest(chex.TestCase):
 
     @chex.variants(with_jit=True, without_jit=True)
     def test_terms_match_numpy(self) -> None:
-        params = _controller_params(3)
+        params = controller_params(3)
         batch = _a2c_batch(params, seed=4)
         loss, terms = self.variant(functools.partial(a2c_loss, model=CONTROLLER))(params, batch)
         outputs = CONTROLLER.apply(params, batch.z, batch.h)
@@ -138,7 +129,7 @@ class A2CLossTest(chex.TestCase):
 
     @chex.variants(with_jit=True, without_jit=True)
     def test_entropy_closed_form_of_uniform_policy(self) -> None:
-        params = jax.tree.map(jnp.zeros_like, _controller_params())  # logits all 0: uniform
+        params = jax.tree.map(jnp.zeros_like, controller_params())  # logits all 0: uniform
         batch = _a2c_batch(params, seed=5)
         _, terms = self.variant(functools.partial(a2c_loss, model=CONTROLLER))(params, batch)
         np.testing.assert_allclose(terms["entropy"], np.log(A), rtol=1e-6)
@@ -147,20 +138,11 @@ class A2CLossTest(chex.TestCase):
 # ---- distillation -------------------------------------------------------------------------------
 
 
-def _distill_pool(seed: int, n: int = 8, steps: int = 6) -> DistillBatch:
-    rng = np.random.default_rng(seed)
-    z, h = _features(seed, (n, steps))
-    teacher = (3.0 * rng.normal(size=(n, steps, A))).astype(np.float32)
-    mask = np.ones((n, steps), np.float32)
-    mask[0, 3:] = 0.0
-    return DistillBatch(z, h, teacher, mask)
-
-
 class DistillationLossTest(chex.TestCase):
     @chex.variants(with_jit=True, without_jit=True)
     def test_identical_teacher_gives_zero(self) -> None:
-        params = _controller_params()
-        pool = _distill_pool(0)
+        params = controller_params()
+        pool = distill_pool(0)
         teacher = CONTROLLER.apply(params, pool.z, pool.h).logits
         loss_fn = functools.partial(controller_distillation_loss, model=CONTROLLER, tau=0.01)
         loss, _ = self.variant(loss_fn)(params, pool._replace(teacher_logits=teacher))
@@ -168,8 +150,8 @@ class DistillationLossTest(chex.TestCase):
 
     @chex.variants(with_jit=True, without_jit=True)
     def test_mask_drops_steps(self) -> None:
-        params = _controller_params()
-        pool = _distill_pool(1)
+        params = controller_params()
+        pool = distill_pool(1)
         loss_fn = functools.partial(controller_distillation_loss, model=CONTROLLER, tau=1.0)
         garbage = pool.teacher_logits.copy()
         garbage[0, 3:] = 1e3  # masked steps: changing them changes nothing

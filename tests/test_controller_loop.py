@@ -5,50 +5,27 @@ from __future__ import annotations
 
 import chex
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
+from controller_helpers import (
+    A,
+    features,
+    tiny_world,
+)
 
 from wmjax.checkpoint import restore_checkpoint, save_checkpoint
-from wmjax.config import A2CConfig
-from wmjax.controller import EpisodeLog, make_controller_trainer, train_controller
-from wmjax.models.mdn_rnn import MDNRNN
-from wmjax.models.vae import VAE, init_vae_params
+from wmjax.controller import EpisodeLog, train_controller
 from wmjax.rehearsal import Rollouts
-
-L, H, A, HIDDEN = 32, 32, 6, 32  # latent, M's LSTM, actions, C's hidden layer (tiny)
-N_ENVS = 2
-
-
-def _features(seed: int, shape: tuple[int, ...]):
-    rng = np.random.default_rng(seed)
-    z = rng.normal(size=(*shape, L)).astype(np.float32)
-    h = rng.uniform(-1, 1, size=(*shape, H)).astype(np.float32)
-    return z, h
 
 
 @pytest.fixture(scope="module")
 def world():
-    """A tiny trainer (C and M with 32 units, 2 envs, 5-step rollouts) and frozen V, M params."""
-    a2c = A2CConfig(
-        hidden_size=HIDDEN,
-        n_envs=N_ENVS,
-        frames_per_exposure=300,
-        distill_every=100,
-        distill_frames=64,
-        reward_window=100,
-    )
-    vae = VAE(latent_dim=L)
-    mdn = MDNRNN(latent_dim=L, hidden_size=H, n_mixtures=2)
-    vae_params = init_vae_params(vae, jax.random.PRNGKey(0))
-    mdn_params = mdn.init(jax.random.key(1), jnp.zeros((1, 2, L)), jnp.zeros((1, 2), jnp.int32))
-    trainer = make_controller_trainer(a2c, vae, mdn, max_episode_steps=40, distill_batch_rollouts=4)
-    return trainer, vae_params, mdn_params
+    return tiny_world()
 
 
 def _pseudo_samples(n: int = 6, steps: int = 8) -> Rollouts:
     rng = np.random.default_rng(7)
-    z, h = _features(7, (n, steps))
+    z, h = features(7, (n, steps))
     return Rollouts(
         z=z,
         actions=rng.integers(0, A, (n, steps)).astype(np.int32),

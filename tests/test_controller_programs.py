@@ -11,54 +11,35 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 import pytest
+from controller_helpers import (
+    CONTROLLER,
+    N_ENVS,
+    A,
+    H,
+    L,
+    controller_params,
+    distill_pool,
+    tiny_world,
+)
 
-from wmjax.config import A2CConfig
 from wmjax.controller import (
     ActorCarry,
     ControllerState,
-    DistillBatch,
-    make_controller_trainer,
     make_distill_step,
 )
 from wmjax.losses import controller_distillation_loss
-from wmjax.models.controller import Controller
-from wmjax.models.mdn_rnn import MDNRNN, zero_carry
-from wmjax.models.vae import VAE, init_vae_params
-
-L, H, A, HIDDEN = 32, 32, 6, 32  # latent, M's LSTM, actions, C's hidden layer (tiny)
-N_ENVS = 2
-CONTROLLER = Controller(n_actions=A, hidden_size=HIDDEN)
-
-
-def _controller_params(seed: int = 0):
-    return CONTROLLER.init(jax.random.key(seed), jnp.zeros((1, L)), jnp.zeros((1, H)))
-
-
-def _features(seed: int, shape: tuple[int, ...]):
-    rng = np.random.default_rng(seed)
-    z = rng.normal(size=(*shape, L)).astype(np.float32)
-    h = rng.uniform(-1, 1, size=(*shape, H)).astype(np.float32)
-    return z, h
-
+from wmjax.models.mdn_rnn import zero_carry
+from wmjax.models.vae import VAE
 
 # ---- distillation -------------------------------------------------------------------------------
-
-
-def _distill_pool(seed: int, n: int = 8, steps: int = 6) -> DistillBatch:
-    rng = np.random.default_rng(seed)
-    z, h = _features(seed, (n, steps))
-    teacher = (3.0 * rng.normal(size=(n, steps, A))).astype(np.float32)
-    mask = np.ones((n, steps), np.float32)
-    mask[0, 3:] = 0.0
-    return DistillBatch(z, h, teacher, mask)
 
 
 def test_distillation_toward_a_fixed_teacher_reduces_the_loss() -> None:
     optimizer = optax.chain(optax.clip_by_global_norm(5.0), optax.rmsprop(1e-3, 0.99, 1e-5))
     distill = make_distill_step(CONTROLLER, optimizer, tau=0.01, batch_rollouts=4)
-    params = _controller_params()
+    params = controller_params()
     state = ControllerState(params, (), optimizer.init(params), jnp.zeros((), jnp.int32))
-    pool = _distill_pool(2)
+    pool = distill_pool(2)
     loss_fn = functools.partial(controller_distillation_loss, model=CONTROLLER, tau=0.01)
     before, _ = loss_fn(state.params, pool)
     for phase in range(3):
@@ -74,21 +55,7 @@ def test_distillation_toward_a_fixed_teacher_reduces_the_loss() -> None:
 
 @pytest.fixture(scope="module")
 def world():
-    """A tiny trainer (C and M with 32 units, 2 envs, 5-step rollouts) and frozen V, M params."""
-    a2c = A2CConfig(
-        hidden_size=HIDDEN,
-        n_envs=N_ENVS,
-        frames_per_exposure=300,
-        distill_every=100,
-        distill_frames=64,
-        reward_window=100,
-    )
-    vae = VAE(latent_dim=L)
-    mdn = MDNRNN(latent_dim=L, hidden_size=H, n_mixtures=2)
-    vae_params = init_vae_params(vae, jax.random.PRNGKey(0))
-    mdn_params = mdn.init(jax.random.key(1), jnp.zeros((1, 2, L)), jnp.zeros((1, 2), jnp.int32))
-    trainer = make_controller_trainer(a2c, vae, mdn, max_episode_steps=40, distill_batch_rollouts=4)
-    return trainer, vae_params, mdn_params
+    return tiny_world()
 
 
 def test_act_shapes_and_carry_reset(world) -> None:
