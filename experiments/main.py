@@ -3,14 +3,15 @@
 V on the three main games; M and C learn riverraid, tutankham and crazy_climber in 9 shuffled
 exposures (the first fixed), with and without pseudo-rehearsal from M*/C*, paired, over the
 preset's replications. Analysis: every figure of SPEC §7 (loss curves, percent-loss bars and
-paired CIs, decompositions, C's reward curves and bars, reconstruction grids, GIFs).
+paired CIs, decompositions, C's reward curves and bars, reconstruction grids, GIFs), and the
+scorecard of SPEC §9's claims (`wmjax.scorecard.main_claims`).
 """
 
 from __future__ import annotations
 
 import dataclasses
 
-from wmjax import figures
+from wmjax import figures, scorecard
 from wmjax.config import ExperimentConfig, preset
 from wmjax.stages import Figures, FinishedRun, run_experiment
 
@@ -21,7 +22,8 @@ def config(preset_name: str) -> ExperimentConfig:
 
 
 def analyze(run: FinishedRun) -> Figures:
-    """SPEC §7's figures of the finished run."""
+    """SPEC §7's figures of the finished run, and the scorecard (`metrics["scorecard"]`)."""
+    run.metrics["scorecard"] = scorecard.main_claims(run.metrics, run.config)
 
     def make() -> Figures:
         made = figures.summary_figures(run.config, run.out, run.metrics)

@@ -6,14 +6,15 @@ games of SPEC §8 in sequence, each once for 30 epochs with early stopping (pati
 replication. Analysis: a KNN classifier on V's test latents labels each iteration's
 pseudo-samples by game (heatmap), a UMAP of the latents with the pseudo-samples projected in,
 the Spearman correlation of a game's share of the pseudo-samples with its loss increase (paper:
-r = -0.58, p = 0.02), the loss after each game, and the loss curves with one panel per game.
+r = -0.58, p = 0.02), the loss after each game, the loss curves with one panel per game, and
+the scorecard of its claims (`wmjax.scorecard.supp1_claims`).
 """
 
 from __future__ import annotations
 
 import dataclasses
 
-from wmjax import supplementary
+from wmjax import scorecard, supplementary
 from wmjax.config import ALL_GAMES, SUPP1_GAMES, ExperimentConfig, preset
 from wmjax.stages import Figures, FinishedRun, run_experiment
 
@@ -50,7 +51,7 @@ def config(preset_name: str) -> ExperimentConfig:
 
 def analyze(run: FinishedRun) -> Figures:
     """The supplements' figures, then supplement 1's labelling and correlation (added to the
-    metrics as `supp1`)."""
+    metrics as `supp1`) and the scorecard (`scorecard`)."""
     made = run.timed(
         "figures", lambda: supplementary.supp_figures(run.config, run.out, run.metrics)
     )
@@ -61,6 +62,7 @@ def analyze(run: FinishedRun) -> Figures:
         ),
     )
     run.metrics["supp1"] = entry
+    run.metrics["scorecard"] = scorecard.supp1_claims(run.metrics, run.config)
     return made + analysis_figures
 
 

@@ -35,6 +35,27 @@ def test_knn_recovers_separated_clusters():
     np.testing.assert_array_equal(predicted, test_labels)
 
 
+def test_knn_holdout_accuracy_on_separable_clusters_is_one():
+    latents, labels = _clusters(100, seed=2)
+    result = analysis.knn_holdout_accuracy(latents, labels, n_neighbors=5, seed=0)
+    assert result["n_scored"] == 100 and result["n_fit"] == 300  # 25 held out per class
+    assert result["accuracy"] == 1.0 and result["per_class"] == [1.0] * 4
+    assert result["chance"] == pytest.approx(0.25)
+    again = analysis.knn_holdout_accuracy(latents, labels, n_neighbors=5, seed=0)
+    assert again == result  # a fixed seed: the same split
+
+
+def test_knn_holdout_accuracy_on_shuffled_labels_is_chance():
+    latents, labels = _clusters(250, seed=3)
+    shuffled = np.random.default_rng(4).permutation(labels)
+    result = analysis.knn_holdout_accuracy(latents, shuffled, n_neighbors=5, seed=1)
+    assert result["n_scored"] == 248  # round(0.25 * count) of each class
+    # chance is 1/4; 248 scored points give a binomial sd of ~0.027
+    assert abs(result["accuracy"] - 0.25) < 0.1
+    tiny = analysis.knn_holdout_accuracy(np.zeros((2, 1)), np.array([0, 1]))
+    assert tiny["n_scored"] == 0 and math.isnan(tiny["accuracy"])
+
+
 def test_knn_clips_neighbours_to_the_sample_count():
     classifier = analysis.fit_knn(np.array([[0.0], [1.0], [10.0]]), np.array([0, 0, 1]), 5)
     assert classifier.n_neighbors == 3
@@ -131,6 +152,36 @@ def test_spearman_monotone_drops_non_finite_and_degenerate_cases():
     assert math.isnan(constant["r"])
 
 
+def test_correlation_ci95_matches_a_hand_computation():
+    r, n = -0.58, 15
+    # Fisher z with Fieller's variance for Spearman: atanh(r) +- 1.96 sqrt(1.06 / 12)
+    z = 0.5 * math.log((1 + r) / (1 - r))
+    half = 1.959963984540054 * math.sqrt(1.06 / (n - 3))
+    hand = [
+        (math.exp(2 * (z - half)) - 1) / (math.exp(2 * (z - half)) + 1),
+        (math.exp(2 * (z + half)) - 1) / (math.exp(2 * (z + half)) + 1),
+    ]
+    ci = analysis.correlation_ci95(r, n)
+    assert ci == pytest.approx(hand)
+    assert ci[0] == pytest.approx(-0.85, abs=0.01) and ci[1] == pytest.approx(-0.08, abs=0.01)
+    assert ci[0] < r < ci[1]
+    assert all(math.isnan(v) for v in analysis.correlation_ci95(0.5, 3))
+    assert all(math.isnan(v) for v in analysis.correlation_ci95(math.nan, 20))
+    assert analysis.correlation_ci95(1.0, 10) == [1.0, 1.0]
+
+
+def test_spearman_with_ci_says_whether_the_paper_r_is_inside():
+    x = np.arange(15.0)
+    noise = np.random.default_rng(0).normal(size=15)
+    strong = analysis.spearman_with_ci(x, -x + 0.1 * noise, -0.58)
+    assert strong["r"] < -0.9 and strong["paper_r_in_ci95"] is False
+    assert strong["ci95"] == pytest.approx(analysis.correlation_ci95(strong["r"], 15))
+    moderate = analysis.spearman_with_ci(x, -x + 8 * noise, -0.58)
+    lo, hi = moderate["ci95"]
+    assert moderate["paper_r_in_ci95"] is (lo <= -0.58 <= hi)
+    assert analysis.spearman_with_ci([1.0, 2.0], [2.0, 1.0], -0.58)["paper_r_in_ci95"] is None
+
+
 # Loss increase table --------------------------------------------------------------------------
 
 
@@ -151,8 +202,10 @@ def test_loss_increase_table_scripted_three_iterations():
     np.testing.assert_array_equal(table["task"], [0, 0, 1])
     np.testing.assert_allclose(table["share"], [1.0, 0.7, 0.3])
     np.testing.assert_allclose(table["loss_increase"], [0.5, -0.3, 0.5])
-    # relative to |loss before|: 0.5 / 1.0, -0.3 / 1.5, 0.5 / |-2.0|
-    np.testing.assert_allclose(table["percent_increase"], [50.0, -20.0, 25.0])
+    # relative to |the task's loss after its own training|: task 0 after iteration 0 (1.0),
+    # task 1 after iteration 1 (-2.0): 0.5 / 1.0, -0.3 / 1.0, 0.5 / |-2.0|
+    np.testing.assert_allclose(table["task_minimum"], [1.0, 1.0, -2.0])
+    np.testing.assert_allclose(table["percent_increase"], [50.0, -30.0, 25.0])
 
 
 def test_loss_increase_table_maps_tasks_to_classes_and_skips_the_task_in_training():
@@ -165,6 +218,43 @@ def test_loss_increase_table_maps_tasks_to_classes_and_skips_the_task_in_trainin
     np.testing.assert_array_equal(table["task"], [0, 1])
     np.testing.assert_allclose(table["share"], [1.0, 0.3])
     np.testing.assert_allclose(table["loss_increase"], [0.5, 0.5])
+
+
+def test_normalised_increase_on_a_hand_made_table():
+    # four tasks of different scales in sequence; the paper divides each task's increase by
+    # its loss after its own training ("the minimum loss achieved for each respective task")
+    losses = np.array(
+        [
+            [2.0, 50.0, 9.0, 9.0],  # iteration 0 trains task 0
+            [3.0, 10.0, 9.0, 9.0],  # iteration 1 trains task 1
+            [4.0, 15.0, -0.5, 9.0],  # iteration 2 trains task 2 (a negative loss)
+            [3.0, 30.0, -0.25, 0.0],  # iteration 3 trains task 3
+        ]
+    )
+    proportions = np.full((4, 4), np.nan)
+    proportions[1:] = [[1.0, 0, 0, 0], [0.5, 0.5, 0, 0], [0.2, 0.3, 0.5, 0]]
+    table = analysis.loss_increase_table(losses, proportions, [0, 1, 2, 3])
+    np.testing.assert_array_equal(table["iteration"], [1, 2, 2, 3, 3, 3])
+    np.testing.assert_array_equal(table["task"], [0, 0, 1, 0, 1, 2])
+    np.testing.assert_allclose(table["loss_increase"], [1.0, 1.0, 5.0, -1.0, 15.0, 0.25])
+    np.testing.assert_allclose(table["task_minimum"], [2.0, 2.0, 10.0, 2.0, 10.0, -0.5])
+    hand = [100 * 1 / 2, 100 * 1 / 2, 100 * 5 / 10, 100 * -1 / 2, 100 * 15 / 10, 100 * 0.25 / 0.5]
+    np.testing.assert_allclose(table["percent_increase"], hand)
+    np.testing.assert_allclose(analysis.task_minimum_losses(losses, [0, 1, 2, 3]), [2, 10, -0.5, 0])
+    # a minimum of 0 has no scale: NaN, as in percent_from_min
+    zero = losses.copy()
+    zero[0, 0] = 0.0
+    table = analysis.loss_increase_table(zero, proportions, [0, 1, 2, 3])
+    assert np.isnan(table["percent_increase"][[0, 1, 3]]).all()
+
+
+def test_rise_after_training_by_hand():
+    losses = np.array([[2.0, 9.0], [3.0, -4.0], [2.5, -3.0]])
+    rise = analysis.rise_after_training(losses, [0, 1, 0])
+    # (iteration 1, task 0), (iteration 2, task 0), (iteration 2, task 1)
+    np.testing.assert_array_equal(rise["iteration"], [1, 2, 2])
+    np.testing.assert_array_equal(rise["task"], [0, 0, 1])
+    np.testing.assert_allclose(rise["percent_rise"], [50.0, 25.0, 25.0])
 
 
 def test_loss_increase_table_rejects_proportions_without_the_iteration_zero_row():

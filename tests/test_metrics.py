@@ -1,3 +1,4 @@
+import json
 import math
 
 import numpy as np
@@ -5,15 +6,20 @@ import pytest
 from scipy import stats
 
 from wmjax.controller import EpisodeLog
+from wmjax.io import json_text
 from wmjax.metrics import (
     integrate,
+    integrated_summary,
+    mean_ci95,
     median_reward_windows,
     paired_difference,
     percent_reward_summary,
     percent_shares,
     percent_summary,
     reward_curve,
+    share_undefined_reason,
     window,
+    window_areas,
 )
 from wmjax.schedule import Exposure
 
@@ -119,3 +125,135 @@ def test_median_reward_windows_on_a_hand_made_log() -> None:
     assert median_reward_windows(empty, 100).end_frame.shape == (0,)
     with pytest.raises(ValueError):
         median_reward_windows(log, 0)
+
+
+# ---- shares that refuse non-positive areas, the integrated loss, strict JSON ------------------
+
+
+def _is_undefined(shares) -> bool:
+    return all(math.isnan(v) for v in shares)
+
+
+def test_shares_are_undefined_for_non_positive_and_mixed_sign_areas():
+    assert _is_undefined(percent_shares([-1.0, -2.0], [1.0, 1.5]))  # was 6.0 / -5.0
+    assert _is_undefined(percent_shares([-1.0, -2.0], [-1.0, -1.5]))  # both negative
+    assert _is_undefined(percent_shares([1.0, -1.0], [2.0, 2.0]))  # an area of exactly 0
+    assert _is_undefined(percent_shares([2.0, -3.0], [1.0, 1.0]))  # a negative area
+    # a curve that dips below 0 but keeps a positive area still has a share
+    share_with, share_without = percent_shares([3.0, -1.0], [1.0, 1.0])
+    assert share_with == pytest.approx(0.5) and share_without == pytest.approx(0.5)
+    # rewards: an area of 0 is a share of 0, but not both, and never a negative one
+    assert percent_shares([0.0, 0.0], [1.0, 3.0], allow_zero=True) == (0.0, 1.0)
+    assert _is_undefined(percent_shares([0.0], [0.0], allow_zero=True))
+    assert _is_undefined(percent_shares([-1.0], [2.0], allow_zero=True))
+
+
+def test_share_undefined_reason_says_why():
+    assert share_undefined_reason(1.0, 2.0) is None
+    assert "<= 0" in share_undefined_reason(-1.0, 2.0)
+    assert "<= 0" in share_undefined_reason(0.0, 2.0)
+    assert "empty" in share_undefined_reason(math.nan, math.nan)
+    assert share_undefined_reason(0.0, 2.0, allow_zero=True) is None
+    assert "both areas are 0" in share_undefined_reason(0.0, 0.0, allow_zero=True)
+    assert "negative" in share_undefined_reason(-0.5, 2.0, allow_zero=True)
+
+
+def _replications(curves_with, curves_without, schedule):
+    """Replications of one task: curves (R, E) per condition."""
+    return [
+        {
+            "schedule": [{"task": t, "epochs": e} for t, e in schedule],
+            "test_loss": {
+                "with_rehearsal": [[v] for v in w],
+                "without_rehearsal": [[v] for v in o],
+            },
+        }
+        for w, o in zip(curves_with, curves_without, strict=True)
+    ]
+
+
+def test_percent_summary_leaves_out_a_mixed_sign_replication():
+    reps = _replications(
+        [[1.0, 1.0], [1.0, 3.0], [-2.0, -1.0]], [[3.0, 3.0], [1.0, 3.0], [1.0, 1.0]], [("a", 2)]
+    )
+    summary = percent_summary(reps, ["a"])["a"]
+    # shares with: 2/8 and 4/8; the third (areas -3 and 2) is undefined and left out
+    assert summary["with_rehearsal"]["mean"] == pytest.approx((0.25 + 0.5) / 2)
+    assert summary["paired_diff"]["mean"] == pytest.approx(((0.25 - 0.75) + 0.0) / 2)
+
+
+def test_integrated_summary_matches_a_scipy_recomputation_with_negative_losses():
+    rng = np.random.default_rng(7)
+    curves_with = rng.normal(-2.0, 1.0, size=(5, 6))  # a GMM NLL below zero
+    curves_without = rng.normal(0.5, 1.0, size=(5, 6))  # mixed sign
+    reps = _replications(curves_with.tolist(), curves_without.tolist(), [("a", 6)])
+    summary = integrated_summary(reps, ["a"])["a"]
+    areas_with = curves_with.sum(axis=1)
+    areas_without = curves_without.sum(axis=1)
+    assert summary["n"] == 5
+    np.testing.assert_allclose(summary["per_replication"]["with_rehearsal"], areas_with)
+    assert summary["with_rehearsal"]["mean"] == pytest.approx(areas_with.mean())
+    assert summary["with_rehearsal"]["sem"] == pytest.approx(stats.sem(areas_with))
+    assert summary["without_rehearsal"]["sem"] == pytest.approx(stats.sem(areas_without))
+    d = areas_with - areas_without
+    assert summary["paired_diff"]["mean"] == pytest.approx(d.mean())
+    reference = stats.ttest_rel(areas_with, areas_without).confidence_interval(0.95)
+    assert summary["paired_diff"]["ci95"] == pytest.approx([reference.low, reference.high])
+    assert summary["paired_diff"]["ci95"][1] < 0  # lower with, in the loss's own units
+
+
+def test_integrated_summary_of_a_window_and_an_empty_one():
+    reps = _replications([[1.0, -2.0, 3.0], [0.0, -1.0, 2.0]], [[1.0, 2.0, 5.0]] * 2, [("a", 3)])
+    reps[0]["schedule"] = reps[1]["schedule"] = [
+        {"task": "a", "epochs": 1},
+        {"task": "b", "epochs": 1},
+        {"task": "a", "epochs": 1},
+    ]
+    for rep in reps:
+        for condition in ("with_rehearsal", "without_rehearsal"):
+            rep["test_loss"][condition] = [row + [0.0] for row in rep["test_loss"][condition]]
+    summary = integrated_summary(reps, ["a", "b"], window_name="preservation")
+    # task a: first exposure at epoch 0, so preservation = all epochs
+    np.testing.assert_allclose(summary["a"]["per_replication"]["with_rehearsal"], [2.0, 1.0])
+    assert summary["a"]["paired_diff"]["mean"] == pytest.approx(((2.0 - 8.0) + (1.0 - 8.0)) / 2)
+    transfer = integrated_summary(reps, ["a"], window_name="transfer")["a"]
+    assert transfer["n"] == 0 and math.isnan(transfer["paired_diff"]["mean"])
+    areas = window_areas(reps, ["a"], window_name="reconsolidation")["a"]
+    assert areas == [(3.0, 5.0), (2.0, 5.0)]
+
+
+def test_mean_ci95_against_scipy():
+    values = [0.3, -1.2, 0.8, 2.0, np.nan]
+    result = mean_ci95(values)
+    finite = np.array(values[:4])
+    reference = stats.ttest_1samp(finite, 0.0).confidence_interval(0.95)
+    assert result["n"] == 4 and result["mean"] == pytest.approx(finite.mean())
+    assert result["ci95"] == pytest.approx([reference.low, reference.high])
+    assert mean_ci95([1.0])["n"] == 1 and math.isnan(mean_ci95([1.0])["ci95"][0])
+
+
+def _refuse(constant: str):
+    raise ValueError(f"non-strict JSON constant {constant}")
+
+
+def test_json_text_is_strict_json():
+    payload = {
+        "nan": math.nan,
+        "inf": [math.inf, -math.inf, 1.5],
+        "numpy": {"f32": np.float32(np.nan), "f64": np.float64(np.inf), "i": np.int64(3)},
+        "tuple": (1, 2.5, None, True),
+    }
+    text = json_text(payload)
+    parsed = json.loads(text, parse_constant=_refuse)
+    assert parsed["nan"] is None and parsed["inf"] == [None, None, 1.5]
+    assert parsed["numpy"] == {"f32": None, "f64": None, "i": 3.0}
+    assert parsed["tuple"] == [1, 2.5, None, True]
+    assert "NaN" not in text and "Infinity" not in text
+
+
+def test_json_text_of_finite_values_is_unchanged():
+    payload = {
+        "b": [0.1, 1e-17, 123456789.123, np.float32(0.5), np.float64(2 / 3), np.int64(4)],
+        "a": {"z": 1, "y": [True, None, "text"]},
+    }
+    assert json_text(payload) == json.dumps(payload, indent=2, sort_keys=True, default=float)

@@ -1,7 +1,7 @@
-"""Analyses of the supplementary experiments (SPEC §8): KNN task labels for pseudo-samples,
-their label proportions per iteration, the share-vs-forgetting Spearman correlation, the
-"percent change from the task's own minimum" of the loss-after-each-task figure, and the 2-D
-UMAP of V's latent space. Pure functions over numpy arrays and plain dicts; nothing here trains
+"""Analyses of the supplementary experiments (SPEC §8): KNN task labels for pseudo-samples and
+the labeller's held-out accuracy, their label proportions per iteration, the share-vs-forgetting
+Spearman correlation with its 95% CI, the "percent change from the task's own minimum" of the
+loss-after-each-task figure, and the 2-D UMAP of V's latent space. Pure functions over numpy arrays and plain dicts; nothing here trains
 or generates. The optional dependencies (scikit-learn, scipy, umap-learn: the `analysis` extra)
 are imported inside the functions that need them.
 
@@ -19,6 +19,7 @@ iteration k - 1.
 from __future__ import annotations
 
 import importlib
+import math
 import warnings
 from collections.abc import Sequence
 from typing import TYPE_CHECKING
@@ -77,6 +78,63 @@ def knn_label(classifier: KNeighborsClassifier, z: np.ndarray) -> np.ndarray:
     if z.shape[0] == 0:
         return np.zeros((0,), np.int64)
     return np.asarray(classifier.predict(z)).astype(np.int64)
+
+
+def knn_holdout_accuracy(
+    latents: np.ndarray,
+    labels: np.ndarray,
+    *,
+    n_neighbors: int = 5,
+    holdout_fraction: float = 0.25,
+    seed: int | Sequence[int] | np.random.Generator = 0,
+) -> dict:
+    """How far KNN labels in V's latent space can be trusted: a KNN classifier (as `fit_knn`)
+    fitted on one part of labelled latents and scored on the disjoint rest.
+
+    latents: (N, L); labels: (N,) int. Within each class, a `holdout_fraction` of its points
+    (at least 1 where the class has >= 2 points, none where it has 1), drawn with
+    `np.random.default_rng(seed)` (a fixed seed: the same split every call), is held out; the classifier is fitted on the other points.
+    Returns {accuracy: share of held-out points labelled right, per_class: [accuracy of each
+    class 0..C-1 present in labels, NaN where none held out], chance: the largest class share
+    among the held-out points (what always answering one class scores), n_fit, n_scored}.
+    Frames are split at random, so frames of one rollout fall on both sides: near-duplicate
+    neighbours make this an optimistic estimate for frames of unseen rollouts."""
+    latents = _check_2d("latents", latents)
+    labels = np.asarray(labels)
+    if labels.shape != (latents.shape[0],):
+        raise ValueError(f"labels must have shape ({latents.shape[0]},), got {labels.shape}")
+    if not 0.0 < holdout_fraction < 1.0:
+        raise ValueError(f"holdout_fraction must lie in (0, 1), got {holdout_fraction}")
+    rng = np.random.default_rng(seed)
+    held = np.zeros(len(labels), bool)
+    for c in np.unique(labels):
+        members = np.flatnonzero(labels == c)
+        if len(members) >= 2:
+            n_held = min(len(members) - 1, max(1, round(holdout_fraction * len(members))))
+            held[rng.choice(members, n_held, replace=False)] = True
+    n_classes = int(labels.max()) + 1 if labels.size else 0
+    if not held.any() or held.all():
+        return {
+            "accuracy": float("nan"),
+            "per_class": [float("nan")] * n_classes,
+            "chance": float("nan"),
+            "n_fit": int((~held).sum()),
+            "n_scored": 0,
+        }
+    classifier = fit_knn(latents[~held], labels[~held], n_neighbors)
+    truth = labels[held]
+    right = knn_label(classifier, latents[held]) == truth
+    per_class = [
+        float(right[truth == c].mean()) if (truth == c).any() else float("nan")
+        for c in range(n_classes)
+    ]
+    return {
+        "accuracy": float(right.mean()),
+        "per_class": per_class,
+        "chance": float(np.bincount(truth).max() / len(truth)),
+        "n_fit": int((~held).sum()),
+        "n_scored": int(held.sum()),
+    }
 
 
 # Label proportions ----------------------------------------------------------------------------
@@ -138,8 +196,12 @@ def loss_increase_table(
     Returns arrays of equal length P, in iteration-then-task order:
       iteration (P,) int, task (P,) int,
       share (P,) float: proportions[k, label_of_task[j]], a fraction in [0, 1],
-      loss_increase (P,) float: losses[k, j] - losses[k - 1, j],
-      percent_increase (P,) float: 100 * loss_increase / |losses[k - 1, j]| (NaN where 0).
+      loss_increase (P,) float: losses[k, j] - losses[k - 1, j] (raw, in the loss's units),
+      task_minimum (P,) float: the paper's normaliser, "the minimum loss achieved for each
+        respective task, i.e. the loss after initial training within a given task":
+        losses[f, j] with f the first iteration that trains task j,
+      percent_increase (P,) float: 100 * loss_increase / |task_minimum| (NaN where it is 0;
+        |.| keeps the increase's sign when the loss is negative).
     """
     losses = _check_2d("task_losses_after_iteration", task_losses_after_iteration).astype(float)
     proportions = _check_2d("proportions", proportions).astype(float)
@@ -168,17 +230,60 @@ def loss_increase_table(
                 tasks.append(j)
     iteration = np.asarray(iterations, np.int64)
     task = np.asarray(tasks, np.int64)
-    before = losses[iteration - 1, task]
-    increase = losses[iteration, task] - before
+    increase = losses[iteration, task] - losses[iteration - 1, task]
+    minimum = task_minimum_losses(losses, order)[task]
     with np.errstate(divide="ignore", invalid="ignore"):
-        percent = np.where(before != 0, 100.0 * increase / np.abs(before), np.nan)
+        percent = np.where(minimum != 0, 100.0 * increase / np.abs(minimum), np.nan)
     return {
         "iteration": iteration,
         "task": task,
         "share": proportions[iteration, np.asarray(classes, np.int64)[task]],
         "loss_increase": increase,
+        "task_minimum": minimum,
         "percent_increase": percent,
     }
+
+
+def task_minimum_losses(
+    task_losses_after_iteration: np.ndarray, trained_order: Sequence[int]
+) -> np.ndarray:
+    """Each task's loss after its initial training: [j] = losses[f, j], f the first iteration
+    that trains task j (NaN for a task never trained). (I, K), (I,) -> (K,)."""
+    losses = _check_2d("task_losses_after_iteration", task_losses_after_iteration).astype(float)
+    minimum = np.full(losses.shape[1], np.nan)
+    for k, j in reversed(list(enumerate(int(t) for t in trained_order))):
+        minimum[j] = losses[k, j]
+    return minimum
+
+
+def rise_after_training(
+    task_losses_after_iteration: np.ndarray, trained_order: Sequence[int]
+) -> dict[str, np.ndarray]:
+    """How much each task's loss has risen, at the end of every later iteration, above its loss
+    after its initial training: one point per (iteration k, task j first trained at f < k),
+    percent_rise = 100 * (losses[k, j] - losses[f, j]) / |losses[f, j]| (NaN where that is 0).
+    Returns {iteration (P,) int, task (P,) int, percent_rise (P,) float}, iteration-then-task
+    order (the task trained in iteration k included when it was first trained earlier)."""
+    losses = _check_2d("task_losses_after_iteration", task_losses_after_iteration).astype(float)
+    order = [int(t) for t in trained_order]
+    if len(order) != losses.shape[0]:
+        raise ValueError(f"trained_order needs {losses.shape[0]} entries, got {len(order)}")
+    minimum = task_minimum_losses(losses, order)
+    iterations, tasks = [], []
+    for k in range(1, len(order)):
+        for j in dict.fromkeys(order[:k]):
+            iterations.append(k)
+            tasks.append(j)
+    iteration = np.asarray(iterations, np.int64)
+    task = np.asarray(tasks, np.int64)
+    reference = minimum[task]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        rise = np.where(
+            reference != 0,
+            100.0 * (losses[iteration, task] - reference) / np.abs(reference),
+            np.nan,
+        )
+    return {"iteration": iteration, "task": task, "percent_rise": rise}
 
 
 def spearman(x: np.ndarray, y: np.ndarray) -> dict[str, float | int]:
@@ -197,6 +302,33 @@ def spearman(x: np.ndarray, y: np.ndarray) -> dict[str, float | int]:
     stats = _require("scipy.stats")
     result = stats.spearmanr(x, y)
     return {"r": float(result.statistic), "p": float(result.pvalue), "n": n}
+
+
+def correlation_ci95(r: float, n: int) -> list[float]:
+    """Two-sided 95% CI of a Spearman rank correlation from n pairs: Fisher's z transform with
+    the variance Fieller, Hartley & Pearson (1957) derived for Spearman's r,
+    atanh(r) ± 1.96 * sqrt(1.06 / (n - 3)), mapped back with tanh. [NaN, NaN] where r is NaN
+    or n <= 3; [r, r] where |r| = 1."""
+    if not math.isfinite(r) or n <= 3:
+        return [math.nan, math.nan]
+    if abs(r) >= 1.0:
+        return [float(r), float(r)]
+    z = math.atanh(r)
+    half = 1.959963984540054 * math.sqrt(1.06 / (n - 3))
+    return [math.tanh(z - half), math.tanh(z + half)]
+
+
+def spearman_with_ci(x: np.ndarray, y: np.ndarray, paper_r: float | None = None) -> dict:
+    """`spearman` plus its `correlation_ci95` as ci95, and, given the paper's r,
+    paper_r_in_ci95: whether it lies inside (None where the CI is undefined)."""
+    result: dict = dict(spearman(x, y))
+    result["ci95"] = correlation_ci95(result["r"], result["n"])
+    if paper_r is not None:
+        lo, hi = result["ci95"]
+        result["paper_r_in_ci95"] = (
+            bool(lo <= paper_r <= hi) if math.isfinite(lo) and math.isfinite(hi) else None
+        )
+    return result
 
 
 # Loss after each task -------------------------------------------------------------------------

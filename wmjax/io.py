@@ -3,6 +3,8 @@ append-only JSONL logs (append, torn-line repair, read).
 
 - `write_text_atomic` / `write_json_atomic`: write a temporary file beside the target, fsync it,
   rename it over the target and fsync the folder, so a kill leaves either the old file or the new.
+- `json_text`: strict JSON (RFC 8259): NaN and ±inf are written as null, so `jq` and strict
+  parsers read every file; readers treat null as NaN.
 - `append_jsonl`: one record per line, fsynced; `repair_jsonl` drops a last line a kill tore, so
   the next record starts on a line of its own; `read_jsonl` skips a torn line.
 """
@@ -10,6 +12,7 @@ append-only JSONL logs (append, torn-line repair, read).
 from __future__ import annotations
 
 import json
+import math
 import os
 from collections.abc import Iterator
 from pathlib import Path
@@ -43,9 +46,23 @@ def write_text_atomic(path: str | os.PathLike, text: str) -> None:
     fsync_dir(path.parent)
 
 
+def _strict(value: Any) -> Any:
+    """`value` with every non-finite float (NaN, ±inf) replaced by None, recursively through
+    dicts, lists and tuples; other non-JSON scalars (numpy numbers) become floats, as before."""
+    if isinstance(value, dict):
+        return {key: _strict(item) for key, item in value.items()}
+    if isinstance(value, list | tuple):
+        return [_strict(item) for item in value]
+    if value is None or isinstance(value, str | bool | int):
+        return value
+    number = value if isinstance(value, float) else float(value)
+    return number if math.isfinite(number) else None
+
+
 def json_text(payload: Any, *, indent: int = 2) -> str:
-    """The JSON wmjax writes: sorted keys, numpy scalars as floats."""
-    return json.dumps(payload, indent=indent, sort_keys=True, default=float)
+    """The JSON wmjax writes: sorted keys, numpy scalars as floats, NaN and ±inf as null
+    (strict JSON: no bare NaN/Infinity)."""
+    return json.dumps(_strict(payload), indent=indent, sort_keys=True, allow_nan=False)
 
 
 def write_json_atomic(path: str | os.PathLike, payload: Any, *, indent: int = 2) -> None:

@@ -4,6 +4,14 @@ CI, and the Supplement-2 decompositions (transfer, preservation, reconsolidation
 
 A curve is one value per epoch (loss of one task on its test segments after each epoch); its
 integral over an epoch range is the sum of its values there (unit-width epochs).
+
+A percent share is a ratio of two areas and means "a part of the whole" only where both areas
+are positive: M's loss contains a GMM negative log-likelihood of a continuous density, which
+goes below zero as σ shrinks, and with a negative area a lower loss would get a higher share.
+So a loss share is undefined (NaN; null in metrics.json) unless both areas are > 0, and
+`integrated_summary` gives, beside it, the paired difference of the areas themselves, in the
+loss's own units, defined for any sign. A reward share also admits an area of exactly 0 (a
+condition that never scored has 0% of the reward), never a negative one.
 """
 
 from __future__ import annotations
@@ -25,21 +33,47 @@ def integrate(curve: Sequence[float], start: int = 0, stop: int | None = None) -
     return float(np.sum(np.asarray(curve, dtype=np.float64)[start:stop]))
 
 
+def share_undefined_reason(
+    area_with: float, area_without: float, *, allow_zero: bool = False
+) -> str | None:
+    """Why (with, without) areas give no percent share, or None where they do: a share needs
+    both areas finite and > 0 (with `allow_zero`, >= 0 and not both 0)."""
+    areas = (area_with, area_without)
+    if all(math.isnan(a) for a in areas):
+        return "the window is empty (the task's first exposure starts it)"
+    if not all(math.isfinite(a) for a in areas):
+        return "an area is undefined (a non-finite loss)"
+    if allow_zero:
+        if min(areas) < 0:
+            return "an area is negative"
+        if max(areas) == 0:
+            return "both areas are 0"
+        return None
+    if min(areas) <= 0:
+        return "an area is <= 0 (a loss below zero)"
+    return None
+
+
 def percent_shares(
     with_curve: Sequence[float],
     without_curve: Sequence[float],
     start: int = 0,
     stop: int | None = None,
+    *,
+    allow_zero: bool = False,
 ) -> tuple[float, float]:
-    """(with, without) shares of the summed area over [start, stop); they sum to 1 (NaN when the
-    window is empty or both areas are 0)."""
+    """(with, without) shares of the summed area over [start, stop); they sum to 1. Undefined
+    (NaN, NaN) when the window is empty or an area is <= 0 (`share_undefined_reason`; with
+    `allow_zero`, an area of 0 is allowed unless both are 0: for rewards)."""
+    if stop is not None and stop <= start:
+        return math.nan, math.nan
     area_with, area_without = (
         integrate(with_curve, start, stop),
         integrate(without_curve, start, stop),
     )
-    total = area_with + area_without
-    if total == 0 or (stop is not None and stop <= start):
+    if share_undefined_reason(area_with, area_without, allow_zero=allow_zero) is not None:
         return math.nan, math.nan
+    total = area_with + area_without
     return area_with / total, area_without / total
 
 
@@ -69,18 +103,27 @@ def mean_sem(values: Sequence[float]) -> dict:
     return {"mean": float(np.mean(x)), "sem": sem}
 
 
+def mean_ci95(values: Sequence[float]) -> dict:
+    """Mean of the finite values and its two-sided 95% CI from Student's t with n - 1 degrees
+    of freedom: {mean, ci95: [lo, hi], n} (NaN bounds for n < 2, NaN mean for n = 0)."""
+    x = np.asarray(values, dtype=np.float64)
+    x = x[np.isfinite(x)]
+    if len(x) == 0:
+        return {"mean": math.nan, "ci95": [math.nan, math.nan], "n": 0}
+    mean = float(np.mean(x))
+    if len(x) < 2:
+        return {"mean": mean, "ci95": [math.nan, math.nan], "n": 1}
+    half = float(stats.t.ppf(0.975, len(x) - 1) * np.std(x, ddof=1) / np.sqrt(len(x)))
+    return {"mean": mean, "ci95": [mean - half, mean + half], "n": int(len(x))}
+
+
 def paired_difference(with_values: Sequence[float], without_values: Sequence[float]) -> dict:
     """Mean of (with - without) over replications and its two-sided 95% CI from Student's t
-    with n - 1 degrees of freedom (NaN bounds for a single replication)."""
+    with n - 1 degrees of freedom (NaN bounds for a single replication); pairs with a
+    non-finite side are left out."""
     d = np.asarray(with_values, dtype=np.float64) - np.asarray(without_values, dtype=np.float64)
-    d = d[np.isfinite(d)]
-    if len(d) == 0:
-        return {"mean": math.nan, "ci95": [math.nan, math.nan]}
-    mean = float(np.mean(d))
-    if len(d) < 2:
-        return {"mean": mean, "ci95": [math.nan, math.nan]}
-    half = float(stats.t.ppf(0.975, len(d) - 1) * np.std(d, ddof=1) / np.sqrt(len(d)))
-    return {"mean": mean, "ci95": [mean - half, mean + half]}
+    result = mean_ci95(d)
+    return {"mean": result["mean"], "ci95": result["ci95"]}
 
 
 def summarize_shares(shares: Sequence[tuple[float, float]]) -> dict:
@@ -95,6 +138,39 @@ def summarize_shares(shares: Sequence[tuple[float, float]]) -> dict:
     }
 
 
+def _window_curves(
+    rep: dict, j: int, task: str, key: str, window_name: str
+) -> tuple[list[float], list[float], int, int | None]:
+    schedule = [Exposure(e["task"], e["epochs"]) for e in rep["schedule"]]
+    start, stop = window(schedule, task, window_name)
+    curve_with = [row[j] for row in rep[key]["with_rehearsal"]]
+    curve_without = [row[j] for row in rep[key]["without_rehearsal"]]
+    return curve_with, curve_without, start, stop
+
+
+def window_areas(
+    replications: Sequence[dict],
+    tasks: Sequence[str],
+    *,
+    key: str = "test_loss",
+    window_name: str = "total",
+) -> dict[str, list[tuple[float, float]]]:
+    """Per task, the (with, without) integrated `key` of each replication over the window;
+    (NaN, NaN) for an empty window (e.g. the transfer window of the task trained first)."""
+    areas: dict[str, list[tuple[float, float]]] = {}
+    for j, task in enumerate(tasks):
+        areas[task] = []
+        for rep in replications:
+            curve_with, curve_without, start, stop = _window_curves(rep, j, task, key, window_name)
+            if stop is not None and stop <= start:
+                areas[task].append((math.nan, math.nan))
+            else:
+                areas[task].append(
+                    (integrate(curve_with, start, stop), integrate(curve_without, start, stop))
+                )
+    return areas
+
+
 def percent_summary(
     replications: Sequence[dict],
     tasks: Sequence[str],
@@ -103,17 +179,40 @@ def percent_summary(
     window_name: str = "total",
 ) -> dict:
     """Per task, the summary of percent integrated `key` over replications. Each replication is
-    {schedule: [{task, epochs}], key: {condition: [[value of task j after epoch i] ...]}}."""
+    {schedule: [{task, epochs}], key: {condition: [[value of task j after epoch i] ...]}}. A
+    replication whose share is undefined (an area <= 0, an empty window) is left out."""
     summary = {}
     for j, task in enumerate(tasks):
         shares = []
         for rep in replications:
-            schedule = [Exposure(e["task"], e["epochs"]) for e in rep["schedule"]]
-            start, stop = window(schedule, task, window_name)
-            curve_with = [row[j] for row in rep[key]["with_rehearsal"]]
-            curve_without = [row[j] for row in rep[key]["without_rehearsal"]]
+            curve_with, curve_without, start, stop = _window_curves(rep, j, task, key, window_name)
             shares.append(percent_shares(curve_with, curve_without, start, stop))
         summary[task] = summarize_shares(shares)
+    return summary
+
+
+def integrated_summary(
+    replications: Sequence[dict],
+    tasks: Sequence[str],
+    *,
+    key: str = "test_loss",
+    window_name: str = "total",
+) -> dict:
+    """Per task, the integrated `key` over the window in its own units (defined for any sign):
+    {with_rehearsal: {mean, sem}, without_rehearsal: {mean, sem}, paired_diff: {mean, ci95}
+    (with - without, Student-t 95% CI), n: replications with a defined area,
+    per_replication: {with_rehearsal: [area], without_rehearsal: [area]}}."""
+    summary = {}
+    for task, areas in window_areas(replications, tasks, key=key, window_name=window_name).items():
+        with_areas = [a[0] for a in areas]
+        without_areas = [a[1] for a in areas]
+        summary[task] = {
+            "with_rehearsal": mean_sem(with_areas),
+            "without_rehearsal": mean_sem(without_areas),
+            "paired_diff": paired_difference(with_areas, without_areas),
+            "n": int(sum(math.isfinite(w) and math.isfinite(o) for w, o in areas)),
+            "per_replication": {"with_rehearsal": with_areas, "without_rehearsal": without_areas},
+        }
     return summary
 
 
@@ -179,17 +278,35 @@ def reward_curve(entries: Sequence[dict], task: str, field: str = "median_raw_sc
     return values
 
 
+def reward_areas(
+    replications: Sequence[dict], tasks: Sequence[str], *, field: str = "median_raw_score"
+) -> dict[str, list[tuple[float, float]]]:
+    """Per task, the (with, without) integrated median reward of each replication."""
+    return {
+        task: [
+            (
+                integrate(reward_curve(rep["reward"]["with_rehearsal"], task, field)),
+                integrate(reward_curve(rep["reward"]["without_rehearsal"], task, field)),
+            )
+            for rep in replications
+        ]
+        for task in tasks
+    }
+
+
 def percent_reward_summary(
     replications: Sequence[dict], tasks: Sequence[str], *, field: str = "median_raw_score"
 ) -> dict:
     """Per task, the summary of percent integrated median reward (same shape as
-    `percent_summary`); a share is NaN where both conditions' areas are 0 (no reward at all)."""
+    `percent_summary`); a share is NaN where both conditions' areas are 0 (no reward at all)
+    or one is negative."""
     summary = {}
     for task in tasks:
         shares = [
             percent_shares(
                 reward_curve(rep["reward"]["with_rehearsal"], task, field),
                 reward_curve(rep["reward"]["without_rehearsal"], task, field),
+                allow_zero=True,
             )
             for rep in replications
         ]

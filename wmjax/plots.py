@@ -36,6 +36,15 @@ TASK_COLOURS = (
 DPI = 200
 
 
+def _num(x: float | None) -> float:
+    """A number of metrics.json: null (None, an undefined value) is NaN."""
+    return np.nan if x is None else float(x)
+
+
+def _nums(values) -> np.ndarray:
+    return np.array([_num(v) for v in values], dtype=float)
+
+
 def task_colours(tasks: Sequence[str]) -> dict[str, str]:
     return {task: TASK_COLOURS[i % len(TASK_COLOURS)] for i, task in enumerate(tasks)}
 
@@ -120,8 +129,8 @@ def percent_bars(
         (-width / 2, "with_rehearsal", False),
         (width / 2, "without_rehearsal", True),
     ):
-        means = [summary[t][condition]["mean"] * 100 for t in tasks]
-        sems = [summary[t][condition]["sem"] * 100 for t in tasks]
+        means = [_num(summary[t][condition]["mean"]) * 100 for t in tasks]
+        sems = [_num(summary[t][condition]["sem"]) * 100 for t in tasks]
         face = [_desaturate(colours[t]) if shade else colours[t] for t in tasks]
         left.bar(
             x + offset,
@@ -137,8 +146,8 @@ def percent_bars(
     left.set_xticks(x, tasks, rotation=20)
     left.set_ylabel(f"% of total integrated {what}")
     left.set_title("with (saturated) vs without (pale)", fontsize=9)
-    diffs = [summary[t]["paired_diff"]["mean"] * 100 for t in tasks]
-    ci = np.array([summary[t]["paired_diff"]["ci95"] for t in tasks], dtype=float) * 100
+    diffs = [_num(summary[t]["paired_diff"]["mean"]) * 100 for t in tasks]
+    ci = np.array([_nums(summary[t]["paired_diff"]["ci95"]) for t in tasks]).reshape(-1, 2) * 100
     lower = np.nan_to_num(np.array(diffs) - ci[:, 0])
     upper = np.nan_to_num(ci[:, 1] - np.array(diffs))
     for i, t in enumerate(tasks):
@@ -164,8 +173,8 @@ def decomposition_plot(decompositions: dict, tasks: Sequence[str], path: str | o
     for ax, name in zip(axes[0], names, strict=True):
         for i, t in enumerate(tasks):
             d = decompositions[name][t]["paired_diff"]
-            mean = d["mean"] * 100
-            lo, hi = (np.array(d["ci95"], dtype=float) * 100).tolist()
+            mean = _num(d["mean"]) * 100
+            lo, hi = (_nums(d["ci95"]) * 100).tolist()
             if np.isfinite(mean):
                 ax.errorbar(
                     i,

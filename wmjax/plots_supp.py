@@ -160,7 +160,8 @@ def loss_increase_scatter(
     ax.axhline(0, color="k", linewidth=0.6)
     ax.set_xlabel("share of the iteration's pseudo-samples (%)")
     ax.set_ylabel("loss increase in the iteration" + (" (%)" if "percent" in key else ""))
-    r, p, n = spearman_result["r"], spearman_result["p"], spearman_result["n"]
+    r, p, n = (spearman_result[k] for k in ("r", "p", "n"))
+    r, p = (np.nan if v is None else v for v in (r, p))  # null in metrics.json: undefined
     ax.set_title(f"Spearman r = {r:.2f}, p = {p:.3g} (n = {n})", fontsize=10)
     ax.legend(fontsize=7, title="task", title_fontsize=8)
     ax.grid(alpha=0.3)

@@ -1,4 +1,9 @@
-"""`metrics.json` and `report.md` of a run: the numbers, then every figure, readable without Python."""
+"""`metrics.json` and `report.md` of a run: the numbers, then every figure, readable without Python.
+
+`report.md` opens with the reproduction scorecard (`metrics["scorecard"]`, rows made by
+`wmjax.scorecard` in the experiment's analysis hook) when the metrics have one. Values read
+from metrics.json may be null where a number is undefined: every reader here treats None as NaN.
+"""
 
 from __future__ import annotations
 
@@ -7,25 +12,40 @@ import os
 from collections.abc import Sequence
 from pathlib import Path
 
-from wmjax.metrics import percent_reward_summary, percent_summary
+from wmjax.metrics import (
+    WINDOWS,
+    integrated_summary,
+    percent_reward_summary,
+    percent_summary,
+    reward_areas,
+    share_undefined_reason,
+)
 from wmjax.schedule import CONDITIONS
+
+DECOMPOSITIONS = WINDOWS[1:]
 
 
 def build_metrics(
     tasks: Sequence[str], replications: list[dict], *, extra: dict | None = None
 ) -> dict:
-    """The run's metrics: per-replication curves and the percent-loss summaries (SPEC §7)."""
-    decompositions = {
-        name: percent_summary(replications, tasks, window_name=name)
-        for name in ("transfer", "preservation", "reconsolidation")
-    }
+    """The run's metrics: per-replication curves, the percent-loss summaries (SPEC §7) and the
+    integrated loss in its own units (`summary.integrated_loss`, and per decomposition window
+    `summary.integrated_loss_decompositions`), defined whatever the loss's sign."""
     metrics = {
         "tasks": list(tasks),
         "conditions": list(CONDITIONS),
         "replications": replications,
         "summary": {
             "percent_loss": percent_summary(replications, tasks),
-            "decompositions": decompositions,
+            "decompositions": {
+                name: percent_summary(replications, tasks, window_name=name)
+                for name in DECOMPOSITIONS
+            },
+            "integrated_loss": integrated_summary(replications, tasks),
+            "integrated_loss_decompositions": {
+                name: integrated_summary(replications, tasks, window_name=name)
+                for name in DECOMPOSITIONS
+            },
         },
     }
     if replications and all("reward" in rep for rep in replications):
@@ -38,8 +58,23 @@ def build_metrics(
     return metrics
 
 
-def _fmt(x: float, scale: float = 100.0, digits: int = 1) -> str:
+def _num(x: float | None) -> float:
+    """A number read from metrics.json: None (null, an undefined value) is NaN."""
+    return math.nan if x is None else float(x)
+
+
+def _fmt(x: float | None, scale: float = 100.0, digits: int = 1) -> str:
     return "n/a" if x is None or not math.isfinite(x) else f"{x * scale:.{digits}f}"
+
+
+def _fmt_g(x: float | None) -> str:
+    """A number in the loss's own units, 4 significant digits."""
+    return "n/a" if x is None or not math.isfinite(x) else f"{x:.4g}"
+
+
+def _excludes_zero(ci: Sequence[float | None]) -> str:
+    lo, hi = (_num(v) for v in ci)
+    return "yes" if (math.isfinite(lo) and math.isfinite(hi) and (hi < 0 or lo > 0)) else "no"
 
 
 def summary_table(summary: dict, tasks: Sequence[str], what: str = "loss") -> str:
@@ -50,35 +85,161 @@ def summary_table(summary: dict, tasks: Sequence[str], what: str = "loss") -> st
     ]
     for task in tasks:
         s = summary[task]
-        lo, hi = s["paired_diff"]["ci95"]
-        excludes = (
-            "yes" if (math.isfinite(lo) and math.isfinite(hi) and (hi < 0 or lo > 0)) else "no"
-        )
+        lo, hi = (_num(v) for v in s["paired_diff"]["ci95"])
         lines.append(
             f"| {task} | {_fmt(s['with_rehearsal']['mean'])} ± {_fmt(s['with_rehearsal']['sem'])} "
             f"| {_fmt(s['without_rehearsal']['mean'])} ± {_fmt(s['without_rehearsal']['sem'])} "
-            f"| {_fmt(s['paired_diff']['mean'])} | [{_fmt(lo)}, {_fmt(hi)}] | {excludes} |"
+            f"| {_fmt(s['paired_diff']['mean'])} | [{_fmt(lo)}, {_fmt(hi)}] "
+            f"| {_excludes_zero([lo, hi])} |"
         )
     return "\n".join(lines)
 
 
+def integrated_table(summary: dict, tasks: Sequence[str]) -> str:
+    """A markdown table: integrated test loss in its own units (mean ± SEM per condition) and
+    the paired difference with its 95% CI."""
+    lines = [
+        "| task | with rehearsal | without | paired diff | 95% CI | CI excludes 0 | n |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for task in tasks:
+        s = summary[task]
+        lo, hi = s["paired_diff"]["ci95"]
+        lines.append(
+            f"| {task} | {_fmt_g(s['with_rehearsal']['mean'])} ± {_fmt_g(s['with_rehearsal']['sem'])} "
+            f"| {_fmt_g(s['without_rehearsal']['mean'])} ± {_fmt_g(s['without_rehearsal']['sem'])} "
+            f"| {_fmt_g(s['paired_diff']['mean'])} | [{_fmt_g(lo)}, {_fmt_g(hi)}] "
+            f"| {_excludes_zero([lo, hi])} | {s['n']} |"
+        )
+    return "\n".join(lines)
+
+
+def share_notes(
+    areas: dict[str, Sequence[Sequence[float | None]]],
+    tasks: Sequence[str],
+    *,
+    allow_zero: bool = False,
+) -> list[str]:
+    """One markdown line per task whose percent share is undefined in some replication, saying
+    why (`metrics.share_undefined_reason` of its (with, without) areas) and what the mean is
+    over. areas: per task, the (with, without) area of each replication."""
+    lines = []
+    for task in tasks:
+        reasons = {}
+        for r, (area_with, area_without) in enumerate(areas[task]):
+            reason = share_undefined_reason(
+                _num(area_with), _num(area_without), allow_zero=allow_zero
+            )
+            if reason is not None:
+                reasons.setdefault(reason, []).append(r)
+        if not reasons:
+            continue
+        n_undefined = sum(len(r) for r in reasons.values())
+        n = len(areas[task])
+        why = "; ".join(
+            f"{reason} (replication{'s' if len(reps) > 1 else ''} {', '.join(map(str, reps))})"
+            for reason, reps in reasons.items()
+        )
+        over = (
+            "no share is reported"
+            if n_undefined == n
+            else f"the share is the mean over the other {n - n_undefined}"
+        )
+        lines.append(
+            f"- {task}: share undefined in {n_undefined} of {n} replications: {why}; {over}."
+        )
+    return lines
+
+
+def _areas_of(summary: dict, tasks: Sequence[str]) -> dict[str, list[tuple]]:
+    """The per-replication (with, without) areas of an `integrated_summary`."""
+    return {
+        task: list(
+            zip(
+                summary[task]["per_replication"]["with_rehearsal"],
+                summary[task]["per_replication"]["without_rehearsal"],
+                strict=True,
+            )
+        )
+        for task in tasks
+    }
+
+
+def _with_notes(table: str, notes: list[str]) -> list[str]:
+    return [table, ""] + ([*notes, ""] if notes else [])
+
+
+def scorecard_table(rows: Sequence[dict]) -> str:
+    """A markdown table of the scorecard's rows (`wmjax.scorecard`)."""
+    lines = [
+        "| claim | paper | this run (95% CI) | verdict |",
+        "|---|---|---|---|",
+    ]
+    for row in rows:
+        verdict = row["verdict"]
+        if row.get("scale"):
+            verdict += f" ({row['scale']})"
+        lines.append(f"| {row['claim']} | {row['paper']} | {row['this_run']} | **{verdict}** |")
+    return "\n".join(lines)
+
+
+def _correlation_line(name: str, rho: dict, paper: dict) -> str:
+    lo, hi = rho.get("ci95", [None, None])
+    inside = rho.get("paper_r_in_ci95")
+    verdict = (
+        "undefined CI" if inside is None else ("inside the CI" if inside else "outside the CI")
+    )
+    return (
+        f"- {name}: **r = {_fmt(rho['r'], 1, 2)}** [95% CI {_fmt(lo, 1, 2)}, {_fmt(hi, 1, 2)}], "
+        f"p = {_fmt(rho['p'], 1, 3)}, n = {rho['n']}; the paper's r = {paper['r']} is {verdict}."
+    )
+
+
 def supp1_section(entry: dict) -> list[str]:
-    """Supplement 1: the Spearman correlation and the label proportions per iteration."""
+    """Supplement 1: the Spearman correlations with their CIs, the KNN labeller's held-out
+    accuracy and the label proportions per iteration."""
     rho = entry["spearman"]
     games = entry["games"]
+    paper = entry["paper_spearman"]
     lines = [
         "## Supplement 1: where the pseudo-samples fall (KNN labels, replication 0)",
         "",
         f"Spearman r between a task's share of an iteration's pseudo-samples and its test-loss "
-        f"increase in that iteration: **r = {_fmt(rho['r'], 1, 2)}, p = {_fmt(rho['p'], 1, 3)}**, "
-        f"n = {rho['n']} (paper: r = {entry['paper_spearman']['r']}, p = {entry['paper_spearman']['p']}).",
+        f"increase in that iteration (paper: r = {paper['r']}, p = {paper['p']}; 95% CI: "
+        f"{entry.get('spearman_ci_method', 'Fisher z')}):",
+        "",
+        _correlation_line(
+            "increase normalised by the task's minimum (its loss after its own training; the "
+            "paper's definition)",
+            rho,
+            paper,
+        ),
+    ]
+    if "spearman_raw" in entry:
+        lines.append(
+            _correlation_line(
+                "raw increase (loss units, pooled across games)", entry["spearman_raw"], paper
+            )
+        )
+    heldout = entry.get("knn", {}).get("heldout")
+    if heldout:
+        per_class = ", ".join(
+            f"{g} {_fmt(a, 1, 3)}" for g, a in zip(games, heldout["per_class"], strict=False)
+        )
+        lines += [
+            "",
+            f"KNN labeller on held-out real test latents of the {len(games)} games: accuracy "
+            f"**{_fmt(heldout['accuracy'], 1, 3)}** on {heldout['n_scored']} latents (fitted on "
+            f"{heldout['n_fit']}; chance {_fmt(heldout['chance'], 1, 3)}); per game: {per_class}.",
+        ]
+    lines += [
         "",
         "| iteration (task in training) | " + " | ".join(games) + " |",
         "|---|" + "---|" * len(games),
     ]
     for k, row in enumerate(entry["label_proportions"]):
         task = entry["iterations"][k + 1]
-        lines.append(f"| {k + 2} ({task}) | " + " | ".join(f"{x:.3f}" for x in row) + " |")
+        lines.append(f"| {k + 2} ({task}) | " + " | ".join(_fmt(x, 1, 3) for x in row) + " |")
     return lines + [""]
 
 
@@ -93,36 +254,78 @@ def write_report(
     path) figure."""
     out = Path(out_dir)
     tasks = metrics["tasks"]
+    summary = metrics["summary"]
+    replications = metrics["replications"]
     parts = [
         "# wmjax run report",
         "",
         f"Experiment `{config['experiment']}`, preset `{config['preset']}`, seed {config['seed']}, "
-        f"{len(metrics['replications'])} replications, tasks: {', '.join(tasks)}.",
+        f"{len(replications)} replications, tasks: {', '.join(tasks)}.",
         "",
+    ]
+    if metrics.get("scorecard"):
+        parts += [
+            "## Reproduction scorecard",
+            "",
+            scorecard_table(metrics["scorecard"]),
+            "",
+            "Verdicts are computed from the numbers by `wmjax/scorecard.py` (rules in its "
+            "docstring); *inconclusive at this scale* names the scale that falls short of the "
+            "paper's.",
+            "",
+        ]
+    parts += [
         *[f"> {note}" for note in notes],
         "",
         "## Percent integrated test loss of M (lower share = less loss)",
         "",
-        summary_table(metrics["summary"]["percent_loss"], tasks),
-        "",
-        "## Supplement-2 decompositions (paired difference, with - without, pp)",
-        "",
     ]
-    for name, summary in metrics["summary"]["decompositions"].items():
-        parts += [f"### {name}", "", summary_table(summary, tasks), ""]
-    if "percent_reward" in metrics.get("summary", {}):
+    integrated = summary.get("integrated_loss")
+    parts += _with_notes(
+        summary_table(summary["percent_loss"], tasks),
+        share_notes(_areas_of(integrated, tasks), tasks) if integrated else [],
+    )
+    if integrated:
+        parts += [
+            "## Integrated test loss of M (sum over epochs, the loss's own units; any sign)",
+            "",
+            integrated_table(integrated, tasks),
+            "",
+        ]
+    parts += ["## Supplement-2 decompositions (paired difference, with - without, pp)", ""]
+    integrated_windows = summary.get("integrated_loss_decompositions", {})
+    for name, window_summary in summary["decompositions"].items():
+        window_integrated = integrated_windows.get(name)
+        parts += [f"### {name}", ""]
+        parts += _with_notes(
+            summary_table(window_summary, tasks),
+            share_notes(_areas_of(window_integrated, tasks), tasks) if window_integrated else [],
+        )
+    if integrated_windows:
+        parts += ["## Integrated test loss per decomposition window (the loss's own units)", ""]
+        for name, window_integrated in integrated_windows.items():
+            parts += [f"### {name}", "", integrated_table(window_integrated, tasks), ""]
+    if "percent_reward" in summary:
         parts += [
             "## Percent integrated median reward of C (higher share = more reward)",
             "",
             "Raw game score (median per window of episodes):",
             "",
-            summary_table(metrics["summary"]["percent_reward"], tasks, "reward"),
-            "",
-            "Clipped return (what C optimises):",
-            "",
-            summary_table(metrics["summary"]["percent_reward_clipped"], tasks, "reward"),
-            "",
         ]
+        for key, field, caption in (
+            ("percent_reward", "median_raw_score", None),
+            (
+                "percent_reward_clipped",
+                "median_clipped_return",
+                "Clipped return (what C optimises):",
+            ),
+        ):
+            if caption:
+                parts += [caption, ""]
+            parts += _with_notes(
+                summary_table(summary[key], tasks, "reward"),
+                share_notes(reward_areas(replications, tasks, field=field), tasks, allow_zero=True),
+            )
     if "supp1" in metrics:
         parts += supp1_section(metrics["supp1"])
     parts += ["## Figures", ""]

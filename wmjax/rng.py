@@ -22,6 +22,7 @@ class RunStream(enum.IntEnum):
 
     VAE_TEST_FRAMES = 2  # V's fixed test frames
     SUPP1_PSEUDO_SAMPLES = 4  # which pseudo-samples supplement 1 labels
+    SUPP1_KNN_HOLDOUT = 5  # the held-out split that scores supplement 1's KNN labeller
 
 
 SUPP1_TEST_LATENTS_OFFSET = 3

@@ -11,7 +11,12 @@ is read off the finished run directory and the loop's programs:
   `on_demand` generation, the pool of the iteration's first epoch). Then: the
   label-proportion heatmap, a UMAP of the test latents with each iteration's pseudo-samples
   projected into it, the loss-increase analysis (a task's share of an iteration's pseudo-samples
-  against its test-loss increase in that iteration, Spearman's r) and the loss after each task.
+  against its test-loss increase in that iteration, Spearman's r with a 95% CI) and the loss
+  after each task. The correlation follows the paper: the increase normalised by the task's
+  minimum, "the loss after initial training within a given task" (percent_increase); the raw
+  increase's correlation is kept beside it. The labeller's accuracy is measured on held-out
+  test latents (`analysis.knn_holdout_accuracy` on the labeller's own sample: fitted on 75%,
+  scored on the other 25%).
 - Both: the test-loss curves with one panel per game, the percent-loss bars and the four
   paired-difference plots (total, transfer, preservation, reconsolidation; `metrics.json` holds
   them as summary.percent_loss and summary.decompositions).
@@ -37,6 +42,9 @@ PAPER_SPEARMAN = {"r": -0.58, "p": 0.02}
 """Supplement 1's loss-increase correlation as the paper reports it."""
 
 Figures = list[tuple[str, str]]
+
+KNN_HOLDOUT_FRACTION = 0.25
+"""Share of the sampled test latents held out to score the KNN labeller (`RunStream.SUPP1_KNN_HOLDOUT`)."""
 
 
 def check_dependencies() -> None:
@@ -84,6 +92,17 @@ def supp1_analysis(
         test, tasks, settings.samples_per_task, config.seed + SUPP1_TEST_LATENTS_OFFSET
     )
     classifier = analysis.fit_knn(x_test, y_test, settings.knn_neighbors)
+    accuracy = analysis.knn_holdout_accuracy(
+        x_test,
+        y_test,
+        n_neighbors=settings.knn_neighbors,
+        holdout_fraction=KNN_HOLDOUT_FRACTION,
+        seed=[config.seed, RunStream.SUPP1_KNN_HOLDOUT],
+    )
+    log(
+        f"[supp1] KNN labeller: held-out accuracy {accuracy['accuracy']:.3f} on "
+        f"{accuracy['n_scored']} test latents (chance {accuracy['chance']:.3f})"
+    )
 
     template = param_template(programs)
     rng = run_rng(config.seed, RunStream.SUPP1_PSEUDO_SAMPLES)
@@ -103,16 +122,25 @@ def supp1_analysis(
 
     ends = [stop - 1 for _, _, stop in exposure_spans(schedule)]
     after = {
-        c: analysis.losses_after_each_task(np.asarray(replication["test_loss"][c]), ends)
+        c: analysis.losses_after_each_task(np.asarray(replication["test_loss"][c], float), ends)
         for c in ("with_rehearsal", "without_rehearsal")
     }
     order = [tasks.index(e.task) for e in schedule]
     table = analysis.loss_increase_table(after["with_rehearsal"], proportions, order)
-    correlation = analysis.spearman(table["share"], table["loss_increase"])
-    log(
-        f"[supp1] Spearman r(share of pseudo-samples, loss increase) = {correlation['r']:.2f}, "
-        f"p = {correlation['p']:.3f}, n = {correlation['n']} (paper: r = -0.58, p = 0.02)"
+    correlation = analysis.spearman_with_ci(
+        table["share"], table["percent_increase"], PAPER_SPEARMAN["r"]
     )
+    correlation_raw = analysis.spearman_with_ci(
+        table["share"], table["loss_increase"], PAPER_SPEARMAN["r"]
+    )
+    for name, result in (("normalised", correlation), ("raw", correlation_raw)):
+        lo, hi = result["ci95"]
+        log(
+            f"[supp1] Spearman r(share of pseudo-samples, {name} loss increase) = "
+            f"{result['r']:.2f} [{lo:.2f}, {hi:.2f}], p = {result['p']:.3f}, n = {result['n']} "
+            f"(paper: r = -0.58, p = 0.02)"
+        )
+    rise = {c: analysis.rise_after_training(a, order) for c, a in after.items()}
 
     reducer, embedding = analysis.umap_embed(
         x_test,
@@ -152,9 +180,13 @@ def supp1_analysis(
         ),
     )
     add(
-        "Supplement 1: a task's share of an iteration's pseudo-samples against its test-loss increase in that iteration",
+        "Supplement 1: a task's share of an iteration's pseudo-samples against its test-loss increase in that iteration, in % of the task's minimum (its loss after its own training)",
         plots_supp.loss_increase_scatter(
-            table, correlation, tasks, figures_dir / "supp1_loss_increase.png"
+            table,
+            correlation,
+            tasks,
+            figures_dir / "supp1_loss_increase.png",
+            key="percent_increase",
         ),
     )
     add(
@@ -173,11 +205,20 @@ def supp1_analysis(
         "label_proportions": proportions[1:].tolist(),
         "loss_increase": {k: np.asarray(v).tolist() for k, v in table.items()},
         "spearman": correlation,
+        "spearman_raw": correlation_raw,
+        "spearman_ci_method": "Fisher z with Fieller's variance 1.06 / (n - 3)",
         "paper_spearman": PAPER_SPEARMAN,
         "loss_after_each_iteration": {c: a.tolist() for c, a in after.items()},
+        "rise_after_training": {
+            "iteration": rise["with_rehearsal"]["iteration"].tolist(),
+            "task": rise["with_rehearsal"]["task"].tolist(),
+            **{c: r["percent_rise"].tolist() for c, r in rise.items()},
+        },
         "knn": {
             "train_points": len(y_test),
             "pseudo_samples_per_iteration": settings.pseudo_samples,
+            "pseudo_samples_labelled": [len(z) for z in pseudo],
+            "heldout": {**accuracy, "holdout_fraction": KNN_HOLDOUT_FRACTION},
         },
     }
     return entry, made
@@ -198,8 +239,8 @@ def supp_figures(config: ExperimentConfig, out: Path, metrics: dict) -> Figures:
         add(
             f"Test loss of M per game, replication {r} (solid: with rehearsal, dashed: without; shaded: the game trains)",
             plots_supp.task_panels(
-                np.asarray(replication["test_loss"]["with_rehearsal"]),
-                np.asarray(replication["test_loss"]["without_rehearsal"]),
+                np.asarray(replication["test_loss"]["with_rehearsal"], float),
+                np.asarray(replication["test_loss"]["without_rehearsal"], float),
                 tasks,
                 exposure_spans(schedule),
                 figures_dir / f"task_panels_rep{r}.png",
