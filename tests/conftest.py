@@ -22,6 +22,7 @@ jax.config.update("jax_compilation_cache_dir", _CACHE)  # in case jax was import
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 
 import numpy as np  # noqa: E402
+from cli_helpers import run_cli  # noqa: E402
 
 from wmjax.data import collect  # noqa: E402
 from wmjax.latents import Latents  # noqa: E402
@@ -56,3 +57,13 @@ def _fake_latents(rng, offset, n_rollouts=5, length=24):
 def fake_latents():
     """A maker of synthetic encoded datasets: fake_latents(rng, offset, n_rollouts=5, length=24)."""
     return _fake_latents
+
+
+@pytest.fixture(scope="session")
+def smoke_run(tmp_path_factory):
+    """One uninterrupted CLI run of the smoke preset (`root/run`, dataset in `root/data`): the
+    reference of every end-to-end test."""
+    root = tmp_path_factory.mktemp("smoke")
+    result = run_cli(root / "run", root / "data")
+    assert result.returncode == 0, result.stderr[-3000:]
+    return root

@@ -1,48 +1,16 @@
 """End-to-end: the whole CLI on the smoke preset (tiny data), its outputs, resume and refusal."""
 
 import json
-import os
 import shutil
 import signal
-import subprocess
-import sys
 import time
-from pathlib import Path
 
 import pytest
+from cli_helpers import run_cli
 
 from wmjax.config import preset
 
 SMOKE = preset("smoke")
-
-
-def run_cli(
-    out: Path, data: Path, *extra: str, **popen
-) -> subprocess.CompletedProcess | subprocess.Popen:
-    argv = [
-        sys.executable,
-        "-m",
-        "wmjax.run",
-        "--preset",
-        "smoke",
-        "--out",
-        str(out),
-        "--data-dir",
-        str(data),
-        *extra,
-    ]
-    env = dict(os.environ, TQDM_DISABLE="1")
-    if popen:
-        return subprocess.Popen(argv, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    return subprocess.run(argv, env=env, capture_output=True, text=True, timeout=600)
-
-
-@pytest.fixture(scope="module")
-def smoke_run(tmp_path_factory):
-    root = tmp_path_factory.mktemp("smoke")
-    result = run_cli(root / "run", root / "data")
-    assert result.returncode == 0, result.stderr[-3000:]
-    return root
 
 
 def test_outputs(smoke_run):
@@ -80,11 +48,11 @@ def test_outputs(smoke_run):
     for name in ("percent_reward", "percent_reward_clipped"):
         for task in tasks:
             s = metrics["summary"][name][task]
-            total = s["with_rehearsal"]["mean"] + s["without_rehearsal"]["mean"]
-            # a share is undefined (NaN) only where neither condition scored at all
-            assert total == pytest.approx(1.0) or total != total
+            shares = (s["with_rehearsal"]["mean"], s["without_rehearsal"]["mean"])
+            # a share is undefined (null) only where neither condition scored at all
+            assert shares == (None, None) or sum(shares) == pytest.approx(1.0)
     assert any(
-        metrics["summary"]["percent_reward"][t]["with_rehearsal"]["mean"] > 0 for t in tasks
+        (metrics["summary"]["percent_reward"][t]["with_rehearsal"]["mean"] or 0) > 0 for t in tasks
     ), "the smoke run scored nowhere: percent_reward is untested"
     figures = out / "figures"
     for name in [

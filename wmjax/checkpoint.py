@@ -27,6 +27,7 @@ import json
 import os
 import re
 import shutil
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -277,3 +278,69 @@ def restore_checkpoint(
             f"metadata in {step_dir / 'metadata'} does not match its SHA-256"
         )
     return step, _match_template(template, restored.state), metadata
+
+
+def _one_line(error: Exception) -> str:
+    return " ".join(str(error).split())
+
+
+def move_aside(directory: str | os.PathLike, step: int) -> Path:
+    """Move a (damaged) step and its manifest out of `directory`, into the sibling folder
+    `<directory>.damaged/`, kept for inspection; returns where the step went."""
+    directory = Path(directory).absolute()
+    aside = directory.parent / f"{directory.name}.damaged"
+    aside.mkdir(parents=True, exist_ok=True)
+    name, k = str(step), 1
+    while (aside / name).exists() or (aside / f"{name}{MANIFEST_SUFFIX}").exists():
+        name, k = f"{step}.{k}", k + 1
+    manifest = _manifest_path(directory, step)
+    if manifest.exists():
+        os.replace(
+            manifest, aside / f"{name}{MANIFEST_SUFFIX}"
+        )  # first: the step is now incomplete
+    if (directory / str(step)).exists():
+        os.replace(directory / str(step), aside / name)
+    return aside / name
+
+
+def restore_latest_verified(
+    directory: str | os.PathLike, template: Any, *, warn: Callable[[str], None] = print
+) -> tuple[int, Any, dict] | None:
+    """`restore_checkpoint` of the newest step that verifies. A damaged newer step is named in
+    one `warn` line and moved aside (`move_aside`); the step before it is tried next. None
+    when there is no complete step; CheckpointCorruptError (one line, what to delete) when
+    steps exist but none verifies."""
+    directory = Path(directory).absolute()
+    moved: list[Path] = []
+    for step in reversed(_complete_steps(directory)):
+        try:
+            return restore_checkpoint(directory, template, step)
+        except CheckpointCorruptError as error:
+            moved.append(move_aside(directory, step))
+            warn(
+                f"warning: {_one_line(error)}; moved step {step} to {moved[-1]}, trying the "
+                "step before it"
+            )
+    if moved:
+        raise CheckpointCorruptError(
+            f"no checkpoint in {directory} verifies (the damaged steps are in {moved[0].parent}); "
+            f"delete {directory} to redo this stage from its start"
+        )
+    return None
+
+
+def restore_or_move_aside(
+    directory: str | os.PathLike,
+    template: Any,
+    step: int,
+    *,
+    warn: Callable[[str], None] = print,
+) -> tuple[int, Any, dict] | None:
+    """`restore_checkpoint` of `step`, or None (with one `warn` line, the step moved aside)
+    when it is damaged; None too when it does not exist."""
+    try:
+        return restore_checkpoint(directory, template, step)
+    except CheckpointCorruptError as error:
+        target = move_aside(directory, step)
+        warn(f"warning: {_one_line(error)}; moved it to {target}")
+        return None

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from wmjax.cli import fail, parse
 from wmjax.config import ALL_GAMES, ConfigError, DataConfig
 from wmjax.data import DatasetError, collect
+from wmjax.guards import DirectoryLocked
 
 
 @dataclass(frozen=True)
@@ -78,6 +79,8 @@ def main(argv: list[str] | None = None) -> int:
             )
         except DatasetError as error:
             fail(str(error), status=1)
+        except DirectoryLocked as error:
+            fail(str(error))
         print(f"{game}: {args.rollouts} rollouts in {path}")
     return 0
 

@@ -217,6 +217,9 @@ class MDNConfig:
     """Fixed test segments per task scored after every epoch (up to this many) [decision]."""
     eval_seed: int = 1234
     """Seed of the fixed test segments and of their one fixed z draw [decision]."""
+    divergence_loss: float = 1e6
+    """M has diverged when a train or test loss exceeds this in absolute value (or is not
+    finite) [decision]: a loss per output unit near 1 at init never legitimately gets there."""
 
     def __post_init__(self) -> None:
         _check(self.hidden_size >= 1, "mdn.hidden_size", "an integer >= 1", self.hidden_size)
@@ -231,6 +234,9 @@ class MDNConfig:
         _check(self.learning_rate > 0, "mdn.learning_rate", "a number > 0", self.learning_rate)
         _check(self.grad_clip > 0, "mdn.grad_clip", "a number > 0", self.grad_clip)
         _check(self.eval_segments >= 1, "mdn.eval_segments", "an integer >= 1", self.eval_segments)
+        _check(
+            self.divergence_loss > 0, "mdn.divergence_loss", "a number > 0", self.divergence_loss
+        )
 
 
 @dataclass(frozen=True)

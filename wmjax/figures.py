@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from wmjax import plots
-from wmjax.checkpoint import restore_checkpoint
+from wmjax.checkpoint import restore_or_move_aside
 from wmjax.config import ExperimentConfig
 from wmjax.continual import LoopPrograms, controller_template, param_template, pseudo_samples
 from wmjax.data import load_split
@@ -84,12 +84,15 @@ def summary_figures(config: ExperimentConfig, out: Path, metrics: dict) -> Figur
     return made
 
 
-def exposure_params(out: Path, programs: LoopPrograms, n_exposures: int) -> dict | None:
-    """Replication 0's M parameters after each exposure, per condition (None if incomplete)."""
+def exposure_params(
+    out: Path, programs: LoopPrograms, n_exposures: int, warn: Callable[[str], None] = print
+) -> dict | None:
+    """Replication 0's M parameters after each exposure, per condition (None if one is missing
+    or damaged: a damaged one is named in a warning and moved aside)."""
     template = param_template(programs)
     restored = {
         condition: [
-            restore_checkpoint(out / "exposure_params" / condition, template, step=e)
+            restore_or_move_aside(out / "exposure_params" / condition, template, e, warn=warn)
             for e in range(n_exposures)
         ]
         for condition in CONDITIONS
@@ -113,7 +116,7 @@ def model_figures(
     made: Figures = []
     add = _adder(out, made)
     schedule = schedules_for(config)[0]
-    params = exposure_params(out, programs, len(schedule))
+    params = exposure_params(out, programs, len(schedule), log)
     if params is None:
         log("[figures] exposure parameters incomplete: reconstruction grids and GIFs skipped")
         return made
@@ -148,9 +151,13 @@ def model_figures(
     for exposure in range(1, len(schedule)):
         c_params = None
         if c_template is not None:  # the GIFs show what M*/C* rehearsed
-            c_params = restore_checkpoint(
-                out / "exposure_controller" / "with_rehearsal", c_template, step=exposure - 1
-            )[1]
+            restored = restore_or_move_aside(
+                out / "exposure_controller" / "with_rehearsal", c_template, exposure - 1, warn=log
+            )
+            if restored is None:
+                log(f"[figures] C*'s parameters of iteration {exposure + 1} missing: GIF skipped")
+                continue
+            c_params = restored[1]
         pool = pseudo_samples(
             programs, params["with_rehearsal"][exposure - 1], 0, exposure, 0, c_params
         )

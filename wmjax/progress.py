@@ -1,8 +1,10 @@
 """The one progress helper: every long loop of wmjax shows a tqdm bar made here, so bars look
-alike and `progress=False` silences them all."""
+alike and `progress=False` (or the environment variable TQDM_DISABLE=1, for batch jobs and
+logs) silences them all."""
 
 from __future__ import annotations
 
+import os
 from typing import Any
 
 from tqdm.auto import tqdm
@@ -19,7 +21,7 @@ def progress_bar(
     unit_scale: bool = False,
 ) -> tqdm:
     """A bar over `total` steps of `unit`, disabled (a no-op with the same methods) unless
-    `enabled`."""
+    `enabled` (and TQDM_DISABLE is unset)."""
     return tqdm(
         total=total,
         initial=initial,
@@ -27,7 +29,7 @@ def progress_bar(
         unit=unit,
         unit_scale=unit_scale,
         leave=leave,
-        disable=not enabled,
+        disable=not _shown(enabled),
         dynamic_ncols=True,
     )
 
@@ -39,6 +41,10 @@ def progress_iter(
     return tqdm(
         iterable, desc=desc, unit=unit, leave=leave, disable=not enabled, dynamic_ncols=True
     )
+
+
+def _shown(enabled: bool) -> bool:
+    return enabled and os.environ.get("TQDM_DISABLE", "") in ("", "0")
 
 
 def progress_write(message: str) -> None:

@@ -11,15 +11,20 @@ already holds, so the same command resumes a killed run.
 
 from __future__ import annotations
 
+import errno
 import importlib.util
+import os
+import shlex
 import sys
 from pathlib import Path
 from types import ModuleType
 
 from wmjax.analysis import MissingAnalysisDeps
+from wmjax.checkpoint import CheckpointCorruptError
 from wmjax.cli import fail, parse_experiment, peek, preset_name
 from wmjax.config import ConfigError
 from wmjax.data import DatasetError
+from wmjax.guards import DirectoryLocked, Diverged, StopRequested, install_stop_handlers
 
 EXPERIMENTS_DIR = Path(__file__).resolve().parent.parent / "experiments"
 """The paper's experiment definitions (main, supp1, supp2), beside the package."""
@@ -61,13 +66,32 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as error:
         fail(str(error))
     config = parse_experiment(argv, default=experiment.config(preset))
+    install_stop_handlers()
     try:
         experiment.run(config)
-    except (ConfigError, MissingAnalysisDeps) as error:
+    except (ConfigError, MissingAnalysisDeps, DirectoryLocked) as error:
         fail(str(error))
-    except DatasetError as error:
+    except (DatasetError, Diverged, CheckpointCorruptError) as error:
         fail(str(error), status=1)
+    except StopRequested as stop:
+        command = " ".join(["python -m wmjax.run", *map(shlex.quote, argv)])
+        print(f"stopped by {stop} at a safe point; resume with: {command}", file=sys.stderr)
+        return stop.exit_code
+    except OSError as error:
+        fail(os_error_line(error), status=2 if error.errno in USER_PATH_ERRORS else 1)
     return 0
+
+
+USER_PATH_ERRORS = (errno.EACCES, errno.EPERM, errno.EROFS, errno.ENOENT, errno.ENOTDIR)
+"""OSErrors that name a path the user chose badly (exit 2); others (ENOSPC, EIO...) exit 1."""
+
+
+def os_error_line(error: OSError) -> str:
+    """One line: the path, the errno's meaning and its symbol."""
+    where = error.filename or "a file of the run"
+    meaning = error.strerror or os.strerror(error.errno or 0)
+    symbol = errno.errorcode.get(error.errno, "") if error.errno else ""
+    return f"cannot write {where}: {meaning}" + (f" ({symbol})" if symbol else "")
 
 
 if __name__ == "__main__":

@@ -20,6 +20,7 @@ import numpy as np
 from wmjax.config import ConfigError, ExperimentConfig
 from wmjax.continual import LoopPrograms, build_loop_programs, run_continual
 from wmjax.data import FrameIndex, collect, is_complete, load_split
+from wmjax.guards import exclusive
 from wmjax.io import write_json_atomic
 from wmjax.latents import Latents, from_rollouts, has_latents, load_latents, save_latents
 from wmjax.progress import progress_iter
@@ -224,7 +225,15 @@ def run_experiment(
 ) -> dict:
     """Every stage for `config`: collect, V, encode, the continual loop and its metrics, then
     `analyze` (the experiment's figures and analysis: (caption, relative path) figures), and
-    the report. Returns the metrics."""
+    the report, holding the run directory's lock throughout (a second process is refused).
+    Returns the metrics."""
+    with exclusive(config.out, what="a run"):
+        return _run_stages(config, analyze, log=log, progress=progress)
+
+
+def _run_stages(
+    config: ExperimentConfig, analyze: Callable[[FinishedRun], Figures], *, log: Log, progress: bool
+) -> dict:
     started = time.perf_counter()
     out = prepare_run_dir(config)
     vae = make_vae_programs(config.vae)

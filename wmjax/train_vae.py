@@ -22,7 +22,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from wmjax.checkpoint import latest_step, restore_checkpoint, save_checkpoint
+from wmjax.checkpoint import restore_latest_verified, save_checkpoint
+from wmjax.guards import Diverged, all_finite, check_stop
 from wmjax.losses import make_vae_loss
 from wmjax.models.vae import IMAGE_SHAPE, VAE, init_vae_params, to_unit_float
 from wmjax.progress import progress_bar, progress_write
@@ -283,9 +284,10 @@ def train_vae(
         "epochs_without_improvement": 0,
         "history": [],
     }
-    if latest_step(checkpoint_dir) is not None:
-        template = {"state": state, "best_params": best_params}
-        _, restored, metadata = restore_checkpoint(checkpoint_dir, template)
+    template = {"state": state, "best_params": best_params}
+    resumed = restore_latest_verified(checkpoint_dir, template, warn=progress_write)
+    if resumed is not None:
+        _, restored, metadata = resumed
         state, best_params = restored["state"], restored["best_params"]
         record = {name: metadata[name] for name in record}
         record["best_test_loss"] = float(record["best_test_loss"])
@@ -323,6 +325,15 @@ def train_vae(
         images_per_s = (steps_per_epoch - 1) * cfg.batch_size / elapsed
 
         test = evaluate_vae(eval_step, state.params, test_frames, test_key, cfg.encode_batch)
+        train_loss = float(np.mean(jax.device_get(train_losses)))
+        if not (math.isfinite(train_loss) and math.isfinite(test["loss"])) or not all_finite(
+            state.params
+        ):
+            raise Diverged(
+                f"V diverged: epoch {epoch}: train loss {train_loss:.3g}, test loss "
+                f"{test['loss']:.3g} (non-finite loss or parameters); the last good checkpoint "
+                "is kept"
+            )
         improved = test["loss"] < record["best_test_loss"] - cfg.min_delta
         if improved:
             best_params = _host_copy(state.params)
@@ -335,7 +346,7 @@ def train_vae(
         record["history"].append(
             {
                 "epoch": epoch,
-                "train_loss": float(np.mean(jax.device_get(train_losses))),
+                "train_loss": train_loss,
                 "test_loss": test["loss"],
                 "test_reconstruction": test["reconstruction"],
                 "test_kl": test["kl"],
@@ -356,6 +367,7 @@ def train_vae(
             {**record, "config": _config_record(cfg)},
             max_to_keep=2,
         )
+        check_stop()  # a safe point: this epoch is checkpointed
 
     return VAETrainResult(
         jax.device_put(best_params),

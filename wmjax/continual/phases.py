@@ -23,6 +23,7 @@ from wmjax.continual.core import GroupState, LoopPrograms, member_slice, pseudo_
 from wmjax.continual.plan import MemberPlan
 from wmjax.continual.results import REWARDS_LOG
 from wmjax.controller import train_controller
+from wmjax.guards import Diverged
 from wmjax.io import append_jsonl
 from wmjax.latents import Latents
 from wmjax.metrics import median_reward_windows
@@ -60,18 +61,21 @@ def train_controllers(
                 0,
                 member_slice(state.controller_snapshot, i),
             )
-        c_state, episodes = train_controller(
-            programs.controller,
-            member_slice(controller, i),
-            pos.task,
-            vae_params,
-            member_slice(state.train.params, i),
-            seed=exposure_seed(
-                config.seed, member.replication, pos.exposure, ExposureStream.CONTROLLER
-            ),
-            pseudo_samples=pseudo,
-            progress=progress,
-        )
+        try:
+            c_state, episodes = train_controller(
+                programs.controller,
+                member_slice(controller, i),
+                pos.task,
+                vae_params,
+                member_slice(state.train.params, i),
+                seed=exposure_seed(
+                    config.seed, member.replication, pos.exposure, ExposureStream.CONTROLLER
+                ),
+                pseudo_samples=pseudo,
+                progress=progress,
+            )
+        except Diverged as error:
+            raise Diverged(f"{error} (member {member.name}, exposure {pos.exposure + 1})") from None
         controller = set_member(controller, i, c_state)
         entry = reward_entry(programs, member, plan, episodes)
         append_jsonl(out / REWARDS_LOG, entry)

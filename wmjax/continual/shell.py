@@ -35,7 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from wmjax.batches import MDNBatch
-from wmjax.checkpoint import restore_checkpoint, save_checkpoint
+from wmjax.checkpoint import restore_latest_verified, save_checkpoint
 from wmjax.config import ExperimentConfig
 from wmjax.continual.core import (
     GroupState,
@@ -52,6 +52,7 @@ from wmjax.continual.phases import RealData, train_controllers
 from wmjax.continual.plan import MemberPlan, member_mask, plan_epoch
 from wmjax.continual.results import EPOCH_LOG, REWARDS_LOG, collect_results
 from wmjax.continual.segments import fixed_test_segments, real_epoch_batches
+from wmjax.guards import Diverged, check_stop, finite_per_member
 from wmjax.io import append_jsonl, repair_jsonl
 from wmjax.latents import Latents
 from wmjax.progress import progress_bar
@@ -130,7 +131,7 @@ def run_group(loop: Loop, group_index: int, members: Sequence[Member], *, n_grou
     ckpt_dir = loop.out / "checkpoints" / f"group{group_index}"
     state = initial_state(programs, members)
     start_epoch = 0
-    restored = restore_checkpoint(ckpt_dir, state)  # None when there is no checkpoint
+    restored = restore_latest_verified(ckpt_dir, state, warn=loop.log)  # None: no checkpoint
     if restored is not None:
         start_epoch, state, _ = restored
     if start_epoch >= loop.total_epochs:
@@ -144,37 +145,41 @@ def run_group(loop: Loop, group_index: int, members: Sequence[Member], *, n_grou
         unit="epoch",
         initial=start_epoch,
     )
-    for epoch in range(start_epoch, loop.total_epochs):
-        plans = plan_epoch(
-            loop.schedules, members, epoch, first_epoch=start_epoch, on_demand=on_demand
-        )
-        state, pools = _begin_epoch(loop, members, plans, state, pools)
-        state, record = _train_and_score(loop, group_index, epoch, members, plans, state, pools)
-        append_jsonl(loop.out / EPOCH_LOG, record)
-        if programs.controller is not None:
-            state = train_controllers(
-                programs,
-                members,
-                plans,
-                state,
-                vae_params=loop.vae_params,
-                out=loop.out,
-                n_exposures=lambda m: len(loop.schedules[m.replication]),
-                log=loop.log,
-                progress=loop.progress,
+    try:
+        for epoch in range(start_epoch, loop.total_epochs):
+            plans = plan_epoch(
+                loop.schedules, members, epoch, first_epoch=start_epoch, on_demand=on_demand
             )
-        save_checkpoint(
-            ckpt_dir,
-            epoch + 1,
-            state,
-            {"epoch": epoch + 1, "members": [m.name for m in members]},
-            max_to_keep=2,
-        )
-        bar.update(1)
-        shown = record["members"][0]["train_loss"]
-        bar.set_postfix(loss="stopped" if shown is None else f"{shown:.3f}")
-        _summarize_exposures(loop, members, plans, epoch, record)
-    bar.close()
+            state, pools = _begin_epoch(loop, members, plans, state, pools)
+            state, record = _train_and_score(loop, group_index, epoch, members, plans, state, pools)
+            _check_divergence(loop, members, epoch, state, record)
+            append_jsonl(loop.out / EPOCH_LOG, record)
+            if programs.controller is not None:
+                state = train_controllers(
+                    programs,
+                    members,
+                    plans,
+                    state,
+                    vae_params=loop.vae_params,
+                    out=loop.out,
+                    n_exposures=lambda m: len(loop.schedules[m.replication]),
+                    log=loop.log,
+                    progress=loop.progress,
+                )
+            save_checkpoint(
+                ckpt_dir,
+                epoch + 1,
+                state,
+                {"epoch": epoch + 1, "members": [m.name for m in members]},
+                max_to_keep=2,
+            )
+            check_stop()  # a safe point: this epoch is checkpointed
+            bar.update(1)
+            shown = record["members"][0]["train_loss"]
+            bar.set_postfix(loss="stopped" if shown is None else f"{shown:.3f}")
+            _summarize_exposures(loop, members, plans, epoch, record)
+    finally:
+        bar.close()
     for i, member in enumerate(members):  # the final parameters, for the figures
         _save_exposure_params(loop, member, len(loop.schedules[member.replication]) - 1, state, i)
 
@@ -262,6 +267,30 @@ def _train_and_score(
         ],
     }
     return state._replace(train=train, stopping=stopping), record
+
+
+def _check_divergence(
+    loop: Loop, members: Sequence[Member], epoch: int, state: GroupState, record: dict
+) -> None:
+    """Raise `Diverged` (before anything of this epoch is logged or checkpointed) when a
+    member's M parameters or losses are not finite, or a loss exceeds mdn.divergence_loss."""
+    limit = loop.config.mdn.divergence_loss
+    finite_params = np.asarray(finite_per_member(state.train.params))
+    for i, (member, row) in enumerate(zip(members, record["members"], strict=True)):
+        losses = {
+            f"test loss of {t}": x for t, x in zip(loop.config.tasks, row["test_loss"], strict=True)
+        }
+        if row["train_loss"] is not None:
+            losses["train loss"] = row["train_loss"]
+        bad = [f"{name} {x:.3g}" for name, x in losses.items() if not abs(x) <= limit]
+        if not finite_params[i]:
+            bad.insert(0, "non-finite parameters")
+        if bad:
+            raise Diverged(
+                f"M diverged: member {member.name}, task {row['task']} (exposure "
+                f"{row['exposure'] + 1}), epoch {epoch + 1}: {bad[0]} (limit: non-finite or "
+                f"|loss| > mdn.divergence_loss={limit:g}); the last good checkpoint is kept"
+            )
 
 
 def _real_batches(

@@ -46,6 +46,7 @@ from wmjax.controller.a2c import (
 )
 from wmjax.controller.programs import ControllerTrainer
 from wmjax.envs import StepResult, VectorAtari, random_policy_actions
+from wmjax.guards import Diverged, all_finite, check_stop
 from wmjax.models.mdn_rnn import zero_carry
 from wmjax.progress import progress_bar
 
@@ -132,6 +133,7 @@ def train_controller(
         unit_scale=True,
     )
     frame = frames_since_distill = distill_phases = 0
+    next_check = a2c.reward_window
     carry = ActorCarry(zero_carry((n_envs,), trainer.mdn_model.hidden_size), act_key)
     with VectorAtari(
         task, n_envs, env_config=trainer.env_config, max_steps=trainer.max_episode_steps
@@ -188,6 +190,14 @@ def train_controller(
                 state, _ = trainer.distill_step(state, pool, keys)
                 distill_phases += 1
 
+            check_stop()  # C's phase restarts from the epoch's checkpoint: any rollout is safe
+            if frame >= next_check or rollout_index + 1 == n_rollouts:  # once per reward window
+                next_check += a2c.reward_window
+                if not all_finite(state.params):
+                    raise Diverged(
+                        f"C diverged: task {task}, frame {frame:,} of the exposure: non-finite "
+                        "parameters"
+                    )
             if progress and (
                 (rollout_index + 1) % _PROGRESS_EVERY == 0 or rollout_index + 1 == n_rollouts
             ):

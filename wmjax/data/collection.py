@@ -33,6 +33,7 @@ from wmjax.data.store import (
     _write_shard,
 )
 from wmjax.envs import VectorAtari, check_game, random_policy_actions
+from wmjax.guards import check_stop, exclusive
 from wmjax.progress import progress_bar
 
 
@@ -209,8 +210,17 @@ def collect(
         frameskip=env_config.frameskip,
         repeat_action_probability=env_config.repeat_action_probability,
     )
-    game_dir = Path(out_dir).absolute() / game
-    game_dir.mkdir(parents=True, exist_ok=True)
+    with exclusive(Path(out_dir).absolute() / game, what="a collection") as game_dir:
+        return _collect_into(
+            game_dir, settings, n_envs=n_envs, env_config=env_config, progress=progress
+        )
+
+
+def _collect_into(
+    game_dir: Path, settings: CollectSettings, *, n_envs: int, env_config: EnvConfig, progress: bool
+) -> Path:
+    """`collect`'s work, in the game folder it holds the lock of."""
+    game, n_rollouts, max_len = settings.game, settings.n_rollouts, settings.max_len
     _refuse_other_settings(game_dir, settings)
     for stale in game_dir.glob("*.tmp"):
         shutil.rmtree(stale) if stale.is_dir() else stale.unlink()
@@ -254,6 +264,7 @@ def collect(
                 pending.result()  # re-raises a failed write here
             pending = writer.submit(_write_shard, game_dir, name, arrays, meta)
             first_attempt = taken[-1][0] + 1
+            check_stop()  # a safe point: every shard is written atomically
         if pending is not None:
             pending.result()
     finally:
