@@ -4,15 +4,16 @@ V on the three main games; M and C learn riverraid, tutankham and crazy_climber 
 exposures (the first fixed), with and without pseudo-rehearsal from M*/C*, paired, over the
 preset's replications. Analysis: every figure of SPEC §7 (loss curves, percent-loss bars and
 paired CIs, decompositions, C's reward curves and bars, reconstruction grids, GIFs), and the
-scorecard of SPEC §9's claims (`wmjax.scorecard.main_claims`).
+scorecard of SPEC §9's claims (`wmjax.claims.main_claims`).
 """
 
 from __future__ import annotations
 
 import dataclasses
 
-from wmjax import figures, scorecard
-from wmjax.config import ExperimentConfig, preset
+from wmjax import claims, figures
+from wmjax.config import ExperimentConfig
+from wmjax.presets import preset
 from wmjax.stages import Figures, FinishedRun, run_experiment
 
 
@@ -23,7 +24,7 @@ def config(preset_name: str) -> ExperimentConfig:
 
 def analyze(run: FinishedRun) -> Figures:
     """SPEC §7's figures of the finished run, and the scorecard (`metrics["scorecard"]`)."""
-    run.metrics["scorecard"] = scorecard.main_claims(run.metrics, run.config)
+    run.metrics["scorecard"] = claims.main_claims(run.metrics, run.config)
 
     def make() -> Figures:
         made = figures.summary_figures(run.config, run.out, run.metrics)

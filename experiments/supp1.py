@@ -7,15 +7,16 @@ replication. Analysis: a KNN classifier on V's test latents labels each iteratio
 pseudo-samples by game (heatmap), a UMAP of the latents with the pseudo-samples projected in,
 the Spearman correlation of a game's share of the pseudo-samples with its loss increase (paper:
 r = -0.58, p = 0.02), the loss after each game, the loss curves with one panel per game, and
-the scorecard of its claims (`wmjax.scorecard.supp1_claims`).
+the scorecard of its claims (`wmjax.claims.supp1_claims`).
 """
 
 from __future__ import annotations
 
 import dataclasses
 
-from wmjax import scorecard, supplementary
-from wmjax.config import ALL_GAMES, SUPP1_GAMES, ExperimentConfig, preset
+from wmjax import claims, supplementary
+from wmjax.config import ALL_GAMES, SUPP1_GAMES, ExperimentConfig
+from wmjax.presets import preset
 from wmjax.stages import Figures, FinishedRun, run_experiment
 
 ANALYSIS_SIZES = {
@@ -62,7 +63,7 @@ def analyze(run: FinishedRun) -> Figures:
         ),
     )
     run.metrics["supp1"] = entry
-    run.metrics["scorecard"] = scorecard.supp1_claims(run.metrics, run.config)
+    run.metrics["scorecard"] = claims.supp1_claims(run.metrics, run.config)
     return made + analysis_figures
 
 

@@ -5,15 +5,16 @@ epochs per game in total) with early stopping (patience 5), over 10 replications
 (2 on the cpu preset, 1 on smoke). Analysis: the loss curves with one panel per game, the
 percent-loss bars and the four paired-difference plots (total, transfer, preservation,
 reconsolidation; `summary.decompositions` of metrics.json), and the scorecard of its claim
-(`wmjax.scorecard.supp2_claims`).
+(`wmjax.claims.supp2_claims`).
 """
 
 from __future__ import annotations
 
 import dataclasses
 
-from wmjax import scorecard, supplementary
-from wmjax.config import ALL_GAMES, ExperimentConfig, preset
+from wmjax import claims, supplementary
+from wmjax.config import ALL_GAMES, ExperimentConfig
+from wmjax.presets import preset
 from wmjax.stages import Figures, FinishedRun, run_experiment
 
 REPLICATIONS = {"smoke": 1, "cpu": 2, "paper": 10}
@@ -42,7 +43,7 @@ def config(preset_name: str) -> ExperimentConfig:
 def analyze(run: FinishedRun) -> Figures:
     """The supplements' figures (the decompositions are in the metrics already) and the
     scorecard (`metrics["scorecard"]`)."""
-    run.metrics["scorecard"] = scorecard.supp2_claims(run.metrics, run.config)
+    run.metrics["scorecard"] = claims.supp2_claims(run.metrics, run.config)
     return run.timed(
         "figures", lambda: supplementary.supp_figures(run.config, run.out, run.metrics)
     )

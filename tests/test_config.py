@@ -9,8 +9,8 @@ from wmjax.config import (
     DataConfig,
     ExperimentConfig,
     ScheduleConfig,
-    preset,
 )
+from wmjax.presets import preset
 
 
 @pytest.mark.parametrize("name", PRESETS)

@@ -7,7 +7,6 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from wmjax.config import preset
 from wmjax.continual.core import (
     EarlyStopping,
     build_loop_programs,
@@ -15,6 +14,7 @@ from wmjax.continual.core import (
     initial_state,
     select_members,
 )
+from wmjax.presets import preset
 from wmjax.schedule import Member
 
 

@@ -9,8 +9,9 @@ import numpy as np
 import pytest
 
 import wmjax.continual.shell as shell
-from wmjax.config import ScheduleConfig, preset
+from wmjax.config import ScheduleConfig
 from wmjax.continual import build_loop_programs, run_continual
+from wmjax.presets import preset
 from wmjax.schedule import schedules_for
 
 

@@ -7,9 +7,9 @@ import json
 
 import numpy as np
 
-from wmjax import plots, scorecard
-from wmjax.config import preset
+from wmjax import claims, plots
 from wmjax.io import json_text
+from wmjax.presets import preset
 from wmjax.report import build_metrics, share_notes, write_report
 
 TASKS = ["riverraid", "tutankham"]
@@ -47,7 +47,7 @@ def _strict(metrics: dict) -> dict:
 
 def test_report_opens_with_the_scorecard_and_explains_undefined_shares(tmp_path):
     metrics = _metrics(offset_tutankham=-5.0)  # tutankham's loss is negative: no share
-    metrics["scorecard"] = scorecard.main_claims(metrics, preset("smoke"))
+    metrics["scorecard"] = claims.main_claims(metrics, preset("smoke"))
     assert [r["claim"].split("'")[0].split(" yields")[0] for r in metrics["scorecard"]] == [
         "M: riverraid",
         "M: tutankham",

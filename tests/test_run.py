@@ -8,7 +8,7 @@ import time
 import pytest
 from cli_helpers import run_cli
 
-from wmjax.config import preset
+from wmjax.presets import preset
 
 SMOKE = preset("smoke")
 

@@ -3,7 +3,8 @@ from collections import Counter
 
 import pytest
 
-from wmjax.config import ConfigError, preset
+from wmjax.config import ConfigError
+from wmjax.presets import preset
 from wmjax.schedule import (
     Position,
     default_first,

@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from wmjax import scorecard
-from wmjax.config import preset
+from wmjax import claims, scorecard
 from wmjax.io import json_text
+from wmjax.presets import preset
 from wmjax.report import build_metrics
 from wmjax.scorecard import INCONCLUSIVE, NOT_REPRODUCED, REPRODUCED
 
@@ -154,7 +154,7 @@ def _verdicts(rows: list[dict]) -> list[str]:
 
 
 def test_main_claims_reproduced_at_the_paper_scale():
-    rows = scorecard.main_claims(_main_metrics(10, -0.2), PAPER)
+    rows = claims.main_claims(_main_metrics(10, -0.2), PAPER)
     assert len(rows) == 6
     assert _verdicts(rows) == [REPRODUCED] * 6, [(r["claim"], r["this_run"]) for r in rows]
     assert all(r["scale"] == "" for r in rows)
@@ -165,28 +165,28 @@ def test_main_claims_not_reproduced():
     metrics = _main_metrics(
         10, +0.2, riverraid=(10.0, 30.0), tutankham=50.0, crazy_climber_delta=40.0
     )
-    assert _verdicts(scorecard.main_claims(metrics, PAPER)) == [NOT_REPRODUCED] * 6
+    assert _verdicts(claims.main_claims(metrics, PAPER)) == [NOT_REPRODUCED] * 6
     # a significant contradiction is not reproduced at any scale
-    smoke = scorecard.main_claims(_main_metrics(2, +0.2, noise=0.001), SMOKE)
+    smoke = claims.main_claims(_main_metrics(2, +0.2, noise=0.001), SMOKE)
     assert _verdicts(smoke)[:3] == [NOT_REPRODUCED] * 3
 
 
 def test_main_claims_inconclusive_at_the_smoke_scale_name_the_scale():
     metrics = _main_metrics(2, 0.0, noise=0.05, riverraid=(20.0, 20.0))
-    rows = scorecard.main_claims(metrics, SMOKE)
+    rows = claims.main_claims(metrics, SMOKE)
     assert _verdicts(rows) == [INCONCLUSIVE] * 6
     assert all("replications: 2 of the paper's 10" in r["scale"] for r in rows)
     assert "data (rollouts per game): 4 of the paper's 1,000" in rows[0]["scale"]
     assert "frames per exposure: 240 of the paper's 1,000,000" in rows[3]["scale"]
     # at the paper's scale the same null result is a failure to reproduce the M claims
-    paper_rows = scorecard.main_claims(_main_metrics(10, 0.0, noise=0.05), PAPER)
+    paper_rows = claims.main_claims(_main_metrics(10, 0.0, noise=0.05), PAPER)
     assert [r["verdict"] for r in paper_rows[:3]] == [NOT_REPRODUCED] * 3
 
 
 def test_main_claims_use_the_integrated_loss_when_a_loss_is_negative():
     metrics = _main_metrics(10, -0.2, base_loss=-3.0)
     assert math.isnan(metrics["summary"]["percent_loss"]["riverraid"]["paired_diff"]["mean"])
-    rows = scorecard.main_claims(metrics, PAPER)
+    rows = claims.main_claims(metrics, PAPER)
     assert _verdicts(rows[:3]) == [REPRODUCED] * 3
     assert "integrated loss" in rows[0]["this_run"]
     assert rows[0]["estimate"] == pytest.approx(-0.2 * 6, abs=0.05)
@@ -194,9 +194,9 @@ def test_main_claims_use_the_integrated_loss_when_a_loss_is_negative():
 
 def test_main_claims_survive_strict_json_and_a_run_without_c():
     metrics = json.loads(json_text(_main_metrics(2, 0.0, riverraid=(20.0, 20.0))))
-    assert _verdicts(scorecard.main_claims(metrics, SMOKE)) == [INCONCLUSIVE] * 6
+    assert _verdicts(claims.main_claims(metrics, SMOKE)) == [INCONCLUSIVE] * 6
     del metrics["summary"]["percent_reward"]
-    rows = scorecard.main_claims(metrics, SMOKE)
+    rows = claims.main_claims(metrics, SMOKE)
     assert [r["this_run"] for r in rows[3:]] == ["C not trained"] * 3
     assert _verdicts(rows[3:]) == [INCONCLUSIVE] * 3
     json.loads(json_text(rows), parse_constant=lambda c: pytest.fail(c))
@@ -252,17 +252,17 @@ def test_supp1_claims_each_verdict():
     reproduced = _supp1_metrics(
         smallest_share=0.05, labelled=10_000, rise_delta=-5.0, r=-0.6, ci=(-0.85, -0.1)
     )
-    rows = scorecard.supp1_claims(reproduced, PAPER)
+    rows = claims.supp1_claims(reproduced, PAPER)
     assert _verdicts(rows) == [REPRODUCED] * 3, [r["this_run"] for r in rows]
     assert "g2 in iteration 4" in rows[0]["this_run"]
     not_reproduced = _supp1_metrics(
         smallest_share=0.0, labelled=10_000, rise_delta=+5.0, r=0.5, ci=(0.1, 0.8)
     )
-    assert _verdicts(scorecard.supp1_claims(not_reproduced, PAPER)) == [NOT_REPRODUCED] * 3
+    assert _verdicts(claims.supp1_claims(not_reproduced, PAPER)) == [NOT_REPRODUCED] * 3
     inconclusive = _supp1_metrics(
         smallest_share=0.0, labelled=100, rise_delta=0.0, r=-0.3, ci=(-0.7, 0.2)
     )
-    rows = scorecard.supp1_claims(inconclusive, SMOKE)
+    rows = claims.supp1_claims(inconclusive, SMOKE)
     assert _verdicts(rows) == [INCONCLUSIVE] * 3
     assert "pseudo-samples per iteration): 100 of the paper's 10,000" in rows[0]["scale"]
     assert "rollouts per game): 4 of the paper's 1,000" in rows[1]["scale"]
@@ -277,11 +277,11 @@ def test_supp1_label_claims_need_a_trusted_labeller():
         ci=(-0.85, -0.1),
         accuracy=0.5,
     )
-    rows = scorecard.supp1_claims(metrics, PAPER)
+    rows = claims.supp1_claims(metrics, PAPER)
     assert _verdicts(rows) == [INCONCLUSIVE, REPRODUCED, INCONCLUSIVE]
     assert "labeller" in rows[0]["scale"] and "labeller" in rows[2]["scale"]
     metrics["supp1"]["knn"]["heldout"]["accuracy"] = None  # null in metrics.json
-    assert scorecard.supp1_claims(metrics, PAPER)[0]["verdict"] == INCONCLUSIVE
+    assert claims.supp1_claims(metrics, PAPER)[0]["verdict"] == INCONCLUSIVE
 
 
 # ---- supplement 2 --------------------------------------------------------------------------
@@ -310,12 +310,12 @@ def _supp2_metrics(n: int, deltas: list[float], noise: float = 0.01) -> dict:
 
 
 def test_supp2_claims_each_verdict():
-    rows = scorecard.supp2_claims(_supp2_metrics(10, [-0.2] * 9 + [0.2] * 4), PAPER)
+    rows = claims.supp2_claims(_supp2_metrics(10, [-0.2] * 9 + [0.2] * 4), PAPER)
     assert "preservation" in rows[0]["claim"] and "reconsolidation" in rows[1]["claim"]
     assert _verdicts(rows) == [REPRODUCED] * 2
     assert rows[0]["this_run"].startswith("significantly lower in 9 of 13 games, higher in 4")
-    rows = scorecard.supp2_claims(_supp2_metrics(10, [-0.2] * 4 + [0.2] * 9), PAPER)
+    rows = claims.supp2_claims(_supp2_metrics(10, [-0.2] * 4 + [0.2] * 9), PAPER)
     assert _verdicts(rows) == [NOT_REPRODUCED] * 2
-    rows = scorecard.supp2_claims(_supp2_metrics(2, [0.0] * 13, noise=0.3), SMOKE)
+    rows = claims.supp2_claims(_supp2_metrics(2, [0.0] * 13, noise=0.3), SMOKE)
     assert _verdicts(rows) == [INCONCLUSIVE] * 2
     assert rows[0]["scale"].startswith("replications: 2 of the paper's 10")

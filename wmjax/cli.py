@@ -15,7 +15,8 @@ from typing import TypeVar
 
 import tyro
 
-from wmjax.config import PRESETS, ConfigError, ExperimentConfig, preset
+from wmjax.config import PRESETS, ConfigError, ExperimentConfig
+from wmjax.presets import preset
 
 T = TypeVar("T")
 

@@ -1,14 +1,10 @@
 """One config system for wmjax: frozen dataclasses with validation, and the three presets.
 
 Every number of SPEC.md is a field default of the `paper` preset; every SPEC [decision] is a field.
-Derived sizes are properties, never mutations. `preset(name)` returns a complete
-`ExperimentConfig` of the main experiment; an experiment definition (`experiments/*.py`) starts
-from it and changes what makes it that experiment; the CLI (`wmjax.cli`) overrides any field.
-
-Presets:
-- `smoke`: CI-sized, seconds to a minute, tiny data and networks; shows the plumbing works.
-- `cpu`: the default; the paper's M schedule at reduced data size, within the hour on 2 cores.
-- `paper`: SPEC's numbers exactly, for a GPU.
+Derived sizes are properties, never mutations. `wmjax.presets.preset(name)` returns a complete
+`ExperimentConfig` of the main experiment (smoke | cpu | paper); an experiment definition
+(`experiments/*.py`) starts from it and changes what makes it that experiment; the CLI
+(`wmjax.cli`) overrides any field.
 """
 
 from __future__ import annotations
@@ -41,6 +37,13 @@ def _check(condition: bool, field_name: str, allowed: str, value: object) -> Non
         raise ConfigError(f"{field_name}={value!r} is invalid: allowed {allowed}")
 
 
+def _check_positive_ints(config: object, section: str, names: tuple[str, ...]) -> None:
+    """Each field in `names` of `config` must be an integer >= 1."""
+    for name in names:
+        value = getattr(config, name)
+        _check(value >= 1, f"{section}.{name}", "an integer >= 1", value)
+
+
 def _check_games(field_name: str, games: tuple[str, ...]) -> None:
     _check(len(games) > 0, field_name, "a non-empty list of games", games)
     for game in games:
@@ -62,7 +65,7 @@ class EnvConfig:
     """Actions 0..5 of the full action set: NOOP, FIRE, UP, RIGHT, LEFT, DOWN."""
 
     def __post_init__(self) -> None:
-        _check(self.frameskip >= 1, "env.frameskip", "an integer >= 1", self.frameskip)
+        _check_positive_ints(self, "env", ("frameskip",))
         _check(
             0.0 <= self.repeat_action_probability <= 1.0,
             "env.repeat_action_probability",
@@ -124,13 +127,7 @@ class DataConfig:
             "a probability in [0, 1]",
             self.repeat_prob,
         )
-        _check(self.n_envs >= 1, "data.n_envs", "an integer >= 1", self.n_envs)
-        _check(
-            self.rollouts_per_shard >= 1,
-            "data.rollouts_per_shard",
-            "an integer >= 1",
-            self.rollouts_per_shard,
-        )
+        _check_positive_ints(self, "data", ("n_envs", "rollouts_per_shard"))
 
     @property
     def n_train(self) -> int:
@@ -168,8 +165,7 @@ class VAEConfig:
     """Frames per batch when encoding the dataset to mu, logvar."""
 
     def __post_init__(self) -> None:
-        _check(self.latent_dim >= 1, "vae.latent_dim", "an integer >= 1", self.latent_dim)
-        _check(self.batch_size >= 1, "vae.batch_size", "an integer >= 1", self.batch_size)
+        _check_positive_ints(self, "vae", ("latent_dim", "batch_size"))
         _check(self.learning_rate > 0, "vae.learning_rate", "a number > 0", self.learning_rate)
         _check(
             self.epoch_samples >= self.batch_size,
@@ -177,9 +173,9 @@ class VAEConfig:
             f"an integer >= vae.batch_size ({self.batch_size})",
             self.epoch_samples,
         )
-        _check(self.patience >= 1, "vae.patience", "an integer >= 1", self.patience)
+        _check_positive_ints(self, "vae", ("patience",))
         _check(self.min_delta >= 0, "vae.min_delta", "a number >= 0", self.min_delta)
-        _check(self.max_epochs >= 1, "vae.max_epochs", "an integer >= 1", self.max_epochs)
+        _check_positive_ints(self, "vae", ("max_epochs",))
         _check(
             self.kl_tolerance_per_dim >= 0,
             "vae.kl_tolerance_per_dim",
@@ -192,8 +188,7 @@ class VAEConfig:
             "'fast' or 'plain'",
             self.formulation,
         )
-        _check(self.test_samples >= 1, "vae.test_samples", "an integer >= 1", self.test_samples)
-        _check(self.encode_batch >= 1, "vae.encode_batch", "an integer >= 1", self.encode_batch)
+        _check_positive_ints(self, "vae", ("test_samples", "encode_batch"))
 
 
 @dataclass(frozen=True)
@@ -222,18 +217,12 @@ class MDNConfig:
     finite) [decision]: a loss per output unit near 1 at init never legitimately gets there."""
 
     def __post_init__(self) -> None:
-        _check(self.hidden_size >= 1, "mdn.hidden_size", "an integer >= 1", self.hidden_size)
-        _check(self.n_mixtures >= 1, "mdn.n_mixtures", "an integer >= 1", self.n_mixtures)
+        _check_positive_ints(self, "mdn", ("hidden_size", "n_mixtures"))
         _check(self.seq_len >= 2, "mdn.seq_len", "an integer >= 2", self.seq_len)
-        _check(
-            self.batches_per_epoch >= 1,
-            "mdn.batches_per_epoch",
-            "an integer >= 1",
-            self.batches_per_epoch,
-        )
+        _check_positive_ints(self, "mdn", ("batches_per_epoch",))
         _check(self.learning_rate > 0, "mdn.learning_rate", "a number > 0", self.learning_rate)
         _check(self.grad_clip > 0, "mdn.grad_clip", "a number > 0", self.grad_clip)
-        _check(self.eval_segments >= 1, "mdn.eval_segments", "an integer >= 1", self.eval_segments)
+        _check_positive_ints(self, "mdn", ("eval_segments",))
         _check(
             self.divergence_loss > 0, "mdn.divergence_loss", "a number > 0", self.divergence_loss
         )
@@ -331,21 +320,10 @@ class RehearsalConfig:
     stored training rollouts per game at paper scale)."""
 
     def __post_init__(self) -> None:
-        _check(self.n_rollouts >= 1, "rehearsal.n_rollouts", "an integer >= 1", self.n_rollouts)
+        _check_positive_ints(self, "rehearsal", ("n_rollouts",))
         _check(self.length >= 2, "rehearsal.length", "an integer >= 2", self.length)
         _check(self.temperature > 0, "rehearsal.temperature", "a number > 0", self.temperature)
-        _check(
-            self.real_per_batch >= 1,
-            "rehearsal.real_per_batch",
-            "an integer >= 1",
-            self.real_per_batch,
-        )
-        _check(
-            self.sim_per_batch >= 1,
-            "rehearsal.sim_per_batch",
-            "an integer >= 1",
-            self.sim_per_batch,
-        )
+        _check_positive_ints(self, "rehearsal", ("real_per_batch", "sim_per_batch"))
         _check(
             self.generation in ("stored", "on_demand"),
             "rehearsal.generation",
@@ -358,12 +336,7 @@ class RehearsalConfig:
             "'random' or 'agent'",
             self.data_mode,
         )
-        _check(
-            self.agent_rollouts >= 1,
-            "rehearsal.agent_rollouts",
-            "an integer >= 1",
-            self.agent_rollouts,
-        )
+        _check_positive_ints(self, "rehearsal", ("agent_rollouts",))
 
 
 @dataclass(frozen=True)
@@ -398,19 +371,9 @@ class ScheduleConfig:
             "an integer >= 0 (0 = off)",
             self.early_stopping,
         )
-        _check(
-            self.epochs_per_task >= 1,
-            "schedule.epochs_per_task",
-            "an integer >= 1",
-            self.epochs_per_task,
+        _check_positive_ints(
+            self, "schedule", ("epochs_per_task", "exposures_per_task", "min_epochs")
         )
-        _check(
-            self.exposures_per_task >= 1,
-            "schedule.exposures_per_task",
-            "an integer >= 1",
-            self.exposures_per_task,
-        )
-        _check(self.min_epochs >= 1, "schedule.min_epochs", "an integer >= 1", self.min_epochs)
         _check(
             self.exposures_per_task * self.min_epochs <= self.epochs_per_task,
             "schedule.min_epochs",
@@ -520,95 +483,3 @@ class ExperimentConfig:
     def to_dict(self) -> dict:
         """A JSON-ready dict of every field (tuples become lists)."""
         return dataclasses.asdict(self)
-
-
-def _replace(config, **changes):
-    return dataclasses.replace(config, **changes)
-
-
-def preset(name: str) -> ExperimentConfig:
-    """The complete config of preset `name` (smoke | cpu | paper) of the main experiment."""
-    if name == "paper":
-        return ExperimentConfig(preset="paper", out="runs/paper", data_dir="data/paper")
-    if name == "cpu":
-        base = ExperimentConfig()
-        return _replace(
-            base,
-            preset="cpu",
-            out="runs/cpu",
-            data_dir="data/cpu",
-            replications=3,
-            data=_replace(
-                base.data, rollouts_per_game=100, min_len=100, max_len=400, rollouts_per_shard=25
-            ),
-            vae=_replace(
-                base.vae, epoch_samples=10_000, patience=3, max_epochs=8, test_samples=2_000
-            ),
-            mdn=_replace(base.mdn, eval_segments=256),
-            rehearsal=_replace(base.rehearsal, agent_rollouts=90),
-            # C at the budget that fits the hour (README): 6,000 frames per exposure, 8 envs,
-            # episodes capped at 500 steps so every game (crazy_climber too) ends episodes.
-            a2c=_replace(
-                base.a2c,
-                n_envs=8,
-                frames_per_exposure=6_000,
-                distill_every=3_000,
-                distill_frames=3_000,
-                reward_window=3_000,
-                max_episode_steps=500,
-            ),
-        )
-    if name == "smoke":
-        base = ExperimentConfig()
-        return _replace(
-            base,
-            preset="smoke",
-            out="runs/smoke",
-            data_dir="data/smoke",
-            replications=2,
-            data=_replace(
-                base.data,
-                rollouts_per_game=4,
-                min_len=20,
-                max_len=40,
-                n_envs=2,
-                rollouts_per_shard=2,
-            ),
-            vae=_replace(
-                base.vae,
-                epoch_samples=64,
-                patience=1,
-                max_epochs=2,
-                test_samples=32,
-                encode_batch=64,
-            ),
-            mdn=_replace(
-                base.mdn,
-                hidden_size=32,
-                n_mixtures=2,
-                seq_len=8,
-                batches_per_epoch=2,
-                eval_segments=8,
-            ),
-            a2c=_replace(
-                base.a2c,
-                hidden_size=32,
-                n_envs=2,
-                frames_per_exposure=240,
-                distill_every=120,
-                distill_frames=120,
-                reward_window=120,
-                max_episode_steps=60,
-                distill_batch_rollouts=4,
-            ),
-            rehearsal=_replace(
-                base.rehearsal,
-                n_rollouts=8,
-                length=8,
-                real_per_batch=4,
-                sim_per_batch=4,
-                agent_rollouts=3,
-            ),
-            schedule=_replace(base.schedule, epochs_per_task=3, exposures_per_task=3, min_epochs=1),
-        )
-    raise ConfigError(f"preset={name!r} is invalid: allowed {' | '.join(PRESETS)}")

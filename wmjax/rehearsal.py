@@ -324,5 +324,7 @@ def write_rollout_gif(
         ]
     path = Path(directory) / rollout_gif_name(iteration, task)
     path.parent.mkdir(parents=True, exist_ok=True)
-    iio.imwrite(path, grid, extension=".gif", duration=1000.0 / fps, loop=0)
+    tmp = path.with_name(path.name + ".tmp")  # a kill never leaves a torn GIF under its name
+    iio.imwrite(tmp, grid, extension=".gif", duration=1000.0 / fps, loop=0)
+    os.replace(tmp, path)
     return path

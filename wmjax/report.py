@@ -12,6 +12,7 @@ import os
 from collections.abc import Sequence
 from pathlib import Path
 
+from wmjax.io import write_text_atomic
 from wmjax.metrics import (
     WINDOWS,
     integrated_summary,
@@ -332,7 +333,5 @@ def write_report(
     for caption, relative in figures:
         parts += [f"**{caption}**", "", f"![{caption}]({relative})", ""]
     path = out / "report.md"
-    tmp = path.with_suffix(".md.tmp")
-    tmp.write_text("\n".join(parts))
-    os.replace(tmp, path)
+    write_text_atomic(path, "\n".join(parts))
     return path

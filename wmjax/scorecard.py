@@ -2,10 +2,10 @@
 paper's figure or number, this run's number with its 95% CI, and a verdict computed from the
 numbers alone, never written by hand.
 
-Each experiment's analysis hook calls its claims function (`main_claims`, `supp1_claims`,
-`supp2_claims`: which claims belong to which experiment lives here, the library never branches
-on an experiment's name) and stores the rows as `metrics["scorecard"]`; `wmjax.report` renders
-them first. A row is {claim, paper, this_run, verdict, scale, estimate, ci95, n}.
+This module holds the verdict rules and the rows; `wmjax.claims` states the paper's claims
+with them. Each experiment's analysis hook calls its claims function (`claims.main_claims`,
+`supp1_claims`, `supp2_claims`: the library never branches on an experiment's name) and stores
+the rows as `metrics["scorecard"]`; `wmjax.report` renders them first. A row is {claim, paper, this_run, verdict, scale, estimate, ci95, n}.
 
 Verdicts: `reproduced`, `not reproduced`, or `inconclusive at this scale`; an inconclusive row
 names the scale that falls short of the paper's (replications, frames, data: this run's value
@@ -58,42 +58,37 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from wmjax.config import ExperimentConfig, preset
-from wmjax.metrics import mean_ci95, reward_curve, share_undefined_reason
+from wmjax.metrics import share_undefined_reason
 
 REPRODUCED = "reproduced"
 NOT_REPRODUCED = "not reproduced"
 INCONCLUSIVE = "inconclusive at this scale"
 VERDICTS = (REPRODUCED, NOT_REPRODUCED, INCONCLUSIVE)
 
-PAPER_REPLICATIONS = {"main": 10, "supp1": 1, "supp2": 10}
-"""Replications of each of the paper's experiments."""
-PAPER_SPEARMAN_R = -0.58
 NO_REWARD_SCORE = 1.0
 """Raw game points per episode (median per window) below which a task "yields no reward"."""
 PRESENCE_SHARE = 0.01
 """Share of an iteration's pseudo-samples from which a game counts as present in its labels."""
 TRUSTED_LABELLER_ACCURACY = 0.9
 """Held-out accuracy of the KNN labeller below which its labels prove nothing."""
-MAIN_TASKS = ("riverraid", "tutankham", "crazy_climber")
 Z95 = 1.959963984540054
 
 
 # ---- numbers -------------------------------------------------------------------------------
 
 
-def _num(x: float | None) -> float:
+def as_number(x: float | None) -> float:
     """A number of metrics.json: null (None, an undefined value) is NaN."""
     return math.nan if x is None else float(x)
 
 
-def _ci(ci: Sequence[float | None]) -> tuple[float, float]:
-    lo, hi = (_num(v) for v in ci)
+def ci_bounds(ci: Sequence[float | None]) -> tuple[float, float]:
+    lo, hi = (as_number(v) for v in ci)
     return lo, hi
 
 
-def _defined(ci: Sequence[float | None]) -> bool:
-    return all(math.isfinite(v) for v in _ci(ci))
+def ci_defined(ci: Sequence[float | None]) -> bool:
+    return all(math.isfinite(v) for v in ci_bounds(ci))
 
 
 def wilson_ci95(count: int, n: int) -> list[float]:
@@ -125,9 +120,9 @@ def directional(ci: Sequence[float | None], sign: int, shortfall: str) -> tuple[
     Returns (verdict, scale): scale names the shortfall of an inconclusive verdict, else ''."""
     if sign not in (-1, 1):
         raise ValueError(f"sign must be -1 or 1, got {sign}")
-    if not _defined(ci):
+    if not ci_defined(ci):
         return INCONCLUSIVE, shortfall or "the CI is undefined"
-    lo, hi = sorted(sign * v for v in _ci(ci))
+    lo, hi = sorted(sign * v for v in ci_bounds(ci))
     if lo > 0:
         return REPRODUCED, ""
     if hi < 0:
@@ -137,9 +132,9 @@ def directional(ci: Sequence[float | None], sign: int, shortfall: str) -> tuple[
 
 def no_difference(ci: Sequence[float | None], shortfall: str) -> tuple[str, str]:
     """Claim: no significant difference (the CI contains 0)."""
-    if not _defined(ci):
+    if not ci_defined(ci):
         return INCONCLUSIVE, shortfall or "the CI is undefined"
-    lo, hi = _ci(ci)
+    lo, hi = ci_bounds(ci)
     if lo > 0 or hi < 0:
         return NOT_REPRODUCED, ""
     return (INCONCLUSIVE, shortfall) if shortfall else (REPRODUCED, "")
@@ -149,9 +144,9 @@ def below_threshold(
     ci: Sequence[float | None], threshold: float, shortfall: str
 ) -> tuple[str, str]:
     """Claim: the quantity is ~absent, below `threshold`."""
-    if not _defined(ci):
+    if not ci_defined(ci):
         return INCONCLUSIVE, shortfall or "the CI is undefined"
-    lo, hi = _ci(ci)
+    lo, hi = ci_bounds(ci)
     if lo > threshold:
         return NOT_REPRODUCED, ""
     if shortfall:
@@ -161,9 +156,9 @@ def below_threshold(
 
 def matches_value(ci: Sequence[float | None], value: float, shortfall: str) -> tuple[str, str]:
     """Claim: the quantity equals the paper's `value`, significantly different from 0."""
-    if not _defined(ci):
+    if not ci_defined(ci):
         return INCONCLUSIVE, shortfall or "the CI is undefined"
-    lo, hi = _ci(ci)
+    lo, hi = ci_bounds(ci)
     if not lo <= value <= hi:
         return NOT_REPRODUCED, ""
     if (value < 0 and hi < 0) or (value > 0 and lo > 0):
@@ -178,8 +173,8 @@ def majority(
     Returns (verdict, scale, counts {claimed, against, undecided, total})."""
     claimed = against = 0
     for ci in cis:
-        if _defined(ci):
-            lo, hi = sorted(sign * v for v in _ci(ci))
+        if ci_defined(ci):
+            lo, hi = sorted(sign * v for v in ci_bounds(ci))
             claimed += lo > 0
             against += hi < 0
     total = len(cis)
@@ -203,7 +198,7 @@ def presence(
     """Claim: every share is >= PRESENCE_SHARE. shares: the share of each (iteration, learned
     game) cell; counts: the pseudo-samples labelled in that cell's iteration. Returns (verdict,
     scale, index of the smallest share)."""
-    values = np.asarray([_num(s) for s in shares], float)
+    values = np.asarray([as_number(s) for s in shares], float)
     if values.size == 0 or not np.isfinite(values).all():
         return INCONCLUSIVE, shortfall or "no labelled pseudo-samples", 0
     worst = int(np.argmin(values))
@@ -220,7 +215,7 @@ def presence(
 # ---- rows -------------------------------------------------------------------------------------
 
 
-def _row(
+def make_row(
     claim: str,
     paper: str,
     this_run: str,
@@ -243,15 +238,15 @@ def _row(
     }
 
 
-def _signed(x: float, digits: int = 2) -> str:
+def fmt_signed(x: float, digits: int = 2) -> str:
     return "n/a" if not math.isfinite(x) else f"{x:+.{digits}f}"
 
 
-def _general(x: float) -> str:
+def fmt_general(x: float) -> str:
     return "n/a" if not math.isfinite(x) else f"{x:+.4g}"
 
 
-def _unsigned(x: float) -> str:
+def fmt_unsigned(x: float) -> str:
     return "n/a" if not math.isfinite(x) else f"{x:.3g}"
 
 
@@ -269,7 +264,7 @@ def loss_difference(metrics: dict, task: str, window_name: str = "total") -> dic
         integrated = integrated.get(task)
     n = len(metrics["replications"])
     shares_defined = integrated is None or all(
-        share_undefined_reason(_num(w), _num(o)) is None
+        share_undefined_reason(as_number(w), as_number(o)) is None
         for w, o in zip(
             integrated["per_replication"]["with_rehearsal"],
             integrated["per_replication"]["without_rehearsal"],
@@ -277,281 +272,17 @@ def loss_difference(metrics: dict, task: str, window_name: str = "total") -> dic
         )
     )
     if shares_defined:
-        mean = 100 * _num(share["paired_diff"]["mean"])
-        lo, hi = (100 * v for v in _ci(share["paired_diff"]["ci95"]))
-        text = f"{_signed(mean)} pp [{_signed(lo)}, {_signed(hi)}] of percent integrated loss"
+        mean = 100 * as_number(share["paired_diff"]["mean"])
+        lo, hi = (100 * v for v in ci_bounds(share["paired_diff"]["ci95"]))
+        text = (
+            f"{fmt_signed(mean)} pp [{fmt_signed(lo)}, {fmt_signed(hi)}] of percent integrated loss"
+        )
     else:
-        mean = _num(integrated["paired_diff"]["mean"])
-        lo, hi = _ci(integrated["paired_diff"]["ci95"])
+        mean = as_number(integrated["paired_diff"]["mean"])
+        lo, hi = ci_bounds(integrated["paired_diff"]["ci95"])
         n = integrated["n"]
         text = (
-            f"{_general(mean)} [{_general(lo)}, {_general(hi)}] integrated loss (a share is "
+            f"{fmt_general(mean)} [{fmt_general(lo)}, {fmt_general(hi)}] integrated loss (a share is "
             "undefined: an area <= 0)"
         )
     return {"mean": mean, "ci95": [lo, hi], "n": n, "text": f"{text}, n = {n}"}
-
-
-def _paper_config() -> ExperimentConfig:
-    return preset("paper")
-
-
-def main_claims(metrics: dict, config: ExperimentConfig) -> list[dict]:
-    """The main experiment's claims (SPEC §9): M's percent integrated loss lower with rehearsal
-    for each main task; C's riverraid reward higher with rehearsal, tutankham ~no reward,
-    crazy_climber no significant difference."""
-    paper = _paper_config()
-    replications = len(metrics["replications"])
-    shortfall_m = paper_scale_shortfall(
-        [
-            ("replications", replications, PAPER_REPLICATIONS["main"]),
-            (
-                "data (rollouts per game)",
-                config.data.rollouts_per_game,
-                paper.data.rollouts_per_game,
-            ),
-        ]
-    )
-    rows = []
-    tasks = [t for t in MAIN_TASKS if t in metrics["tasks"]]
-    for task in tasks:
-        d = loss_difference(metrics, task)
-        rows.append(
-            _row(
-                f"M: {task}'s test loss integrated over all epochs is lower with rehearsal "
-                "(paired 95% CI excludes 0)",
-                "lower with rehearsal for every task, CI excludes 0 (Fig. cmb_loss, 10 replications)",
-                d["text"],
-                directional(d["ci95"], -1, shortfall_m),
-                estimate=d["mean"],
-                ci95=d["ci95"],
-                n=d["n"],
-            )
-        )
-    summary = metrics["summary"]
-    frames = config.a2c.frames_per_exposure if config.a2c.enabled else 0
-    shortfall_c = paper_scale_shortfall(
-        [
-            ("replications", replications, PAPER_REPLICATIONS["main"]),
-            ("frames per exposure", frames, paper.a2c.frames_per_exposure),
-        ]
-    )
-    reward = summary.get("percent_reward")
-
-    def share_row(task: str, claim: str, paper_text: str, rule) -> None:
-        if task not in metrics["tasks"]:
-            return
-        if reward is None:
-            rows.append(_row(claim, paper_text, "C not trained", (INCONCLUSIVE, shortfall_c)))
-            return
-        d = reward[task]["paired_diff"]
-        mean = 100 * _num(d["mean"])
-        lo, hi = (100 * v for v in _ci(d["ci95"]))
-        rows.append(
-            _row(
-                claim,
-                paper_text,
-                f"{_signed(mean)} pp [{_signed(lo)}, {_signed(hi)}] of percent integrated "
-                f"median reward, n = {replications}",
-                rule((lo, hi)),
-                estimate=mean,
-                ci95=[lo, hi],
-                n=replications,
-            )
-        )
-
-    share_row(
-        "riverraid",
-        "C: riverraid's percent integrated reward is higher with rehearsal",
-        "higher with rehearsal (Fig. cmb_reward)",
-        lambda ci: directional(ci, 1, shortfall_c),
-    )
-    if "tutankham" in metrics["tasks"]:
-        claim = "C: tutankham yields ~no reward"
-        paper_text = "~no reward in either condition (Fig. cmb_reward)"
-        if reward is None:
-            rows.append(_row(claim, paper_text, "C not trained", (INCONCLUSIVE, shortfall_c)))
-        else:
-            per_replication = [
-                max(
-                    float(np.mean(curve)) if len(curve) else math.nan
-                    for curve in (
-                        reward_curve(rep["reward"][c], "tutankham")
-                        for c in ("with_rehearsal", "without_rehearsal")
-                    )
-                )
-                for rep in metrics["replications"]
-            ]
-            m = mean_ci95(per_replication)
-            lo, hi = m["ci95"]
-            rows.append(
-                _row(
-                    claim,
-                    paper_text,
-                    f"{_unsigned(m['mean'])} [{_unsigned(lo)}, {_unsigned(hi)}] points: median "
-                    f"episode score per window, larger condition, n = {m['n']} "
-                    f"(threshold {NO_REWARD_SCORE:g})",
-                    below_threshold([lo, hi], NO_REWARD_SCORE, shortfall_c),
-                    estimate=m["mean"],
-                    ci95=[lo, hi],
-                    n=m["n"],
-                )
-            )
-    share_row(
-        "crazy_climber",
-        "C: crazy_climber's reward shows no significant difference with rehearsal",
-        "no significant difference (Fig. cmb_reward)",
-        lambda ci: no_difference(ci, shortfall_c),
-    )
-    return rows
-
-
-def supp1_claims(metrics: dict, config: ExperimentConfig) -> list[dict]:
-    """Supplement 1's claims: the pseudo-samples of each iteration are labelled with every game
-    learned so far; the loss after each later game rises less with rehearsal; Spearman
-    r = -0.58, p = 0.02 between a game's share and its (normalised) loss increase."""
-    paper = _paper_config()
-    entry = metrics["supp1"]
-    games, iterations = entry["games"], entry["iterations"]
-    data_scale = (
-        "data (rollouts per game)",
-        config.data.rollouts_per_game,
-        paper.data.rollouts_per_game,
-    )
-    knn = entry.get("knn", {})
-    labelled = knn.get(
-        "pseudo_samples_labelled",
-        [knn.get("pseudo_samples_per_iteration", config.analysis.pseudo_samples)]
-        * len(entry["label_proportions"]),
-    )
-    labels_shortfall = paper_scale_shortfall(
-        [
-            data_scale,
-            (
-                "data (pseudo-samples per iteration)",
-                min(labelled, default=0),
-                paper.analysis.pseudo_samples,
-            ),
-        ]
-    )
-    accuracy = _num(knn.get("heldout", {}).get("accuracy"))
-    untrusted = (
-        ""
-        if accuracy >= TRUSTED_LABELLER_ACCURACY
-        else f"data: the KNN labeller's held-out accuracy {accuracy:.2f} is below "
-        f"{TRUSTED_LABELLER_ACCURACY:g}"
-    )
-    rows = []
-
-    # presence of every learned game in every iteration's labels
-    cells, cell_counts, cell_names = [], [], []
-    for k, row in enumerate(entry["label_proportions"]):
-        for game in dict.fromkeys(iterations[: k + 1]):
-            cells.append(row[games.index(game)])
-            cell_counts.append(int(labelled[k]))
-            cell_names.append(f"{game} in iteration {k + 2}")
-    verdict = presence(cells, cell_counts, labels_shortfall)
-    worst = verdict[2]
-    if cells:
-        share = _num(cells[worst])
-        lo, hi = (
-            wilson_ci95(round(share * cell_counts[worst]), cell_counts[worst])
-            if math.isfinite(share)
-            else (math.nan, math.nan)
-        )
-        text = (
-            f"smallest share of a learned game {100 * share:.1f}% ({cell_names[worst]}; Wilson CI "
-            f"[{100 * lo:.1f}, {100 * hi:.1f}]% of {cell_counts[worst]}); labeller accuracy "
-            f"{accuracy:.2f}"
-        )
-    else:
-        share, lo, hi, text = math.nan, math.nan, math.nan, "no iteration with rehearsal"
-    rows.append(
-        _row(
-            "supp1: each iteration's pseudo-samples are labelled with every game learned so far "
-            f"(share >= {100 * PRESENCE_SHARE:g}%)",
-            "every learned game present in every iteration (Supp. Fig. 1 heatmap)",
-            text,
-            (INCONCLUSIVE, untrusted) if untrusted else verdict[:2],
-            estimate=share,
-            ci95=[lo, hi],
-            n=cell_counts[worst] if cells else 0,
-        )
-    )
-
-    # the loss after each later game rises less with rehearsal
-    rise = entry.get("rise_after_training")
-    if rise is not None:
-        d = np.asarray([_num(v) for v in rise["with_rehearsal"]]) - np.asarray(
-            [_num(v) for v in rise["without_rehearsal"]]
-        )
-        m = mean_ci95(d)
-        lo, hi = m["ci95"]
-        rows.append(
-            _row(
-                "supp1: the loss after each later game rises less with rehearsal",
-                "lower % rise from the game's minimum with rehearsal (Supp. Fig. loss after each task)",
-                f"{_signed(m['mean'], 1)} pp [{_signed(lo, 1)}, {_signed(hi, 1)}] (with - without, "
-                f"% of the game's loss after its own training), n = {m['n']} points of 1 replication",
-                directional([lo, hi], -1, paper_scale_shortfall([data_scale])),
-                estimate=m["mean"],
-                ci95=[lo, hi],
-                n=m["n"],
-            )
-        )
-
-    # Spearman r between a game's share and its loss increase, normalised by its minimum
-    rho = entry["spearman"]
-    paper_r = _num(entry.get("paper_spearman", {}).get("r", PAPER_SPEARMAN_R))
-    r, ci = _num(rho["r"]), rho.get("ci95", [None, None])
-    lo, hi = _ci(ci)
-    rows.append(
-        _row(
-            "supp1: Spearman r(share of pseudo-samples, loss increase normalised by the game's minimum)",
-            f"r = {paper_r}, p = 0.02 (Supp. 1)",
-            f"r = {_signed(r)} [{_signed(lo)}, {_signed(hi)}], p = {_num(rho['p']):.3g}, "
-            f"n = {rho['n']}",
-            (INCONCLUSIVE, untrusted)
-            if untrusted
-            else matches_value([lo, hi], paper_r, labels_shortfall),
-            estimate=r,
-            ci95=[lo, hi],
-            n=rho["n"],
-        )
-    )
-    return rows
-
-
-def supp2_claims(metrics: dict, config: ExperimentConfig) -> list[dict]:
-    """Supplement 2's claim: with rehearsal most of the games keep a significantly lower
-    preservation and reconsolidation loss (one row per window)."""
-    paper = _paper_config()
-    shortfall = paper_scale_shortfall(
-        [
-            ("replications", len(metrics["replications"]), PAPER_REPLICATIONS["supp2"]),
-            (
-                "data (rollouts per game)",
-                config.data.rollouts_per_game,
-                paper.data.rollouts_per_game,
-            ),
-        ]
-    )
-    tasks = metrics["tasks"]
-    rows = []
-    for window_name in ("preservation", "reconsolidation"):
-        diffs = [loss_difference(metrics, task, window_name) for task in tasks]
-        verdict, scale, counts = majority([d["ci95"] for d in diffs], -1, shortfall)
-        lower_mean = sum(math.isfinite(d["mean"]) and d["mean"] < 0 for d in diffs)
-        rows.append(
-            _row(
-                f"supp2: with rehearsal most games keep a lower {window_name} loss "
-                "(paired 95% CI below 0)",
-                f"lower {window_name} loss with rehearsal for most of the 13 games (Supp. Fig. 2)",
-                f"significantly lower in {counts['claimed']} of {counts['total']} games, higher "
-                f"in {counts['against']}, undecided {counts['undecided']} (mean lower in "
-                f"{lower_mean}), n = {len(metrics['replications'])}",
-                (verdict, scale),
-                estimate=float(counts["claimed"]),
-                n=len(metrics["replications"]),
-            )
-        )
-    return rows
