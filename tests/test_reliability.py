@@ -30,7 +30,7 @@ def before_the_loop(smoke_run: Path, out: Path) -> Path:
     shutil.copytree(smoke_run / "run", out)
     for name in LOOP_OUTPUTS:
         shutil.rmtree(out / name, ignore_errors=True)
-    for name in LOOP_FILES:
+    for name in (*LOOP_FILES, ".lock"):  # the reference's lock file names its (dead) holder
         (out / name).unlink(missing_ok=True)
     return out
 
@@ -49,20 +49,6 @@ def wait_for(condition, process: subprocess.Popen, timeout: float = 300) -> None
 def epochs_logged(out: Path) -> int:
     log = out / "log.jsonl"
     return len(log.read_text().splitlines()) if log.exists() else 0
-
-
-def test_a_second_run_into_the_same_directory_is_refused(smoke_run, tmp_path):
-    out = before_the_loop(smoke_run, tmp_path / "run")
-    data = smoke_run / "data"
-    first = run_cli(out, data, popen=True)
-    wait_for(lambda: (out / ".lock").exists() and (out / ".lock").read_text().strip(), first)
-    second = run_cli(out, data)
-    assert second.returncode == 2
-    (line,) = error_lines(second.stderr)
-    assert line.startswith("error:") and str(out) in line and f"PID {first.pid}" in line
-    assert first.wait(timeout=600) == 0
-    metrics = json.loads((out / "metrics.json").read_text())
-    assert metrics["replications"] == reference_metrics(smoke_run)["replications"]
 
 
 def test_divergence_stops_the_run_with_one_line(smoke_run, tmp_path):
@@ -92,10 +78,22 @@ def newest_checkpoint_file(out: Path) -> Path:
     return max(files, key=lambda p: p.stat().st_size)
 
 
-def test_sigterm_stops_at_a_safe_point_and_a_damaged_checkpoint_is_passed_over(smoke_run, tmp_path):
+def test_one_writer_sigterm_at_a_safe_point_and_a_damaged_checkpoint_passed_over(
+    smoke_run, tmp_path
+):
+    """One run, three failures around it (each a real process): a second run started into the
+    same directory is refused; SIGTERM stops the first at a safe point; one byte flipped in
+    the newest checkpoint is passed over on resume. The metrics equal an uninterrupted run's."""
     out = before_the_loop(smoke_run, tmp_path / "run")
     data = smoke_run / "data"
     process = run_cli(out, data, popen=True, capture=True)
+    lock = out / ".lock"
+    wait_for(lambda: lock.exists() and lock.read_text().strip() == str(process.pid), process)
+    second = run_cli(out, data)
+    assert second.returncode == 2
+    (line,) = error_lines(second.stderr)
+    assert line.startswith("error:") and str(out) in line and f"PID {process.pid}" in line
+
     wait_for(lambda: epochs_logged(out) >= 4, process)
     process.send_signal(signal.SIGTERM)
     stdout, stderr = process.communicate(timeout=300)
@@ -103,8 +101,8 @@ def test_sigterm_stops_at_a_safe_point_and_a_damaged_checkpoint_is_passed_over(s
     (stopped,) = [line for line in error_lines(stderr) if "stopped by" in line]
     assert "stopped by SIGTERM" in stopped and "resume with: python -m wmjax.run" in stopped
     assert "Traceback" not in stderr
-    # one flipped byte in the newest checkpoint of the group that was training
-    damaged = newest_checkpoint_file(out)
+
+    damaged = newest_checkpoint_file(out)  # of the group that was training
     data_bytes = bytearray(damaged.read_bytes())
     data_bytes[len(data_bytes) // 2] ^= 0xFF
     damaged.write_bytes(bytes(data_bytes))
