@@ -20,6 +20,7 @@ from wmjax.checkpoint import (
     CheckpointCorruptError,
     latest_step,
     restore_checkpoint,
+    restore_latest_verified,
     save_checkpoint,
 )
 
@@ -196,3 +197,28 @@ def test_kill_during_save_leaves_only_complete_steps(tmp_path: Path) -> None:
     save_checkpoint(directory, step + 1, {"w": np.full((1024, 1024), -1.0, np.float32)})
     assert latest_step(directory) == step + 1, leftovers
     assert np.all(restore_checkpoint(directory, template)[1]["w"] == -1.0)
+
+
+def test_restore_falls_back_past_a_damaged_newest_step(tmp_path: Path) -> None:
+    directory = tmp_path / "ckpt"
+    save_checkpoint(directory, 1, _state(1))
+    save_checkpoint(directory, 2, _state(2))
+    _flip_byte(_largest_array_file(directory / "2"))
+    warnings: list[str] = []
+    step, restored, _ = restore_latest_verified(directory, _state(), warn=warnings.append)
+    assert step == 1
+    _assert_trees_equal(restored, _state(1))
+    assert len(warnings) == 1 and "moved step 2" in warnings[0] and "\n" not in warnings[0]
+    assert latest_step(directory) == 1  # the damaged step is out of the way, kept beside it
+    assert (tmp_path / "ckpt.damaged" / "2").is_dir()
+    assert (tmp_path / "ckpt.damaged" / "2.integrity.json").is_file()
+    save_checkpoint(directory, 2, _state(2))  # a resumed run can write step 2 again
+
+
+def test_restore_fails_in_one_line_when_no_step_verifies(tmp_path: Path) -> None:
+    directory = tmp_path / "ckpt"
+    save_checkpoint(directory, 1, _state(1))
+    _flip_byte(_largest_array_file(directory / "1"))
+    with pytest.raises(CheckpointCorruptError, match="no checkpoint .* verifies.*delete"):
+        restore_latest_verified(directory, _state(), warn=lambda _: None)
+    assert restore_latest_verified(tmp_path / "missing", _state()) is None

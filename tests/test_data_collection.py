@@ -17,6 +17,7 @@ from conftest import TINY
 from wmjax.data.collection import collect
 from wmjax.data.store import DatasetError, load_split
 from wmjax.envs import VectorAtari
+from wmjax.guards import exclusive
 
 
 def tree_digest(root: Path) -> dict[str, str]:
@@ -129,3 +130,19 @@ def test_collect_cli_errors_are_one_line():
         assert len(lines) == 1 and lines[0].startswith("error:"), (argv, result.stderr)
         assert "Traceback" not in result.stderr
     assert not Path("/tmp/x").exists()
+
+
+def test_a_second_collector_of_a_game_is_refused(tmp_path):
+    """While one process holds a game's dataset folder, `python -m wmjax.collect` into it is
+    refused at once with one line naming the folder and the holder's PID."""
+    with exclusive(tmp_path / "pong", what="a collection"):
+        result = subprocess.run(
+            [sys.executable, "-m", "wmjax.collect", "--games", "pong", "--out", str(tmp_path)],
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
+    assert result.returncode == 2, result.stderr
+    (line,) = [line for line in result.stderr.splitlines() if line.strip()]
+    assert str(tmp_path / "pong") in line and f"PID {os.getpid()}" in line
+    assert not list((tmp_path / "pong").glob("shard_*"))

@@ -20,7 +20,7 @@ import errno
 import fcntl
 import os
 import signal
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import jax
@@ -92,11 +92,18 @@ def _handle(signum: int, frame) -> None:
         raise StopRequested(signum)
 
 
-def install_stop_handlers() -> None:
-    """Turn SIGTERM and SIGINT into stop requests (call once, from the entry point)."""
+def install_stop_handlers() -> Callable[[], None]:
+    """Turn SIGTERM and SIGINT into stop requests (call once, from the entry point); returns a
+    function that puts the previous handlers back and forgets the requests."""
     _requested.clear()
-    signal.signal(signal.SIGTERM, _handle)
-    signal.signal(signal.SIGINT, _handle)
+    previous = {s: signal.signal(s, _handle) for s in (signal.SIGTERM, signal.SIGINT)}
+
+    def uninstall() -> None:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+        _requested.clear()
+
+    return uninstall
 
 
 def check_stop() -> None:
