@@ -161,56 +161,64 @@ def test_a_full_disk_is_one_line(tmp_path):
 STAGES = ("collect", "V", "encode", "M", "C", "figures")
 
 
-def progress_of(out: Path, data: Path) -> dict[str, int]:
-    """How far each stage has come, from the files it writes (each only grows)."""
+def progress_of(out: Path, data: Path, since: float) -> dict[str, int]:
+    """How far each stage has come, from the files it writes: counts that only grow (finished
+    files only, never temporary ones), and for the figures, which a resumed run rewrites, the
+    figures written since `since`."""
 
     def lines(path: Path) -> int:
         return len(path.read_text().splitlines()) if path.exists() else 0
 
+    def final(paths) -> list[Path]:
+        return [p for p in paths if ".tmp" not in str(p)]
+
     vae_steps = [int(p.name.split(".")[0]) for p in (out / "vae").glob("*.integrity.json")]
+    figures = final((out / "figures").rglob("*.png")) + final((out / "figures").rglob("*.gif"))
     return {
-        "collect": len(list(data.glob("*/shard_*/shard.json"))),
+        "collect": len(final(data.glob("*/shard_*/shard.json"))),
         "V": max(vae_steps, default=0),
-        "encode": len([p for p in (out / "latents").glob("*.npz") if ".tmp" not in p.name]),
+        "encode": len(final((out / "latents").glob("*.npz"))),
         "M": lines(out / "log.jsonl"),
         "C": lines(out / "rewards.jsonl"),
-        "figures": len(list((out / "figures").rglob("*.png"))),
+        "figures": sum(1 for p in figures if p.exists() and p.stat().st_mtime >= since),
     }
 
 
 @pytest.mark.chaos
 def test_chaos_sigkill_in_every_stage_then_resume(smoke_run, tmp_path):
-    """SIGKILL the smoke run (fresh dataset) once in each stage, in order, then at random
-    moments (WMJAX_CHAOS_KILLS kills in all, default 6), resuming each time: the final
-    metrics equal an uninterrupted run's."""
+    """SIGKILL the smoke run (fresh dataset) WMJAX_CHAOS_KILLS times (default 6: once in each
+    stage, in order; more spread over the stages in order), each at a random moment after the
+    stage made progress, resuming each time: the final metrics equal an uninterrupted run's."""
     kills = int(os.environ.get("WMJAX_CHAOS_KILLS", "6"))
     rng = random.Random(kills)
     out, data = tmp_path / "run", tmp_path / "data"
     killed_in: list[str] = []
     for attempt in range(kills + 1):
-        before = progress_of(out, data)
+        started = time.time()
+        before = progress_of(out, data, started)
         process = run_cli(out, data, popen=True)
         if attempt == kills:
             break
-        target = STAGES[attempt] if attempt < len(STAGES) else None
+        # kill k lands in stage k * 6 // kills (one per stage for 6 kills), or in a later one
+        # when that stage has nothing left to do
+        stages = list(STAGES[attempt * len(STAGES) // kills :])
 
-        def moved(target=target, before=before) -> bool:
-            now = progress_of(out, data)
-            stages = [target] if target else STAGES
-            return any(now[s] > before[s] for s in stages)
+        def moved(stages=stages, before=before, started=started) -> list[str]:
+            now = progress_of(out, data, started)
+            return [s for s in stages if now[s] > before[s]]
 
         deadline = time.time() + 300
         while process.poll() is None and not moved() and time.time() < deadline:
             time.sleep(0.02)
         if process.poll() is not None:
-            break  # the run finished before this stage's kill: nothing left to interrupt
+            break  # the run finished before this kill: nothing left to interrupt
+        progressed = moved()
+        assert progressed, f"no progress in {stages} within 300 s"
+        stage = progressed[0]
         time.sleep(rng.uniform(0.0, 0.4))
         process.send_signal(signal.SIGKILL)
         process.wait()
-        now = progress_of(out, data)
-        killed_in.append(
-            next(s for s in STAGES if now[s] > before[s]) if target is None else target
-        )
+        killed_in.append(stage)
     assert process.wait(timeout=600) == 0
     assert len(killed_in) >= min(kills, 5), killed_in
     assert set(STAGES) <= set(killed_in) or kills < len(STAGES), killed_in
