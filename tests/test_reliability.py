@@ -220,7 +220,8 @@ def test_chaos_sigkill_in_every_stage_then_resume(smoke_run, tmp_path):
         process.wait()
         killed_in.append(stage)
     assert process.wait(timeout=600) == 0
-    assert len(killed_in) >= min(kills, 5), killed_in
+    print(f"chaos: {len(killed_in)} kills, in {killed_in}")
+    assert len(killed_in) == kills, killed_in  # every kill landed before the run could finish
     assert set(STAGES) <= set(killed_in) or kills < len(STAGES), killed_in
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["replications"] == reference_metrics(smoke_run)["replications"]
