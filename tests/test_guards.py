@@ -3,6 +3,7 @@
 import os
 import signal
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -45,4 +46,4 @@ def test_finite_per_member():
         "a": jnp.array([[1.0, 2.0], [jnp.nan, 0.0], [3.0, 4.0]]),
         "b": jnp.array([1.0, 1.0, jnp.inf]),
     }
-    np.testing.assert_array_equal(finite_per_member(tree), [True, False, False])
+    np.testing.assert_array_equal(jax.jit(finite_per_member)(tree), [True, False, False])

@@ -115,9 +115,9 @@ def check_stop() -> None:
 # ---- divergence ------------------------------------------------------------------------------
 
 
-@jax.jit
 def finite_per_member(tree) -> jax.Array:
-    """(members,) bool: every value of a member-stacked pytree is finite."""
+    """(members,) bool: every value of a member-stacked pytree is finite (pure: the loop's
+    builder jits it)."""
     leaves = [jnp.isfinite(x).reshape(x.shape[0], -1).all(axis=1) for x in jax.tree.leaves(tree)]
     return jnp.stack(leaves).all(axis=0)
 

@@ -36,6 +36,7 @@ from wmjax.batches import MDNBatch
 from wmjax.config import ExperimentConfig
 from wmjax.continual.plan import MemberPlan
 from wmjax.controller import ControllerTrainer, make_controller_trainer
+from wmjax.guards import finite_per_member
 from wmjax.models.mdn_rnn import MDNRNN
 from wmjax.rehearsal import (
     Rollouts,
@@ -150,6 +151,7 @@ class LoopPrograms:
     make_pools: Callable[..., Rollouts]
     train_and_score: dict[bool, Callable]  # keyed by: does any member rehearse this epoch
     score: Callable[[Any, MDNBatch], dict]
+    finite_per_member: Callable[[Any], jax.Array]  # (members,) bool: all values finite
     trace_counts: Counter  # traces of each compiled entry point so far (a retrace shows here)
 
 
@@ -241,6 +243,7 @@ def build_loop_programs(
             for with_sim, fn in epochs.items()
         },
         score=traced("score", score),
+        finite_per_member=traced("finite_per_member", finite_per_member),
         trace_counts=trace_counts,
     )
 

@@ -52,7 +52,7 @@ from wmjax.continual.phases import RealData, train_controllers
 from wmjax.continual.plan import MemberPlan, member_mask, plan_epoch
 from wmjax.continual.results import EPOCH_LOG, REWARDS_LOG, collect_results
 from wmjax.continual.segments import fixed_test_segments, real_epoch_batches
-from wmjax.guards import Diverged, check_stop, finite_per_member
+from wmjax.guards import Diverged, check_stop
 from wmjax.io import append_jsonl, repair_jsonl
 from wmjax.latents import Latents
 from wmjax.progress import progress_bar
@@ -275,7 +275,7 @@ def _check_divergence(
     """Raise `Diverged` (before anything of this epoch is logged or checkpointed) when a
     member's M parameters or losses are not finite, or a loss exceeds mdn.divergence_loss."""
     limit = loop.config.mdn.divergence_loss
-    finite_params = np.asarray(finite_per_member(state.train.params))
+    finite_params = np.asarray(loop.programs.finite_per_member(state.train.params))
     for i, (member, row) in enumerate(zip(members, record["members"], strict=True)):
         losses = {
             f"test loss of {t}": x for t, x in zip(loop.config.tasks, row["test_loss"], strict=True)
