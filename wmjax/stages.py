@@ -20,7 +20,7 @@ import numpy as np
 from wmjax.config import ConfigError, ExperimentConfig
 from wmjax.continual import LoopPrograms, build_loop_programs, run_continual
 from wmjax.data import FrameIndex, collect, is_complete, load_split
-from wmjax.guards import exclusive
+from wmjax.guards import check_stop, exclusive
 from wmjax.io import write_json_atomic
 from wmjax.latents import Latents, from_rollouts, has_latents, load_latents, save_latents
 from wmjax.progress import progress_iter
@@ -209,10 +209,12 @@ class FinishedRun:
     timings: dict[str, float]
 
     def timed(self, name: str, fn: Callable[[], Any]) -> Any:
-        """`fn()`, its wall time recorded as stage `name` in timings.json."""
+        """`fn()`, its wall time recorded as stage `name` in timings.json; the end of a stage
+        is a safe point to honour a stop request (SIGTERM, Ctrl-C)."""
         start = time.perf_counter()
         value = fn()
         self.timings[name] = time.perf_counter() - start
+        check_stop()
         return value
 
 
