@@ -10,18 +10,32 @@ BENCH_STAMP := $(VENV)/.installed-bench
 SECTION ?=
 ARGS ?=
 
-.PHONY: install experiment supp1 supp2 smoke test bench lint format clean
+LOCK   := constraints.txt
 
-$(STAMP): pyproject.toml
+.PHONY: install lock experiment supp1 supp2 smoke test bench lint format clean
+
+# Every package at the exact version of the lock (constraints.txt: the versions tested).
+$(STAMP): pyproject.toml $(LOCK)
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e '.[dev,analysis]'
+	$(BIN)/python -m pip install --quiet -c $(LOCK) -e '.[dev,analysis]'
 	@touch $(STAMP)
 
 # The PyTorch reference of the benchmarks (CPU wheel; not needed to run or test wmjax).
 $(BENCH_STAMP): $(STAMP)
-	$(BIN)/python -m pip install --quiet -e '.[dev,analysis,bench]'
+	$(BIN)/python -m pip install --quiet -c $(LOCK) -e '.[dev,analysis,bench]'
 	@touch $(BENCH_STAMP)
+
+# Refresh the lock: resolve pyproject.toml's ranges afresh in a throw-away venv and pin what it got.
+lock:
+	rm -rf .lock-venv
+	$(PYTHON) -m venv .lock-venv
+	.lock-venv/bin/python -m pip install --quiet --upgrade pip
+	.lock-venv/bin/python -m pip install --quiet -e '.[dev,analysis,bench]'
+	( echo "# make lock: exact versions of every dependency; make install installs these."; \
+	  .lock-venv/bin/python -m pip freeze --exclude-editable | LC_ALL=C sort ) > $(LOCK).tmp
+	mv $(LOCK).tmp $(LOCK)
+	rm -rf .lock-venv
 
 install: $(STAMP)
 
@@ -53,4 +67,4 @@ format: $(STAMP)
 	$(BIN)/ruff check --fix .
 
 clean:
-	rm -rf $(VENV) runs/smoke data/smoke bench.json .pytest_cache .ruff_cache
+	rm -rf $(VENV) .lock-venv runs/smoke data/smoke bench.json .pytest_cache .ruff_cache

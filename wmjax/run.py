@@ -25,6 +25,7 @@ from wmjax.cli import fail, parse_experiment, peek, preset_name
 from wmjax.config import ConfigError
 from wmjax.data import DatasetError
 from wmjax.guards import DirectoryLocked, Diverged, StopRequested, install_stop_handlers
+from wmjax.runtime import describe_devices, enable_compilation_cache
 
 EXPERIMENTS_DIR = Path(__file__).resolve().parent.parent / "experiments"
 """The paper's experiment definitions (main, supp1, supp2), beside the package."""
@@ -67,6 +68,8 @@ def main(argv: list[str] | None = None) -> int:
         fail(str(error))
     config = parse_experiment(argv, default=experiment.config(preset))
     install_stop_handlers()
+    cache = enable_compilation_cache()
+    print(f"[run] {describe_devices()}; compilation cache: {cache or 'off'}", flush=True)
     try:
         experiment.run(config)
     except (ConfigError, MissingAnalysisDeps, DirectoryLocked) as error:
