@@ -34,7 +34,7 @@ def config(preset_name: str) -> ExperimentConfig:
     return dataclasses.replace(
         base,
         experiment="supp1",
-        out=f"runs/{preset_name}_supp1",
+        out=f"runs/{preset_name}_supp1/seed{{seed}}",
         tasks=SUPP1_GAMES,
         vae_games=ALL_GAMES,
         replications=1,

@@ -31,7 +31,7 @@ def config(preset_name: str) -> ExperimentConfig:
     return dataclasses.replace(
         base,
         experiment="supp2",
-        out=f"runs/{preset_name}_supp2",
+        out=f"runs/{preset_name}_supp2/seed{{seed}}",
         tasks=ALL_GAMES,
         vae_games=ALL_GAMES,
         replications=REPLICATIONS[preset_name],

@@ -2,6 +2,7 @@ import dataclasses
 
 import pytest
 
+from wmjax.cli import parse_experiment
 from wmjax.config import (
     ALL_GAMES,
     PRESETS,
@@ -9,8 +10,10 @@ from wmjax.config import (
     DataConfig,
     ExperimentConfig,
     ScheduleConfig,
+    atari_games,
 )
 from wmjax.presets import preset
+from wmjax.run import load_experiment
 
 
 @pytest.mark.parametrize("name", PRESETS)
@@ -76,6 +79,10 @@ def test_configs_are_frozen():
         (lambda: ExperimentConfig(tasks=("riverraid", "zork")), "tasks"),
         (lambda: ExperimentConfig(tasks=("pong",)), "vae_games"),
         (lambda: ExperimentConfig(preset="huge"), "preset"),
+        (lambda: DataConfig(seed=-1), "data.seed"),
+        (lambda: ExperimentConfig(out="runs/{preset}"), "out"),
+        (lambda: ExperimentConfig(out="runs/{"), "out"),
+        (lambda: ExperimentConfig(out=""), "out"),
     ],
 )
 def test_validation_names_the_field(make, field):
@@ -87,3 +94,30 @@ def test_validation_names_the_field(make, field):
 
 def test_game_lists():
     assert len(ALL_GAMES) == 13 and len(set(ALL_GAMES)) == 13
+
+
+def test_any_ale_game_is_a_task_and_a_typo_names_close_matches():
+    config = ExperimentConfig(tasks=("asterix",), vae_games=("asterix", "montezuma_revenge"))
+    assert config.tasks == ("asterix",)
+    assert {"asterix", "montezuma_revenge", *ALL_GAMES} <= set(atari_games())
+    with pytest.raises(ConfigError) as info:
+        ExperimentConfig(tasks=("riveraid",))
+    message = str(info.value)
+    assert message.startswith("tasks='riveraid' is invalid") and "\n" not in message
+    assert "did you mean riverraid" in message
+
+
+def test_the_run_directory_holds_the_seed():
+    for name in PRESETS:
+        config = preset(name)
+        assert config.run_dir == f"runs/{name}/seed0"
+        assert dataclasses.replace(config, seed=7).run_dir == f"runs/{name}/seed7"
+    assert ExperimentConfig(out="/tmp/x", seed=3).run_dir == "/tmp/x"  # a literal path as is
+    for experiment in ("supp1", "supp2"):
+        config = load_experiment(experiment).config("cpu")
+        assert dataclasses.replace(config, seed=1).run_dir == f"runs/cpu_{experiment}/seed1"
+
+
+def test_every_master_seed_shares_one_dataset():
+    assert parse_experiment(["--preset", "smoke", "--seed", "3"]).data.seed == 0
+    assert parse_experiment(["--preset", "smoke", "--data.seed", "2"]).data.seed == 2

@@ -50,8 +50,28 @@ def test_same_seed_same_bytes_and_other_seed_differs(tiny_dataset, tmp_path):
 
 
 def test_refuses_a_folder_collected_with_other_settings(tiny_dataset):
-    with pytest.raises(DatasetError, match="other settings"):
+    with pytest.raises(DatasetError, match="other settings") as info:
         collect("riverraid", 5, tiny_dataset, **dict(TINY, seed=7))
+    message = str(info.value)  # the collector CLI's flags
+    assert "seed 0 (asked 7)" in message and "--out" in message and "(--seed 0)" in message
+
+
+def test_collect_cli_collects_any_ale_game(tmp_path):
+    common = ["--out", str(tmp_path), "--rollouts", "2", "--min-len", "5", "--max-len", "20"]
+    argv = [sys.executable, "-m", "wmjax.collect", *common, "--n-envs", "2"]
+    env = dict(os.environ, TQDM_DISABLE="1")
+    result = subprocess.run(
+        [*argv, "--games", "asterix"], capture_output=True, text=True, timeout=120, env=env
+    )
+    assert result.returncode == 0, result.stderr
+    assert "asterix: 2 rollouts" in result.stdout
+    rollouts = load_split(tmp_path, "asterix", "all")
+    assert len(rollouts) == 2 and all(5 <= len(r) <= 20 for r in rollouts)
+    typo = subprocess.run(
+        [*argv, "--games", "riveraid"], capture_output=True, text=True, timeout=60, env=env
+    )
+    (line,) = [line for line in typo.stderr.splitlines() if line.strip()]
+    assert typo.returncode == 2 and "did you mean riverraid" in line, typo.stderr
 
 
 def test_resume_after_kill_is_byte_identical(tiny_dataset, tmp_path):

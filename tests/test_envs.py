@@ -1,11 +1,12 @@
 import numpy as np
 import pytest
 
+from wmjax.config import ALL_GAMES, ConfigError
 from wmjax.envs import (
     ACTION_MEANINGS,
-    GAME_IDS,
     VectorAtari,
     clip_reward,
+    game_id,
     make_gym_env,
     random_policy_actions,
 )
@@ -18,8 +19,25 @@ def test_action_map_is_the_first_six_of_the_full_set():
     env.close()
 
 
-def test_all_thirteen_games_have_v5_ids():
-    assert all(v.startswith("ALE/") and v.endswith("-v5") for v in GAME_IDS.values())
+def test_snake_case_rom_ids_map_to_their_v5_ids():
+    assert game_id("montezuma_revenge") == "ALE/MontezumaRevenge-v5"
+    assert game_id("ms_pacman") == "ALE/MsPacman-v5"
+    assert game_id("up_n_down") == "ALE/UpNDown-v5"
+    assert game_id("asterix") == "ALE/Asterix-v5"
+    assert all(game_id(g).startswith("ALE/") and game_id(g).endswith("-v5") for g in ALL_GAMES)
+    with pytest.raises(ConfigError, match="did you mean riverraid"):
+        game_id("riveraid")
+
+
+@pytest.mark.parametrize("game", ["asterix", "montezuma_revenge"])
+def test_a_game_outside_the_paper_plays_with_the_six_actions(game):
+    env = make_gym_env(game)  # checks that its first six full-set actions are ACTION_MEANINGS
+    assert env.spec.id == game_id(game) and env.action_space.n == 18
+    env.close()
+    with VectorAtari(game, 2, max_steps=5) as vector:
+        obs = vector.reset(np.array([0, 1]))
+        assert obs.shape == (2, 64, 64, 3) and obs.dtype == np.uint8
+        vector.step(np.array([0, 5]))
 
 
 def test_vector_env_observations_rewards_and_game_over():

@@ -17,8 +17,15 @@ from pathlib import Path
 import pytest
 from cli_helpers import run_cli
 
-LOOP_OUTPUTS = ("checkpoints", "exposure_params", "exposure_controller", "figures")
-LOOP_FILES = ("log.jsonl", "rewards.jsonl", "metrics.json", "report.md", "timings.json")
+LOOP_OUTPUTS = ("checkpoints", "exposure_params", "exposure_controller", "figures", "tensorboard")
+LOOP_FILES = (
+    "log.jsonl",
+    "rewards.jsonl",
+    "metrics.json",
+    "metrics.csv",
+    "report.md",
+    "timings.json",
+)
 
 
 def reference_metrics(smoke_run: Path) -> dict:
@@ -142,7 +149,7 @@ def test_a_full_disk_is_one_line(tmp_path):
         "def config(name):\n"
         "    return dataclasses.replace(preset(name), experiment=__file__)\n"
         "def run(config, **_):\n"
-        "    path = os.path.join(config.out, 'metrics.json')\n"
+        "    path = os.path.join(config.run_dir, 'metrics.json')\n"
         "    raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), path)\n"
     )
     result = subprocess.run(

@@ -1,14 +1,21 @@
 """End-to-end: the whole CLI on the smoke preset (tiny data), its outputs, resume and refusal."""
 
+import dataclasses
 import json
+import os
 import shutil
 import signal
+import subprocess
+import sys
 import time
 
 import pytest
 from cli_helpers import run_cli
 
+from wmjax.config import ConfigError
+from wmjax.data import DatasetError
 from wmjax.presets import preset
+from wmjax.stages import collect_stage, prepare_run_dir
 
 SMOKE = preset("smoke")
 
@@ -108,3 +115,62 @@ def test_refuses_to_resume_under_a_changed_config(smoke_run):
     assert result.returncode == 2
     lines = [line for line in result.stderr.splitlines() if line.strip()]
     assert len(lines) == 1 and "another config" in lines[0] and "seed" in lines[0]
+
+
+def test_each_seed_has_its_own_run_and_every_seed_shares_the_dataset(smoke_run, tmp_path):
+    """After a seed-0 run (run and dataset where the smoke preset puts them), `python -m
+    wmjax.run --preset smoke --seed 1` with no other flag runs in runs/smoke/seed1 on the seed-0
+    dataset, collecting nothing."""
+    (tmp_path / "data").mkdir()
+    (tmp_path / "data" / "smoke").symlink_to(smoke_run / "data")
+    (tmp_path / "runs" / "smoke").mkdir(parents=True)
+    (tmp_path / "runs" / "smoke" / "seed0").symlink_to(smoke_run / "run")
+    dataset_before = sorted(p for p in (smoke_run / "data").rglob("*"))
+    result = subprocess.run(
+        [sys.executable, "-m", "wmjax.run", "--preset", "smoke", "--seed", "1"],
+        cwd=tmp_path,
+        env=dict(os.environ, TQDM_DISABLE="1"),
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert result.returncode == 0, result.stderr[-3000:]
+    for game in SMOKE.tasks:
+        assert f"[collect] {game}: complete in data/smoke, skipped" in result.stdout
+    assert sorted(p for p in (smoke_run / "data").rglob("*")) == dataset_before
+    out = tmp_path / "runs" / "smoke" / "seed1"
+    recorded = json.loads((out / "config.json").read_text())
+    assert (recorded["seed"], recorded["data"]["seed"]) == (1, 0)
+    seed0 = json.loads((smoke_run / "run" / "metrics.json").read_text())
+    seed1 = json.loads((out / "metrics.json").read_text())
+    assert seed1["replications"] != seed0["replications"]
+
+
+def test_a_dataset_of_other_settings_names_the_run_flags(tiny_dataset, tmp_path):
+    shutil.copytree(tiny_dataset / "riverraid", tmp_path / "riverraid")
+    config = dataclasses.replace(
+        SMOKE,
+        data_dir=str(tmp_path),
+        tasks=("riverraid",),
+        vae_games=("riverraid",),
+        data=dataclasses.replace(SMOKE.data, rollouts_per_game=5, seed=1),
+    )
+    with pytest.raises(DatasetError) as info:
+        collect_stage(config, log=lambda _: None)
+    message = str(info.value)
+    assert "seed 0 (asked 1)" in message and "--data-dir" in message
+    assert "(--data.seed 0)" in message and "--out" not in message
+
+
+def test_a_run_recorded_before_data_seed_existed_resumes(tmp_path):
+    """Such a run collected its data with the master seed: data.seed = seed resumes it."""
+    config = dataclasses.replace(
+        SMOKE, out=str(tmp_path / "run"), seed=2, data=dataclasses.replace(SMOKE.data, seed=2)
+    )
+    path = prepare_run_dir(config) / "config.json"
+    legacy = json.loads(path.read_text())
+    del legacy["data"]["seed"]
+    path.write_text(json.dumps(legacy))
+    assert prepare_run_dir(config) == path.parent
+    with pytest.raises(ConfigError, match="data.seed"):
+        prepare_run_dir(dataclasses.replace(config, data=SMOKE.data))

@@ -35,7 +35,7 @@ INSTALL_HINT = (
 
 
 class MissingAnalysisDeps(RuntimeError):
-    """An optional dependency of the supplementary analysis (scikit-learn, scipy, umap-learn)
+    """An optional dependency of the supplementary analysis (scikit-learn, umap-learn)
     is not installed."""
 
 

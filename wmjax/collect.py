@@ -13,7 +13,7 @@ import sys
 from dataclasses import dataclass
 
 from wmjax.cli import fail, parse
-from wmjax.config import ALL_GAMES, ConfigError, DataConfig
+from wmjax.config import ConfigError, DataConfig, check_games
 from wmjax.data import DatasetError, collect
 from wmjax.guards import DirectoryLocked
 
@@ -25,7 +25,7 @@ class CollectArgs:
     out: str
     """Dataset directory (one folder per game)."""
     games: str = "riverraid,tutankham,crazy_climber"
-    """Comma-separated games."""
+    """Comma-separated games: snake_case ROM ids of ale-py (any of its games, e.g. asterix)."""
     rollouts: int = 1000
     """Rollouts per game (the first 90% train, the rest test)."""
     seed: int = 0
@@ -40,9 +40,7 @@ class CollectArgs:
     """Rollouts per shard file set (the unit of resume)."""
 
     def __post_init__(self) -> None:
-        for game in self.game_list:
-            if game not in ALL_GAMES:
-                raise ConfigError(f"games: {game!r} is invalid: allowed {', '.join(ALL_GAMES)}")
+        check_games("games", tuple(self.game_list))
         if self.seed < 0:
             raise ConfigError(f"seed={self.seed} is invalid: allowed an integer >= 0")
         DataConfig(

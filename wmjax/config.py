@@ -9,11 +9,16 @@ Derived sizes are properties, never mutations. `wmjax.presets.preset(name)` retu
 
 from __future__ import annotations
 
+import copy
 import dataclasses
+import difflib
+import string
+import typing
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Any, Literal
 
-# SPEC §1: the main tasks, Supplement 1's six, and the 13 games the supplements' V sees.
+# SPEC §1: the main tasks, Supplement 1's six, and the 13 games the supplements' V sees (the
+# paper's sets; any game of `atari_games()` may be a task).
 MAIN_GAMES: tuple[str, ...] = ("riverraid", "tutankham", "crazy_climber")
 SUPP1_GAMES: tuple[str, ...] = MAIN_GAMES + ("road_runner", "up_n_down", "jamesbond")
 ALL_GAMES: tuple[str, ...] = SUPP1_GAMES + (
@@ -44,11 +49,59 @@ def _check_positive_ints(config: object, section: str, names: tuple[str, ...]) -
         _check(value >= 1, f"{section}.{name}", "an integer >= 1", value)
 
 
-def _check_games(field_name: str, games: tuple[str, ...]) -> None:
+def ale_env_id(game: str) -> str:
+    """The gymnasium id ale-py registers for the snake_case ROM id `game`
+    (`montezuma_revenge` -> `ALE/MontezumaRevenge-v5`)."""
+    from ale_py.registration import rom_id_to_name
+
+    return f"ALE/{rom_id_to_name(game)}-v5"
+
+
+def atari_games() -> tuple[str, ...]:
+    """Every game wmjax can play: the ROMs ale-py ships (`ale_py.roms.get_all_rom_ids()`,
+    snake_case) that have a single-player ALE v5 env (four two-player-only ROMs have none)."""
+    import ale_py  # importing it registers the ALE envs with gymnasium
+    import gymnasium
+
+    return tuple(r for r in ale_py.roms.get_all_rom_ids() if ale_env_id(r) in gymnasium.registry)
+
+
+def check_game(game: str, field_name: str = "game") -> str:
+    """`game` if ale-py ships it (`atari_games`), else a one-line ConfigError naming `field_name`
+    and the close matches of a typo. The paper's 13 games are accepted without asking ale-py."""
+    if game in ALL_GAMES:
+        return game
+    known = atari_games()
+    if game not in known:
+        close = difflib.get_close_matches(game, known, n=3)
+        hint = f"; did you mean {' or '.join(close)}?" if close else ""
+        raise ConfigError(
+            f"{field_name}={game!r} is invalid: allowed a snake_case ROM id of ale-py's "
+            f"{len(known)} games (e.g. riverraid, ms_pacman, montezuma_revenge){hint}"
+        )
+    return game
+
+
+def check_games(field_name: str, games: tuple[str, ...]) -> None:
+    """`games` must be a non-empty list of distinct games of `atari_games()`."""
     _check(len(games) > 0, field_name, "a non-empty list of games", games)
     for game in games:
-        _check(game in ALL_GAMES, field_name, f"games from {', '.join(ALL_GAMES)}", game)
+        check_game(game, field_name)
     _check(len(set(games)) == len(games), field_name, "each game at most once", games)
+
+
+def _check_run_dir_template(out: str) -> None:
+    """`out` is a path, optionally with the placeholder `{seed}` (a literal brace doubled)."""
+    allowed = (
+        "a non-empty path, optionally with the placeholder {seed} (a literal brace as {{ or }})"
+    )
+    _check(bool(out), "out", allowed, out)
+    try:
+        names = {name for _, name, _, _ in string.Formatter().parse(out) if name is not None}
+        out.format(seed=0)
+    except (ValueError, KeyError, IndexError, AttributeError):
+        names = {None}
+    _check(names <= {"seed"}, "out", allowed, out)
 
 
 @dataclass(frozen=True)
@@ -94,8 +147,12 @@ class DataConfig:
     """Emulators stepped in parallel by the collector."""
     rollouts_per_shard: int = 50
     """Rollouts per on-disk shard (the unit of atomic writes and of resume)."""
+    seed: int = 0
+    """Seed of the collected games: every master seed reuses the same dataset, as the paper
+    collects its data once."""
 
     def __post_init__(self) -> None:
+        _check(self.seed >= 0, "data.seed", "an integer >= 0", self.seed)
         _check(
             self.rollouts_per_game >= 2,
             "data.rollouts_per_game",
@@ -418,6 +475,17 @@ class AnalysisConfig:
 
 
 @dataclass(frozen=True)
+class FiguresConfig:
+    """How figures are written (presentation only: changing it never changes a number)."""
+
+    format: Literal["png", "pdf"] = "png"
+    """File format of every figure: `png` (raster, 200 dpi) or `pdf` (vector, for a paper)."""
+
+    def __post_init__(self) -> None:
+        _check(self.format in ("png", "pdf"), "figures.format", "'png' or 'pdf'", self.format)
+
+
+@dataclass(frozen=True)
 class ExperimentConfig:
     """A whole run: which experiment, its tasks, the stage configs, and where outputs go."""
 
@@ -427,9 +495,11 @@ class ExperimentConfig:
     """The experiment definition this run follows: a file of `experiments/` (main | supp1 |
     supp2: the paper's main experiment and supplements 1 and 2) or a path to one."""
     seed: int = 0
-    """Master seed: data, V, schedules and every replication derive from it."""
-    out: str = "runs/cpu"
-    """Run directory: config, checkpoints, metrics, figures, report."""
+    """Master seed: V, schedules and every replication derive from it (the dataset has its own,
+    `data.seed`)."""
+    out: str = "runs/cpu/seed{seed}"
+    """Run directory (config, checkpoints, metrics, figures, report): a path, where `{seed}`
+    stands for the master seed (`run_dir` resolves it); a path without it is used as is."""
     data_dir: str = "data/cpu"
     """Dataset directory (shared between runs with the same data settings)."""
     tasks: tuple[str, ...] = MAIN_GAMES
@@ -448,6 +518,11 @@ class ExperimentConfig:
     rehearsal: RehearsalConfig = field(default_factory=RehearsalConfig)
     schedule: ScheduleConfig = field(default_factory=ScheduleConfig)
     analysis: AnalysisConfig = field(default_factory=AnalysisConfig)
+    figures: FiguresConfig = field(default_factory=FiguresConfig)
+    progress: bool = True
+    """Progress bars on long work (`--no-progress` for batch jobs and logs; TQDM_DISABLE=1 too)."""
+    track: bool = False
+    """Also log to Weights & Biases (the `track` extra); TensorBoard events are always written."""
 
     def __post_init__(self) -> None:
         _check(self.preset in PRESETS, "preset", " | ".join(PRESETS), self.preset)
@@ -455,10 +530,10 @@ class ExperimentConfig:
             bool(self.experiment), "experiment", "a name in experiments/ or a path", self.experiment
         )
         _check(self.seed >= 0, "seed", "an integer >= 0", self.seed)
-        _check(bool(self.out), "out", "a non-empty path", self.out)
+        _check_run_dir_template(self.out)
         _check(bool(self.data_dir), "data_dir", "a non-empty path", self.data_dir)
-        _check_games("tasks", self.tasks)
-        _check_games("vae_games", self.vae_games)
+        check_games("tasks", self.tasks)
+        check_games("vae_games", self.vae_games)
         missing = [g for g in self.tasks if g not in self.vae_games]
         _check(
             not missing,
@@ -480,6 +555,55 @@ class ExperimentConfig:
             self.rehearsal.length,
         )
 
+    @property
+    def run_dir(self) -> str:
+        """The run directory: `out` with `{seed}` replaced by the master seed."""
+        return self.out.format(seed=self.seed)
+
     def to_dict(self) -> dict:
         """A JSON-ready dict of every field (tuples become lists)."""
         return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict) -> ExperimentConfig:
+        """The config of `to_dict()` (as a run's config.json holds it): lists become tuples,
+        sections are rebuilt, and a field or section the dict lacks (a run recorded before it
+        existed, e.g. `figures`, `progress`, `track`) takes its default. An unknown field, or a
+        value the validation refuses, is a one-line ConfigError."""
+        return _from_dict(data, cls)
+
+
+def _from_dict(data: dict, cls: type, prefix: str = "") -> Any:
+    """The config dataclass `cls` from its dict (see `ExperimentConfig.from_dict`); `prefix`
+    names the section in errors."""
+    if not isinstance(data, dict):
+        raise ConfigError(
+            f"{prefix.rstrip('.') or 'config'}={data!r} is invalid: allowed a section"
+        )
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        raise ConfigError(
+            f"{prefix}{unknown[0]} is not a field of {cls.__name__} (a run of another wmjax "
+            "version?)"
+        )
+    hints = typing.get_type_hints(cls)
+    values = {}
+    for name, value in data.items():
+        hint = hints[name]
+        if dataclasses.is_dataclass(hint):
+            value = _from_dict(value, hint, f"{prefix}{name}.")
+        elif typing.get_origin(hint) is tuple and isinstance(value, list):
+            value = tuple(value)
+        values[name] = value
+    return cls(**values)
+
+
+def upgrade_recorded(data: dict) -> dict:
+    """config.json of an older run, in today's fields: a run recorded before `data.seed`
+    existed collected its data with the master seed. `stages.prepare_run_dir` and
+    `wmjax.load_run` both read a recorded config through this."""
+    data = copy.deepcopy(data)
+    if "seed" in data and isinstance(data.get("data"), dict):
+        data["data"].setdefault("seed", data["seed"])
+    return data

@@ -1,5 +1,6 @@
 """Atari on the host (SPEC §1): ALE v5 games through gymnasium + ale-py, the 6-action map and the
-random data policy.
+random data policy. Any game ale-py ships plays (`wmjax.config.atari_games`), by its snake_case
+ROM id (`montezuma_revenge`: the C++ vector env takes the ROM id, gymnasium `ALE/<Name>-v5`).
 
 Every game uses the full action set restricted to its first six actions (NOOP, FIRE, UP, RIGHT,
 LEFT, DOWN), frameskip 4, no sticky actions, 64x64x3 uint8 RGB, rewards clipped to their sign
@@ -20,34 +21,15 @@ from typing import NamedTuple
 import gymnasium as gym
 import numpy as np
 
-from wmjax.config import ALL_GAMES, ConfigError, EnvConfig
+from wmjax.config import EnvConfig, ale_env_id, check_game
 
 ACTION_MEANINGS: tuple[str, ...] = ("NOOP", "FIRE", "UP", "RIGHT", "LEFT", "DOWN")
 
-# snake_case ROM name -> ALE v5 id (gymnasium registration by ale-py).
-GAME_IDS: dict[str, str] = {
-    "riverraid": "ALE/Riverraid-v5",
-    "tutankham": "ALE/Tutankham-v5",
-    "crazy_climber": "ALE/CrazyClimber-v5",
-    "road_runner": "ALE/RoadRunner-v5",
-    "up_n_down": "ALE/UpNDown-v5",
-    "jamesbond": "ALE/Jamesbond-v5",
-    "pong": "ALE/Pong-v5",
-    "breakout": "ALE/Breakout-v5",
-    "space_invaders": "ALE/SpaceInvaders-v5",
-    "seaquest": "ALE/Seaquest-v5",
-    "ms_pacman": "ALE/MsPacman-v5",
-    "beam_rider": "ALE/BeamRider-v5",
-    "qbert": "ALE/Qbert-v5",
-}
-assert set(GAME_IDS) == set(ALL_GAMES)
 
-
-def check_game(game: str) -> str:
-    """Return `game` if it is a known game, else raise a one-line ConfigError."""
-    if game not in GAME_IDS:
-        raise ConfigError(f"game={game!r} is invalid: allowed {', '.join(GAME_IDS)}")
-    return game
+def game_id(game: str) -> str:
+    """The gymnasium ALE v5 id of the snake_case ROM id `game` (a one-line ConfigError for a
+    game ale-py does not ship)."""
+    return ale_env_id(check_game(game))
 
 
 def clip_reward(raw_reward: np.ndarray) -> np.ndarray:
@@ -189,7 +171,7 @@ def make_gym_env(game: str, env_config: EnvConfig = EnvConfig(), **kwargs) -> gy
 
     gym.register_envs(ale_py)
     env = gym.make(
-        GAME_IDS[check_game(game)],
+        game_id(game),
         frameskip=env_config.frameskip,
         repeat_action_probability=env_config.repeat_action_probability,
         full_action_space=True,

@@ -19,13 +19,13 @@ def _replace(config, **changes):
 def preset(name: str) -> ExperimentConfig:
     """The complete config of preset `name` (smoke | cpu | paper) of the main experiment."""
     if name == "paper":
-        return ExperimentConfig(preset="paper", out="runs/paper", data_dir="data/paper")
+        return ExperimentConfig(preset="paper", out="runs/paper/seed{seed}", data_dir="data/paper")
     if name == "cpu":
         base = ExperimentConfig()
         return _replace(
             base,
             preset="cpu",
-            out="runs/cpu",
+            out="runs/cpu/seed{seed}",
             data_dir="data/cpu",
             replications=3,
             data=_replace(
@@ -53,7 +53,7 @@ def preset(name: str) -> ExperimentConfig:
         return _replace(
             base,
             preset="smoke",
-            out="runs/smoke",
+            out="runs/smoke/seed{seed}",
             data_dir="data/smoke",
             replications=2,
             data=_replace(

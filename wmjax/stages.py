@@ -17,32 +17,35 @@ from typing import Any
 
 import numpy as np
 
-from wmjax.config import ConfigError, ExperimentConfig
+from wmjax.config import ConfigError, ExperimentConfig, upgrade_recorded
 from wmjax.continual import LoopPrograms, build_loop_programs, run_continual
-from wmjax.data import FrameIndex, collect, is_complete, load_split
+from wmjax.continual.results import METRICS_CSV, metrics_csv_text, metrics_rows
+from wmjax.data import DatasetError, FrameIndex, OtherSettings, collect, is_complete, load_split
 from wmjax.guards import check_stop, exclusive
-from wmjax.io import write_json_atomic
+from wmjax.io import write_json_atomic, write_text_atomic
 from wmjax.latents import Latents, from_rollouts, has_latents, load_latents, save_latents
 from wmjax.progress import progress_iter
-from wmjax.report import build_metrics, write_report
+from wmjax.report import build_metrics, summary_table, write_report
 from wmjax.rng import RunStream, run_rng
+from wmjax.tracking import Tracker, open_tracker, summary_scalars
 from wmjax.train_vae import VAEPrograms, encode_dataset, make_vae_programs, train_vae
 
 Log = Callable[[str], None]
 Figures = list[tuple[str, str]]
 
-LOCATION_FIELDS = ("out", "data_dir")
-"""Where a run lives may change (a moved folder); everything else must match to resume."""
+LOCATION_FIELDS = ("out", "data_dir", "figures.format", "progress", "track")
+"""Fields a resumed run may change: where a run lives (a moved folder) and how it presents and
+logs its results; everything else must match to resume."""
 
 
 def prepare_run_dir(config: ExperimentConfig) -> Path:
     """Create the run directory with its resolved config, or check that an existing one was
     made with the same config (resuming under another config is refused)."""
-    out = Path(config.out).absolute()
+    out = Path(config.run_dir).absolute()
     path = out / "config.json"
     wanted = json.loads(json.dumps(config.to_dict()))
     if path.exists():
-        recorded = json.loads(path.read_text())
+        recorded = upgrade_recorded(json.loads(path.read_text()))
         changed = [f for f in _changed_fields(recorded, wanted) if f not in LOCATION_FIELDS]
         if changed:
             raise ConfigError(
@@ -58,9 +61,11 @@ def prepare_run_dir(config: ExperimentConfig) -> Path:
 def _changed_fields(a: dict, b: dict, prefix: str = "") -> list[str]:
     changed = []
     for key in sorted(set(a) | set(b)):
-        if isinstance(a.get(key), dict) and isinstance(b.get(key), dict):
-            changed += _changed_fields(a[key], b[key], f"{prefix}{key}.")
-        elif a.get(key) != b.get(key):
+        x, y = a.get(key), b.get(key)
+        if isinstance(x, dict | None) and isinstance(y, dict | None) and (x or y) is not None:
+            # a section (or one side lacks it, as in a run recorded before it existed)
+            changed += _changed_fields(x or {}, y or {}, f"{prefix}{key}.")
+        elif x != y:
             changed.append(prefix + key)
     return changed
 
@@ -68,32 +73,55 @@ def _changed_fields(a: dict, b: dict, prefix: str = "") -> list[str]:
 # ---- stages ----------------------------------------------------------------------------------
 
 
-def collect_stage(config: ExperimentConfig, log: Log = print) -> None:
-    """Collect every game V and M need, skipping games whose dataset is complete."""
+RUN_DATA_FLAGS = {
+    "seed": "--data.seed",
+    "n_rollouts": "--data.rollouts-per-game",
+    "min_len": "--data.min-len",
+    "max_len": "--data.max-len",
+    "repeat_prob": "--data.repeat-prob",
+    "rollouts_per_shard": "--data.rollouts-per-shard",
+    "train_fraction": "--data.train-fraction",
+    "frameskip": "--env.frameskip",
+    "repeat_action_probability": "--env.repeat-action-probability",
+}
+"""The run's flag of each dataset setting (named where a dataset directory holds others)."""
+
+
+def collect_stage(config: ExperimentConfig, log: Log = print, *, progress: bool = True) -> None:
+    """Collect every game V and M need with the dataset's own seed (`data.seed`: every master
+    seed shares one dataset), skipping games whose dataset is complete."""
     data = config.data
     for game in dict.fromkeys(config.vae_games + config.tasks):
         expected = dict(
             n_rollouts=data.rollouts_per_game,
-            seed=config.seed,
+            seed=data.seed,
             min_len=data.min_len,
             max_len=data.max_len,
+            repeat_prob=data.repeat_prob,
+            train_fraction=data.train_fraction,
+            frameskip=config.env.frameskip,
+            repeat_action_probability=config.env.repeat_action_probability,
         )
         if is_complete(config.data_dir, game, **expected):
             log(f"[collect] {game}: complete in {config.data_dir}, skipped")
             continue
-        collect(
-            game,
-            data.rollouts_per_game,
-            config.data_dir,
-            seed=config.seed,
-            min_len=data.min_len,
-            max_len=data.max_len,
-            repeat_prob=data.repeat_prob,
-            rollouts_per_shard=data.rollouts_per_shard,
-            train_fraction=data.train_fraction,
-            n_envs=data.n_envs,
-            env_config=config.env,
-        )
+        try:
+            collect(
+                game,
+                data.rollouts_per_game,
+                config.data_dir,
+                seed=data.seed,
+                min_len=data.min_len,
+                max_len=data.max_len,
+                repeat_prob=data.repeat_prob,
+                rollouts_per_shard=data.rollouts_per_shard,
+                train_fraction=data.train_fraction,
+                n_envs=data.n_envs,
+                env_config=config.env,
+                progress=progress,
+            )
+        except OtherSettings as error:
+            raise DatasetError(error.message("--data-dir", RUN_DATA_FLAGS)) from None
 
 
 def vae_stage(
@@ -103,9 +131,10 @@ def vae_stage(
     log: Log = print,
     *,
     progress: bool = True,
+    tracker: Tracker | None = None,
 ) -> Any:
     """Train V on every V game's training frames, fully interleaved (resumes; returns at once
-    when already trained). Returns V's best parameters."""
+    when already trained), its losses of every epoch to `tracker`. Returns V's best parameters."""
     train_index = FrameIndex([load_split(config.data_dir, g, "train") for g in config.vae_games])
     test_index = FrameIndex([load_split(config.data_dir, g, "test") for g in config.vae_games])
     rng = run_rng(config.seed, RunStream.VAE_TEST_FRAMES)
@@ -122,6 +151,7 @@ def vae_stage(
         seed=config.seed,
         progress=progress,
         programs=vae,
+        tracker=tracker,
     )
     log(
         f"[V] best test loss {result.best_test_loss:.2f} at epoch {result.best_epoch} of {result.epochs}"
@@ -176,8 +206,11 @@ def continual_stage(
     log: Log = print,
     *,
     progress: bool = True,
+    tracker: Tracker | None = None,
 ) -> dict:
-    """The continual loop over every member (resumable), then `metrics.json`; returns it."""
+    """The continual loop over every member (resumable), then `metrics.json` and its tidy table
+    `metrics.csv` (`wmjax.continual.results.metrics_rows`); returns the metrics. A `tracker`
+    gets M's and C's curves as they train and the percent-loss summary at the end."""
     replications = run_continual(
         programs,
         load_task_latents(out, config.tasks, "train"),
@@ -186,10 +219,39 @@ def continual_stage(
         vae_params=vae_params,
         progress=progress,
         log=log,
+        tracker=tracker,
     )
     metrics = build_metrics(config.tasks, replications)
     write_json_atomic(out / "metrics.json", metrics)
+    rows = metrics_rows(config.tasks, metrics["replications"])
+    write_text_atomic(out / METRICS_CSV, metrics_csv_text(rows))
+    if tracker is not None:
+        summary = metrics["summary"]
+        tracker.scalars(summary_scalars(summary, config.tasks), 0, axis="summary/step")
+        tracker.text(
+            "summary/percent_loss", summary_table(summary["percent_loss"], config.tasks), 0
+        )
+        tracker.flush()
     return metrics
+
+
+def track_figures(tracker: Tracker, out: Path, figures: Figures) -> None:
+    """The run's PNG figures as images (`figures/<name>`) and the GIFs of simulated rollouts
+    (`figures/gifs/m.X.<task>.gif`) as animated images `rehearsal/simulated_rollouts/<task>` at
+    step X (the iteration)."""
+    for _, relative in figures:
+        path = out / relative
+        if path.suffix == ".png" and path.exists():
+            tracker.image(f"figures/{path.stem}", path, 0, axis="figures/step")
+    gifs = []
+    for path in (out / "figures" / "gifs").glob("m.*.gif"):
+        _, iteration, task = path.name.removesuffix(".gif").split(".", 2)
+        gifs.append((int(iteration), task, path))
+    for iteration, task, path in sorted(gifs):
+        tracker.image(
+            f"rehearsal/simulated_rollouts/{task}", path, iteration, axis="rehearsal/iteration"
+        )
+    tracker.flush()
 
 
 # ---- an experiment, end to end -------------------------------------------------------------
@@ -207,6 +269,7 @@ class FinishedRun:
     programs: LoopPrograms
     log: Log
     timings: dict[str, float]
+    tracker: Tracker | None = None  # the run's TensorBoard / W&B writer (`wmjax.tracking`)
 
     def timed(self, name: str, fn: Callable[[], Any]) -> Any:
         """`fn()`, its wall time recorded as stage `name` in timings.json; the end of a stage
@@ -229,19 +292,31 @@ def run_experiment(
     `analyze` (the experiment's figures and analysis: (caption, relative path) figures), and
     the report, holding the run directory's lock throughout (a second process is refused).
     Returns the metrics."""
-    with exclusive(config.out, what="a run"):
-        return _run_stages(config, analyze, log=log, progress=progress)
+    with exclusive(config.run_dir, what="a run"):
+        out = prepare_run_dir(config)
+        with open_tracker(out, track=config.track, run_config=config.to_dict()) as tracker:
+            return _run_stages(
+                config, analyze, out, tracker, log=log, progress=progress and config.progress
+            )
 
 
 def _run_stages(
-    config: ExperimentConfig, analyze: Callable[[FinishedRun], Figures], *, log: Log, progress: bool
+    config: ExperimentConfig,
+    analyze: Callable[[FinishedRun], Figures],
+    out: Path,
+    tracker: Tracker,
+    *,
+    log: Log,
+    progress: bool,
 ) -> dict:
     started = time.perf_counter()
-    out = prepare_run_dir(config)
     vae = make_vae_programs(config.vae)
-    run = FinishedRun(config, out, {}, vae, None, build_loop_programs(config, vae=vae), log, {})
-    run.timed("collect", lambda: collect_stage(config, log))
-    run.vae_params = run.timed("vae", lambda: vae_stage(config, out, vae, log, progress=progress))
+    programs = build_loop_programs(config, vae=vae)
+    run = FinishedRun(config, out, {}, vae, None, programs, log, {}, tracker=tracker)
+    run.timed("collect", lambda: collect_stage(config, log, progress=progress))
+    run.vae_params = run.timed(
+        "vae", lambda: vae_stage(config, out, vae, log, progress=progress, tracker=tracker)
+    )
     run.timed(
         "encode",
         lambda: encode_stage(
@@ -250,9 +325,12 @@ def _run_stages(
     )
     run.metrics = run.timed(
         "continual",
-        lambda: continual_stage(config, out, run.programs, run.vae_params, log, progress=progress),
+        lambda: continual_stage(
+            config, out, run.programs, run.vae_params, log, progress=progress, tracker=tracker
+        ),
     )
     figures = analyze(run)
+    track_figures(tracker, out, figures)
     write_json_atomic(out / "metrics.json", run.metrics)
     run.timings["total"] = time.perf_counter() - started
     write_json_atomic(out / "timings.json", run.timings)

@@ -27,6 +27,7 @@ from wmjax.guards import Diverged, all_finite, check_stop
 from wmjax.losses import make_vae_loss
 from wmjax.models.vae import IMAGE_SHAPE, VAE, init_vae_params, to_unit_float
 from wmjax.progress import progress_bar, progress_write
+from wmjax.tracking import Tracker, vae_epoch_scalars
 
 CHECKPOINT_SUBDIR = "vae"
 _PROGRESS_EVERY = 20  # steps between progress-bar updates (each one waits for the device)
@@ -249,6 +250,7 @@ def train_vae(
     seed: int = 0,
     progress: bool = True,
     programs: VAEPrograms | None = None,
+    tracker: Tracker | None = None,
 ) -> VAETrainResult:
     """Train V on `frames_source` (all tasks' training frames, sampled uniformly: fully
     interleaved) with early stopping on the loss over a fixed subset of `test_frames`.
@@ -262,7 +264,8 @@ def train_vae(
     `workdir/vae/<epoch>` after every epoch, and a call with the same `workdir` resumes from
     the last one (an already finished run returns at once). Batch indices depend only on
     (seed, epoch), so a resumed run sees the batches an uninterrupted run would. `programs`
-    (default: built here) come from `make_vae_programs(cfg)`.
+    (default: built here) come from `make_vae_programs(cfg)`. A `tracker` gets each epoch's
+    losses (`wmjax.tracking`), flushed before the epoch's checkpoint.
     """
     programs = make_vae_programs(cfg) if programs is None else programs
     model, optimizer = programs.model, programs.optimizer
@@ -360,6 +363,9 @@ def train_vae(
                 f"{images_per_s:.0f} images/s"
                 + (" *" if improved else f" ({record['epochs_without_improvement']} w/o gain)")
             )
+        if tracker is not None:
+            tracker.scalars(vae_epoch_scalars(record["history"][-1]), epoch, axis="V/epoch")
+            tracker.flush()
         save_checkpoint(
             checkpoint_dir,
             epoch,

@@ -21,7 +21,7 @@ import numpy as np
 from wmjax.agent_data import collect_agent_latents
 from wmjax.continual.core import GroupState, LoopPrograms, member_slice, pseudo_samples, set_member
 from wmjax.continual.plan import MemberPlan
-from wmjax.continual.results import REWARDS_LOG
+from wmjax.continual.results import REWARDS_LOG, read_rewards
 from wmjax.controller import train_controller
 from wmjax.guards import Diverged
 from wmjax.io import append_jsonl
@@ -29,6 +29,7 @@ from wmjax.latents import Latents
 from wmjax.metrics import median_reward_windows
 from wmjax.rng import ExposureStream, exposure_seed
 from wmjax.schedule import Member
+from wmjax.tracking import Tracker, controller_episode_scalars, controller_window_scalars
 from wmjax.train_vae import encode_dataset
 
 
@@ -43,9 +44,11 @@ def train_controllers(
     n_exposures: Callable[[Member], int],
     log: Callable[[str], None],
     progress: bool,
+    tracker: Tracker | None = None,
 ) -> GroupState:
     """C's phase for every member whose exposure ends with this epoch (module docstring);
-    appends each exposure's episodes and reward windows to `out/rewards.jsonl`."""
+    appends each exposure's episodes and reward windows to `out/rewards.jsonl` (and writes them
+    to `tracker`, which the shell flushes before the epoch's checkpoint)."""
     config, controller = programs.config, state.controller
     for i, (member, plan) in enumerate(zip(members, plans, strict=True)):
         if not plan.ends_exposure:
@@ -79,6 +82,8 @@ def train_controllers(
         controller = set_member(controller, i, c_state)
         entry = reward_entry(programs, member, plan, episodes)
         append_jsonl(out / REWARDS_LOG, entry)
+        if tracker is not None:
+            track_exposure(tracker, entry, out, config.a2c.frames_per_exposure)
         medians = np.asarray(entry["median_raw_score"], float)
         shown = f"{np.nanmedian(medians):.0f}" if np.isfinite(medians).any() else "n/a"
         log(
@@ -104,6 +109,27 @@ def reward_entry(programs: LoopPrograms, member: Member, plan: MemberPlan, episo
         "n_episodes": windows.n_episodes.tolist(),
         "episodes": episodes.to_dict(),
     }
+
+
+def episodes_before(rewards: dict[tuple[int, str, int], dict], entry: dict) -> int:
+    """How many episodes the member of `entry` finished in its exposures before entry's, from
+    `rewards` (`read_rewards`): the number of its first episode over the run."""
+    return sum(
+        len(earlier["episodes"]["frame"])
+        for (replication, condition, exposure), earlier in rewards.items()
+        if (replication, condition) == (entry["replication"], entry["condition"])
+        and exposure < entry["exposure"]
+    )
+
+
+def track_exposure(tracker: Tracker, entry: dict, out: Path, frames_per_exposure: int) -> None:
+    """C's reward windows (at C's frame in the run) and episodes (numbered over the member's
+    run, counting its earlier exposures' episodes in `out/rewards.jsonl`) of one exposure."""
+    for step, values in controller_window_scalars(entry, frames_per_exposure):
+        tracker.scalars(values, step, axis="C/frame")
+    first_episode = episodes_before(read_rewards(out), entry)
+    for step, values in controller_episode_scalars(entry, first_episode):
+        tracker.scalars(values, step, axis="C/episode")
 
 
 class RealData:

@@ -1,8 +1,12 @@
 """The continual loop's results, read back from its run directory: M's per-epoch records
-(`log.jsonl`) and C's per-exposure records (`rewards.jsonl`), as per-replication curves."""
+(`log.jsonl`) and C's per-exposure records (`rewards.jsonl`), as per-replication curves, and
+those curves as one tidy table (`metrics.csv`: one row per replication, condition, epoch and
+task, so `pandas.read_csv` gives the curves directly)."""
 
 from __future__ import annotations
 
+import csv
+import io
 import os
 from collections.abc import Sequence
 from pathlib import Path
@@ -14,6 +18,23 @@ from wmjax.schedule import CONDITIONS, Exposure, schedules_for
 
 EPOCH_LOG = "log.jsonl"
 REWARDS_LOG = "rewards.jsonl"
+METRICS_CSV = "metrics.csv"
+METRICS_CSV_COLUMNS = (
+    "replication",
+    "condition",
+    "epoch",
+    "task",
+    "test_loss",
+    "test_gmm",
+    "test_reward",
+    "test_done",
+    "trained_task",
+    "exposure",
+    "trained",
+)
+"""metrics.csv's columns: M's test loss (and its GMM, reward and done terms) on `task` after
+`epoch` (from 0) of the run, while it trained on `trained_task` in exposure `exposure` (from 0);
+`trained` is False for the epochs early stopping skipped."""
 
 
 def _keyed(path: Path, fields: Sequence[str]) -> dict[tuple, dict]:
@@ -80,3 +101,48 @@ def collect_results(
                 ]
         replications.append(result)
     return replications
+
+
+def metrics_rows(tasks: Sequence[str], replications: Sequence[dict]) -> list[dict]:
+    """metrics.csv's rows (`METRICS_CSV_COLUMNS`) from the per-replication results
+    (`collect_results`, metrics.json's `replications`), ordered by replication, condition (as
+    in CONDITIONS), epoch and task (as in the config)."""
+    rows = []
+    for r, replication in enumerate(replications):
+        positions = [
+            (exposure, entry["task"])
+            for exposure, entry in enumerate(replication["schedule"])
+            for _ in range(entry["epochs"])
+        ]
+        for condition in CONDITIONS:
+            curve = replication["test_loss"][condition]
+            terms, trained = replication["test_terms"][condition], replication["trained"][condition]
+            for epoch, ((exposure, trained_task), losses) in enumerate(
+                zip(positions, curve, strict=True)
+            ):
+                for j, task in enumerate(tasks):
+                    rows.append(
+                        {
+                            "replication": r,
+                            "condition": condition,
+                            "epoch": epoch,
+                            "task": task,
+                            "test_loss": losses[j],
+                            "test_gmm": terms[epoch]["gmm"][j],
+                            "test_reward": terms[epoch]["reward"][j],
+                            "test_done": terms[epoch]["done"][j],
+                            "trained_task": trained_task,
+                            "exposure": exposure,
+                            "trained": trained[epoch],
+                        }
+                    )
+    return rows
+
+
+def metrics_csv_text(rows: Sequence[dict]) -> str:
+    """`rows` as CSV with a header of METRICS_CSV_COLUMNS (floats written exactly, by repr)."""
+    buffer = io.StringIO()
+    writer = csv.DictWriter(buffer, METRICS_CSV_COLUMNS, lineterminator="\n")
+    writer.writeheader()
+    writer.writerows(rows)
+    return buffer.getvalue()

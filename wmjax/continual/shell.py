@@ -12,10 +12,11 @@ global epochs in groups (`wmjax.schedule.member_groups`). Per global epoch and g
 2. `train_and_score`: one compiled call trains every active member's epoch and scores every
    member on every task's fixed test segments (`score` alone when early stopping left no
    member to train);
-3. append the epoch's record to `log.jsonl`;
+3. append the epoch's record to `log.jsonl` (and write it to the run's tracker);
 4. with the controller enabled, C's phase for members whose exposure ends
    (`wmjax.continual.phases`);
-5. checkpoint the group (M and C states, M*/C* snapshots, early stopping, epoch index).
+5. flush the tracker, then checkpoint the group (M and C states, M*/C* snapshots, early
+   stopping, epoch index): every checkpointed epoch's points are on disk (`wmjax.tracking`).
 
 Every random draw derives from (seed, replication, exposure, epoch, step, stream), so a resumed
 run repeats exactly what the killed one would have done; a kill during C's phase resumes from
@@ -57,6 +58,7 @@ from wmjax.io import append_jsonl, repair_jsonl
 from wmjax.latents import Latents
 from wmjax.progress import progress_bar
 from wmjax.schedule import Exposure, Member, member_groups, schedules_for
+from wmjax.tracking import Tracker, mdn_epoch_scalars
 
 
 @dataclass(frozen=True, eq=False)
@@ -71,6 +73,7 @@ class Loop:
     vae_params: Any
     log: Callable[[str], None]
     progress: bool
+    tracker: Tracker | None = None  # TensorBoard / W&B (`wmjax.tracking`)
 
     @property
     def config(self) -> ExperimentConfig:
@@ -90,11 +93,13 @@ def run_continual(
     vae_params: Any = None,
     progress: bool = True,
     log: Callable[[str], None] = print,
+    tracker: Tracker | None = None,
 ) -> list[dict]:
     """Run every member group of `programs.config` through the whole schedule in `out_dir`
     (resuming each from its last checkpoint) and return the per-replication results
     (`wmjax.continual.results.collect_results`). `vae_params` (V's trained parameters) are
-    needed when the controller is enabled: C acts on V's encoding of the real frames."""
+    needed when the controller is enabled: C acts on V's encoding of the real frames. A
+    `tracker` gets M's losses of every epoch and C's rewards of every exposure."""
     config = programs.config
     if config.a2c.enabled and vae_params is None:
         raise ValueError("a2c.enabled needs vae_params: C acts on V's latents of real frames")
@@ -118,6 +123,7 @@ def run_continual(
         vae_params=vae_params,
         log=log,
         progress=progress,
+        tracker=tracker,
     )
     groups = member_groups(config)
     for index, members in enumerate(groups):
@@ -154,6 +160,8 @@ def run_group(loop: Loop, group_index: int, members: Sequence[Member], *, n_grou
             state, record = _train_and_score(loop, group_index, epoch, members, plans, state, pools)
             _check_divergence(loop, members, epoch, state, record)
             append_jsonl(loop.out / EPOCH_LOG, record)
+            if loop.tracker is not None:
+                loop.tracker.scalars(mdn_epoch_scalars(record, config.tasks), epoch, axis="M/epoch")
             if programs.controller is not None:
                 state = train_controllers(
                     programs,
@@ -165,7 +173,10 @@ def run_group(loop: Loop, group_index: int, members: Sequence[Member], *, n_grou
                     n_exposures=lambda m: len(loop.schedules[m.replication]),
                     log=loop.log,
                     progress=loop.progress,
+                    tracker=loop.tracker,
                 )
+            if loop.tracker is not None:
+                loop.tracker.flush()  # before the checkpoint: a resumed run skips these points
             save_checkpoint(
                 ckpt_dir,
                 epoch + 1,

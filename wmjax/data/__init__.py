@@ -3,7 +3,13 @@ shards, manifest, checks, lazy memory-mapped loading), `sampling` (segment and f
 index, on top of `store`) and `collection` (collection with the random policy, writing through
 `store`). The names other modules use are re-exported here."""
 
-from wmjax.data.collection import CollectSettings, attempt_actions, collect
+from wmjax.data.collection import (
+    COLLECT_FLAGS,
+    CollectSettings,
+    OtherSettings,
+    attempt_actions,
+    collect,
+)
 from wmjax.data.sampling import FrameIndex, all_segment_starts, gather_windows, sample_segments
 from wmjax.data.store import (
     ARRAY_FILES,
@@ -20,8 +26,10 @@ from wmjax.data.store import (
 
 __all__ = [
     "ARRAY_FILES",
+    "COLLECT_FLAGS",
     "FORMAT_VERSION",
     "MANIFEST",
+    "OtherSettings",
     "SHARD_META",
     "CollectSettings",
     "DatasetError",

@@ -15,13 +15,14 @@ import os
 import shutil
 import time
 import zlib
+from collections.abc import Mapping
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from wmjax.config import EnvConfig
+from wmjax.config import EnvConfig, check_game
 from wmjax.data.store import (
     FORMAT_VERSION,
     MANIFEST,
@@ -32,7 +33,7 @@ from wmjax.data.store import (
     _write_manifest,
     _write_shard,
 )
-from wmjax.envs import VectorAtari, check_game, random_policy_actions
+from wmjax.envs import VectorAtari, random_policy_actions
 from wmjax.guards import check_stop, exclusive
 from wmjax.progress import progress_bar
 
@@ -62,6 +63,40 @@ class CollectSettings:
 
     def as_dict(self) -> dict:
         return dict(self.__dict__)
+
+
+COLLECT_FLAGS = {
+    "seed": "--seed",
+    "n_rollouts": "--rollouts",
+    "min_len": "--min-len",
+    "max_len": "--max-len",
+    "rollouts_per_shard": "--rollouts-per-shard",
+}
+"""The collector CLI's (`python -m wmjax.collect`) flag of each setting it lets a user set."""
+
+
+class OtherSettings(DatasetError):
+    """A game's dataset folder holds rollouts collected with other settings than requested. Its
+    message names the collector CLI's flags; `message` words it for another command's flags."""
+
+    def __init__(self, path: Path, game_dir: Path, differences: dict[str, tuple]) -> None:
+        self.path, self.game_dir, self.differences = path, game_dir, differences
+        super().__init__(self.message("--out", COLLECT_FLAGS))
+
+    def message(self, directory_flag: str, setting_flags: Mapping[str, str]) -> str:
+        """One line: what differs (recorded there, asked), and the command's ways out: another
+        dataset directory (`directory_flag`), the recorded settings (`setting_flags` names the
+        flag of each setting), or deleting the folder."""
+        differs = ", ".join(
+            f"{k} {old!r} (asked {new!r})" for k, (old, new) in self.differences.items()
+        )
+        recorded = " ".join(
+            f"{setting_flags.get(k, k)} {old}" for k, (old, _) in self.differences.items()
+        )
+        return (
+            f"{self.path} was collected with other settings: {differs}; use another "
+            f"{directory_flag}, or the recorded settings ({recorded}), or delete {self.game_dir}"
+        )
 
 
 def attempt_actions(settings: CollectSettings, attempt: int) -> np.ndarray:
@@ -304,8 +339,5 @@ def _refuse_other_settings(game_dir: Path, settings: CollectSettings) -> None:
                 for k, v in settings.as_dict().items()
                 if recorded and recorded.get(k) != v
             }
-            raise DatasetError(
-                f"{path} was collected with other settings {diff} (recorded, requested); "
-                f"use another --out or delete {game_dir}"
-            )
+            raise OtherSettings(path, game_dir, diff)
         return
