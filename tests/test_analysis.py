@@ -314,10 +314,8 @@ def _assert_png(path):
 
 def test_label_heatmap_writes_a_png(tmp_path):
     proportions = np.array([[1.0, 0.0, 0.0], [0.6, 0.398, 0.002]])
-    path = plots_supp.label_heatmap(
-        proportions, GAMES, tmp_path / "heatmap.png", trained_tasks=GAMES[1:]
-    )
-    _assert_png(path)
+    plots_supp.label_heatmap(proportions, GAMES, tmp_path / "heatmap.png", trained_tasks=GAMES[1:])
+    _assert_png(tmp_path / "heatmap.png")
 
 
 def test_umap_figure_writes_a_png(tmp_path):
@@ -325,28 +323,28 @@ def test_umap_figure_writes_a_png(tmp_path):
     test = rng.normal(size=(30, 2))
     labels = np.repeat(np.arange(3), 10)
     pseudo = [rng.normal(size=(5, 2)), rng.normal(size=(4, 2)), rng.normal(size=(6, 2))]
-    path = plots_supp.umap_figure(test, labels, GAMES, pseudo, tmp_path / "umap.png")
-    _assert_png(path)
+    plots_supp.umap_figure(test, labels, GAMES, pseudo, tmp_path / "umap.png")
+    _assert_png(tmp_path / "umap.png")
     pseudo_labels = [rng.integers(0, 3, size=len(p)) for p in pseudo]
-    path = plots_supp.umap_figure(
+    plots_supp.umap_figure(
         test, labels, GAMES, pseudo, tmp_path / "umap_labelled.png", pseudo_labels=pseudo_labels
     )
-    _assert_png(path)
+    _assert_png(tmp_path / "umap_labelled.png")
 
 
 def test_loss_increase_scatter_writes_a_png(tmp_path):
     proportions = np.array([[np.nan] * 3, [1.0, 0.0, 0.0], [0.7, 0.3, 0.0]])
     table = analysis.loss_increase_table(LOSSES, proportions, [0, 1, 2])
     result = analysis.spearman(table["share"], table["loss_increase"])
-    path = plots_supp.loss_increase_scatter(table, result, GAMES, tmp_path / "scatter.png")
-    _assert_png(path)
+    plots_supp.loss_increase_scatter(table, result, GAMES, tmp_path / "scatter.png")
+    _assert_png(tmp_path / "scatter.png")
 
 
 def test_loss_after_each_task_writes_a_png(tmp_path):
     with_ = np.array([[1.0, 5.0, 6.0], [1.1, 2.0, 6.0], [1.2, 2.1, 3.0]])
     without = np.array([[1.0, 5.0, 6.0], [3.0, 2.0, 6.0], [4.0, 5.0, 3.0]])
-    path = plots_supp.loss_after_each_task(with_, without, GAMES, tmp_path / "after.png", [0, 1, 2])
-    _assert_png(path)
+    plots_supp.loss_after_each_task(with_, without, GAMES, [0, 1, 2], tmp_path / "after.png")
+    _assert_png(tmp_path / "after.png")
 
 
 def test_task_panels_writes_a_png(tmp_path):
@@ -354,5 +352,5 @@ def test_task_panels_writes_a_png(tmp_path):
     spans.append((2, 5, 7))  # an index also names a game
     rng = np.random.default_rng(0)
     with_, without = rng.random((7, 3)), rng.random((7, 3))
-    path = plots_supp.task_panels(with_, without, GAMES, spans, tmp_path / "panels.png", columns=2)
-    _assert_png(path)
+    plots_supp.task_panels(with_, without, GAMES, spans, tmp_path / "panels.png", columns=2)
+    _assert_png(tmp_path / "panels.png")

@@ -108,12 +108,11 @@ def test_metrics_have_the_integrated_loss_per_window_and_strict_json(tmp_path):
     strict = _strict(metrics)
     assert strict["summary"]["percent_loss"]["tutankham"]["with_rehearsal"]["mean"] is None
     # the plots read nulls as NaN
-    for path in (
-        plots.percent_bars(strict["summary"]["percent_loss"], TASKS, tmp_path / "bars.png"),
-        plots.decomposition_plot(
-            {"total": strict["summary"]["percent_loss"], **strict["summary"]["decompositions"]},
-            TASKS,
-            tmp_path / "decompositions.png",
-        ),
-    ):
-        assert path.stat().st_size > 1000
+    plots.percent_bars(strict["summary"]["percent_loss"], TASKS, tmp_path / "bars.png")
+    plots.decomposition_plot(
+        {"total": strict["summary"]["percent_loss"], **strict["summary"]["decompositions"]},
+        TASKS,
+        tmp_path / "decompositions.png",
+    )
+    for name in ("bars.png", "decompositions.png"):
+        assert (tmp_path / name).stat().st_size > 1000

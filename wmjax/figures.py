@@ -1,7 +1,10 @@
 """The figures of SPEC §7 for an experiment with both conditions and every task in each
 replication, read from the run directory (metrics, M's and C's parameters after each exposure)
 and the loop's programs: loss curves, percent-loss bars, decompositions, reward curves and
-bars, reconstruction grids and the GIFs of simulated rollouts."""
+bars, reconstruction grids and the GIFs of simulated rollouts. Every figure is written in
+`config.figures.format` (png | pdf) under `<run>/figures/` (the GIFs stay GIFs); each function
+returns the (caption, path relative to the run directory) of the files it wrote, which the
+report links."""
 
 from __future__ import annotations
 
@@ -12,6 +15,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
+from matplotlib.figure import Figure
 
 from wmjax import plots
 from wmjax.checkpoint import restore_or_move_aside
@@ -38,48 +42,54 @@ def _adder(out: Path, made: Figures) -> Callable[[str, Path], None]:
     return add
 
 
+def _saver(
+    config: ExperimentConfig, out: Path, made: Figures
+) -> Callable[[str, str, Figure], None]:
+    """`save(caption, stem, figure)`: save the figure as `figures/<stem>.<figures.format>` and
+    record it for the report."""
+
+    def save(caption: str, stem: str, figure: Figure) -> None:
+        made.append((caption, plots.save_run_figure(figure, out, stem, config.figures.format)))
+
+    return save
+
+
 def summary_figures(config: ExperimentConfig, out: Path, metrics: dict) -> Figures:
     """Loss curves per replication, percent-loss bars, decompositions, and C's reward curves
     and bars when the run has them."""
-    figures_dir = out / "figures"
     tasks = list(config.tasks)
     made: Figures = []
-    add = _adder(out, made)
+    save = _saver(config, out, made)
     for r, replication in enumerate(metrics["replications"]):
-        add(
+        save(
             f"Test loss of M per task, replication {r} (solid: with rehearsal, dashed: without; grey: the task trains)",
-            plots.loss_curves(replication, tasks, figures_dir / f"loss_curves_rep{r}.png"),
+            f"loss_curves_rep{r}",
+            plots.loss_curves(replication, tasks),
         )
-    add(
+    save(
         "Percent of total integrated test loss (mean ± SEM) and the paired difference with its 95% CI",
-        plots.percent_bars(
-            metrics["summary"]["percent_loss"], tasks, figures_dir / "percent_loss.png"
-        ),
+        "percent_loss",
+        plots.percent_bars(metrics["summary"]["percent_loss"], tasks),
     )
     windows = {"total": metrics["summary"]["percent_loss"], **metrics["summary"]["decompositions"]}
-    add(
+    save(
         "Supplement-2 decompositions: paired differences of percent loss per window",
-        plots.decomposition_plot(windows, tasks, figures_dir / "decompositions.png"),
+        "decompositions",
+        plots.decomposition_plot(windows, tasks),
     )
     if "percent_reward" in metrics["summary"]:
         for r, replication in enumerate(metrics["replications"]):
-            add(
+            save(
                 f"C's median episode score per {config.a2c.reward_window:,}-frame window, replication {r} (solid: with rehearsal and distillation, dashed: without; grey: the task's exposures)",
+                f"reward_curves_rep{r}",
                 plots.reward_curves(
-                    replication,
-                    tasks,
-                    figures_dir / f"reward_curves_rep{r}.png",
-                    frames_per_exposure=config.a2c.frames_per_exposure,
+                    replication, tasks, frames_per_exposure=config.a2c.frames_per_exposure
                 ),
             )
-        add(
+        save(
             "Percent of total integrated median score of C (mean ± SEM) and the paired difference with its 95% CI",
-            plots.percent_bars(
-                metrics["summary"]["percent_reward"],
-                tasks,
-                figures_dir / "percent_reward.png",
-                what="reward",
-            ),
+            "percent_reward",
+            plots.percent_bars(metrics["summary"]["percent_reward"], tasks, what="reward"),
         )
     return made
 
@@ -115,6 +125,7 @@ def model_figures(
     tasks = list(config.tasks)
     made: Figures = []
     add = _adder(out, made)
+    save = _saver(config, out, made)
     schedule = schedules_for(config)[0]
     params = exposure_params(out, programs, len(schedule), log)
     if params is None:
@@ -136,16 +147,15 @@ def model_figures(
             )
             grids[condition] = np.asarray(decoder(vae_params, jnp.asarray(predicted)))
         real_frames = np.asarray(load_split(config.data_dir, task, "test")[0].frames[1:take])
-        path = plots.reconstruction_grid(
-            grids["without_rehearsal"],
-            grids["with_rehearsal"],
-            real_frames,
-            figures_dir / f"reconstruction_{task}.png",
-            title=f"{task}: one-step predictions of M after each exposure",
-        )
-        add(
+        save(
             f"{task}: M's one-step predictions decoded by V after each exposure (left: without rehearsal, middle: with, right: real)",
-            path,
+            f"reconstruction_{task}",
+            plots.reconstruction_grid(
+                grids["without_rehearsal"],
+                grids["with_rehearsal"],
+                real_frames,
+                title=f"{task}: one-step predictions of M after each exposure",
+            ),
         )
     c_template = controller_template(programs)
     for exposure in range(1, len(schedule)):

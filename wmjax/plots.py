@@ -1,6 +1,13 @@
-"""Figures of the continual experiment (SPEC §7), as PNG files: test-loss curves, percent-loss
-bars with SEM, paired-difference CIs, and reconstruction grids. Every function takes plain data
-(the dicts of `metrics.json`, numpy frames) and a path; nothing here trains or evaluates.
+"""Figures of the continual experiment (SPEC §7): test-loss curves, percent-loss bars with SEM,
+paired-difference CIs, reconstruction grids and reward curves. Every function takes plain data
+(the dicts of `metrics.json`, numpy frames) and an optional path, and returns the matplotlib
+`Figure`; given a path it also saves it there, in the format of the path's extension (`.png`
+raster at 200 dpi, `.pdf` vector). Nothing here trains or evaluates.
+
+Figures are made outside pyplot (`new_figure`: a `Figure` with an Agg canvas), so importing this
+module never switches matplotlib's backend (a notebook keeps its inline backend and shows a
+returned figure), saving works headless, and no figure stays registered (open) after a run
+saves it: it is freed with its last reference.
 """
 
 from __future__ import annotations
@@ -9,14 +16,13 @@ import os
 from collections.abc import Sequence
 from pathlib import Path
 
-import matplotlib
+import matplotlib.colors as mcolors
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
 
-matplotlib.use("Agg")
-import matplotlib.colors as mcolors  # noqa: E402
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from wmjax.schedule import Exposure, exposure_spans  # noqa: E402
+from wmjax.schedule import Exposure, exposure_spans
 
 TASK_COLOURS = (
     "#1f77b4",
@@ -34,6 +40,12 @@ TASK_COLOURS = (
     "#843c39",
 )
 DPI = 200
+"""Resolution of raster figures (and of the rasterized layers of a PDF)."""
+
+_REPRODUCIBLE = {"pdf": {"CreationDate": None}, "svg": {"Date": None}}
+"""Metadata that would make two saves of the same figure differ, left out."""
+
+PathLike = str | os.PathLike
 
 
 def _num(x: float | None) -> float:
@@ -54,24 +66,59 @@ def _desaturate(colour: str, amount: float = 0.55) -> tuple:
     return tuple(rgb + (1.0 - rgb) * amount)
 
 
-def _save(fig, path: str | os.PathLike) -> Path:
+def new_figure(**kwargs) -> Figure:
+    """A `Figure(**kwargs)` with its own Agg canvas, outside pyplot: no backend is switched and
+    nothing global holds it."""
+    fig = Figure(**kwargs)
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def subplots(nrows: int = 1, ncols: int = 1, *, figsize: tuple[float, float], **kwargs):
+    """`pyplot.subplots` on a `new_figure`: (figure, axes)."""
+    fig = new_figure(figsize=figsize)
+    return fig, fig.subplots(nrows, ncols, **kwargs)
+
+
+def save_figure(fig: Figure, path: PathLike) -> Path:
+    """Save `fig` at `path` in the format of its extension (png, pdf, svg...), atomically: to
+    `<stem>.tmp<ext>` beside it, then renamed, so no half-written figure is ever at `path`."""
     path = Path(path)
+    fmt = path.suffix[1:].lower()
+    if not fmt:
+        raise ValueError(f"{path}: a figure path needs an extension (.png or .pdf)")
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.stem + ".tmp.png")
-    fig.savefig(tmp, dpi=DPI, bbox_inches="tight")
-    plt.close(fig)
-    os.replace(tmp, path)
+    tmp = path.with_name(f"{path.stem}.tmp{path.suffix}")
+    try:
+        fig.savefig(tmp, format=fmt, dpi=DPI, bbox_inches="tight", metadata=_REPRODUCIBLE.get(fmt))
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
     return path
+
+
+def save_run_figure(fig: Figure, out: PathLike, stem: str, fmt: str) -> str:
+    """Save `fig` as `<out>/figures/<stem>.<fmt>` (fmt: a run's `figures.format`, png | pdf);
+    returns that path relative to the run directory `out` (what report.md links)."""
+    path = save_figure(fig, Path(out) / "figures" / f"{stem}.{fmt}")
+    return str(path.relative_to(out))
+
+
+def _finish(fig: Figure, path: PathLike | None) -> Figure:
+    """`fig`, saved at `path` first when one is given."""
+    if path is not None:
+        save_figure(fig, path)
+    return fig
 
 
 def loss_curves(
     replication: dict,
     tasks: Sequence[str],
-    path: str | os.PathLike,
+    path: PathLike | None = None,
     *,
     key: str = "test_loss",
     ylabel: str = "test loss (mean per output unit)",
-) -> Path:
+) -> Figure:
     """One panel per task: its test curve over all epochs, solid = with rehearsal, dashed =
     without; each epoch's segment is coloured by the task in training; grey boxes mark the
     epochs where the panel's task trains on its own data."""
@@ -82,9 +129,7 @@ def loss_curves(
         c: np.asarray(replication[key][c], dtype=float)
         for c in ("with_rehearsal", "without_rehearsal")
     }
-    fig, axes = plt.subplots(
-        len(tasks), 1, figsize=(7.5, 2.2 * len(tasks)), sharex=True, squeeze=False
-    )
+    fig, axes = subplots(len(tasks), 1, figsize=(7.5, 2.2 * len(tasks)), sharex=True, squeeze=False)
     epochs = np.arange(1, curves["with_rehearsal"].shape[0] + 1)
     for j, (task, ax) in enumerate(zip(tasks, axes[:, 0], strict=True)):
         for trained, start, stop in spans:
@@ -99,10 +144,10 @@ def loss_curves(
         ax.set_ylabel(ylabel if j == len(tasks) // 2 else "")
         ax.grid(alpha=0.3)
     axes[-1, 0].set_xlabel("epoch")
-    handles = [plt.Line2D([], [], color=colours[t], label=f"training {t}") for t in tasks]
+    handles = [Line2D([], [], color=colours[t], label=f"training {t}") for t in tasks]
     handles += [
-        plt.Line2D([], [], color="k", linestyle="-", label="with rehearsal"),
-        plt.Line2D([], [], color="k", linestyle="--", label="without rehearsal"),
+        Line2D([], [], color="k", linestyle="-", label="with rehearsal"),
+        Line2D([], [], color="k", linestyle="--", label="without rehearsal"),
     ]
     fig.legend(
         handles=handles,
@@ -112,17 +157,17 @@ def loss_curves(
         bbox_to_anchor=(0.5, 1.02 + 0.02 * (len(tasks) > 3)),
     )
     fig.tight_layout(rect=(0, 0, 1, 0.95))
-    return _save(fig, path)
+    return _finish(fig, path)
 
 
 def percent_bars(
-    summary: dict, tasks: Sequence[str], path: str | os.PathLike, *, what: str = "loss"
-) -> Path:
+    summary: dict, tasks: Sequence[str], path: PathLike | None = None, *, what: str = "loss"
+) -> Figure:
     """Left: percent of total integrated `what` per task, with (saturated) and without
     (desaturated) rehearsal, SEM error bars. Right: paired difference (with - without) with its
     95% CI; a CI that excludes 0 is a significant difference."""
     colours = task_colours(tasks)
-    fig, (left, right) = plt.subplots(1, 2, figsize=(9, 3.2))
+    fig, (left, right) = subplots(1, 2, figsize=(9, 3.2))
     x = np.arange(len(tasks))
     width = 0.38
     for offset, condition, shade in (
@@ -159,17 +204,17 @@ def percent_bars(
     right.set_ylabel("paired difference (pp), 95% CI")
     right.set_title("with - without rehearsal", fontsize=9)
     fig.tight_layout()
-    return _save(fig, path)
+    return _finish(fig, path)
 
 
-def decomposition_plot(decompositions: dict, tasks: Sequence[str], path: str | os.PathLike) -> Path:
+def decomposition_plot(
+    decompositions: dict, tasks: Sequence[str], path: PathLike | None = None
+) -> Figure:
     """Supplement 2: paired differences (with - without, 95% CI) of percent loss integrated over
     each window: total, transfer, preservation, reconsolidation."""
     names = list(decompositions)
     colours = task_colours(tasks)
-    fig, axes = plt.subplots(
-        1, len(names), figsize=(3.0 * len(names), 3.0), sharey=True, squeeze=False
-    )
+    fig, axes = subplots(1, len(names), figsize=(3.0 * len(names), 3.0), sharey=True, squeeze=False)
     for ax, name in zip(axes[0], names, strict=True):
         for i, t in enumerate(tasks):
             d = decompositions[name][t]["paired_diff"]
@@ -189,17 +234,17 @@ def decomposition_plot(decompositions: dict, tasks: Sequence[str], path: str | o
         ax.set_xticks(range(len(tasks)), tasks, rotation=60, fontsize=7)
     axes[0, 0].set_ylabel("paired difference (pp), 95% CI")
     fig.tight_layout()
-    return _save(fig, path)
+    return _finish(fig, path)
 
 
 def reconstruction_grid(
     without: np.ndarray,
     with_: np.ndarray,
     real: np.ndarray,
-    path: str | os.PathLike,
+    path: PathLike | None = None,
     *,
     title: str = "",
-) -> Path:
+) -> Figure:
     """Rows = time steps; left block = M's one-step predictions decoded by V after each exposure
     without rehearsal, middle block = with, far right column = the real frames.
     without, with_: (E, T, 64, 64, 3) uint8; real: (T, 64, 64, 3) uint8."""
@@ -221,7 +266,7 @@ def reconstruction_grid(
         ],
         axis=1,
     )
-    fig, ax = plt.subplots(figsize=(image.shape[1] / 64 * 0.7, image.shape[0] / 64 * 0.7))
+    fig, ax = subplots(figsize=(image.shape[1] / 64 * 0.7, image.shape[0] / 64 * 0.7))
     ax.imshow(image, interpolation="nearest")
     ax.set_xticks(
         [32 + 64 * e for e in range(exposures)]
@@ -237,27 +282,25 @@ def reconstruction_grid(
     ax.set_ylabel("time step")
     if title:
         ax.set_title(title, fontsize=9)
-    return _save(fig, path)
+    return _finish(fig, path)
 
 
 def reward_curves(
     replication: dict,
     tasks: Sequence[str],
-    path: str | os.PathLike,
+    path: PathLike | None = None,
     *,
     frames_per_exposure: int,
     field: str = "median_raw_score",
     ylabel: str = "median episode score",
-) -> Path:
+) -> Figure:
     """C's reward over the run for one replication: one panel per task, the median reward of
     each window of its exposures at the window's position in the run's C frames (exposures
     side by side), solid line and filled markers = with rehearsal, dashed and open markers =
     without; grey boxes mark the task's exposures. Windows in which no episode ended are gaps."""
     colours = task_colours(tasks)
     n_exposures = len(replication["schedule"])
-    fig, axes = plt.subplots(
-        len(tasks), 1, figsize=(7.5, 2.2 * len(tasks)), sharex=True, squeeze=False
-    )
+    fig, axes = subplots(len(tasks), 1, figsize=(7.5, 2.2 * len(tasks)), sharex=True, squeeze=False)
     for task, ax in zip(tasks, axes[:, 0], strict=True):
         for exposure, entry in enumerate(replication["schedule"]):
             if entry["task"] == task:
@@ -292,10 +335,8 @@ def reward_curves(
     axes[-1, 0].set_xlabel(f"C frames over the run ({n_exposures} exposures)")
     axes[-1, 0].ticklabel_format(axis="x", style="sci", scilimits=(0, 3))
     handles = [
-        plt.Line2D(
-            [], [], color="k", linestyle="-", marker="o", label="with rehearsal (distillation)"
-        ),
-        plt.Line2D(
+        Line2D([], [], color="k", linestyle="-", marker="o", label="with rehearsal (distillation)"),
+        Line2D(
             [],
             [],
             color="k",
@@ -307,4 +348,4 @@ def reward_curves(
     ]
     fig.legend(handles=handles, loc="upper center", ncol=2, fontsize=8, bbox_to_anchor=(0.5, 1.02))
     fig.tight_layout(rect=(0, 0, 1, 0.96))
-    return _save(fig, path)
+    return _finish(fig, path)

@@ -1,26 +1,25 @@
-"""Figures of the supplementary experiments (SPEC §8), as PNG files: the heatmap of pseudo-sample
+"""Figures of the supplementary experiments (SPEC §8): the heatmap of pseudo-sample
 label proportions per iteration, the UMAP of V's latent space with each iteration's
 pseudo-samples, the share-vs-loss-increase scatter with its Spearman correlation, the loss after
 each task as percent change from the task's minimum (Exp 1), and the per-task loss panels of
-Exp 2. Every function takes numpy arrays or the dicts of `wmjax.analysis` and a path; nothing here
-trains or evaluates. Shapes as in `wmjax.analysis`.
+Exp 2. Every function takes numpy arrays or the dicts of `wmjax.analysis` and an optional path,
+and returns the matplotlib `Figure`, saved at the path (format from its extension) when given
+one, made outside pyplot as in `wmjax.plots`; nothing here trains or evaluates. Shapes as in
+`wmjax.analysis`.
 """
 
 from __future__ import annotations
 
 import math
-import os
 from collections.abc import Sequence
-from pathlib import Path
 
 import matplotlib
+import numpy as np
+from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from wmjax.analysis import percent_from_min  # noqa: E402
-from wmjax.plots import _save, task_colours  # noqa: E402
+from wmjax.analysis import percent_from_min
+from wmjax.plots import PathLike, _finish, new_figure, subplots, task_colours
 
 GREY = "0.82"
 
@@ -33,12 +32,12 @@ def _game_colours(games: Sequence[str]) -> list[str]:
 def label_heatmap(
     proportions: np.ndarray,
     games: Sequence[str],
-    path: str | os.PathLike,
+    path: PathLike | None = None,
     *,
     trained_tasks: Sequence[str] | None = None,
     iterations: Sequence[int] | None = None,
     threshold: float = 0.004,
-) -> Path:
+) -> Figure:
     """Rows = iterations, columns = KNN classes (games), cell colour = the share of that
     iteration's pseudo-samples labelled with the game; cells below `threshold` (or NaN) are left
     white. Shares are written in the cells when there are at most 13 columns.
@@ -55,9 +54,9 @@ def label_heatmap(
     if trained_tasks is not None:
         labels = [f"{label} ({t})" for label, t in zip(labels, trained_tasks, strict=True)]
     masked = np.ma.masked_where(~np.isfinite(proportions) | (proportions < threshold), proportions)
-    cmap = plt.get_cmap("viridis").with_extremes(bad="white")
+    cmap = matplotlib.colormaps["viridis"].with_extremes(bad="white")
 
-    fig, ax = plt.subplots(figsize=(max(4.0, 0.62 * columns + 2.5), max(2.0, 0.5 * rows + 1.4)))
+    fig, ax = subplots(figsize=(max(4.0, 0.62 * columns + 2.5), max(2.0, 0.5 * rows + 1.4)))
     image = ax.imshow(masked, cmap=cmap, vmin=0.0, vmax=1.0, aspect="auto")
     if columns <= 13:
         for r in range(rows):
@@ -80,7 +79,7 @@ def label_heatmap(
     fig.colorbar(image, ax=ax, label="share of pseudo-samples", fraction=0.04, pad=0.02)
     ax.set_title(f"white: share < {threshold:g}", fontsize=8, loc="right")
     fig.tight_layout()
-    return _save(fig, path)
+    return _finish(fig, path)
 
 
 def umap_figure(
@@ -88,11 +87,11 @@ def umap_figure(
     test_labels: np.ndarray,
     games: Sequence[str],
     pseudo_embeddings: Sequence[np.ndarray],
-    path: str | os.PathLike,
+    path: PathLike | None = None,
     *,
     pseudo_labels: Sequence[np.ndarray] | None = None,
     titles: Sequence[str] | None = None,
-) -> Path:
+) -> Figure:
     """Left: the UMAP of test latents, coloured by game. Right: one small panel per iteration,
     the test latents in light grey and that iteration's pseudo-samples on top, coloured by their
     KNN label when `pseudo_labels` is given, else black.
@@ -109,7 +108,7 @@ def umap_figure(
     small_columns = math.ceil(n_panels / 2)
     point = max(0.5, min(6.0, 3000.0 / max(len(test_embedding), 1)))
 
-    fig = plt.figure(figsize=(5.0 + 2.4 * small_columns, 5.0))
+    fig = new_figure(figsize=(5.0 + 2.4 * small_columns, 5.0))
     grid = fig.add_gridspec(2, 2 + small_columns)
     main = fig.add_subplot(grid[:, :2])
     for g, game in enumerate(games):
@@ -133,17 +132,17 @@ def umap_figure(
         ax.set_title(titles[i], fontsize=9)
         ax.tick_params(labelsize=7, labelleft=False, labelbottom=False)
     fig.tight_layout()
-    return _save(fig, path)
+    return _finish(fig, path)
 
 
 def loss_increase_scatter(
     table: dict,
     spearman_result: dict,
     games: Sequence[str],
-    path: str | os.PathLike,
+    path: PathLike | None = None,
     *,
     key: str = "loss_increase",
-) -> Path:
+) -> Figure:
     """Each point is a (iteration, earlier task): the share of that iteration's pseudo-samples
     labelled with the task (percent) against the task's loss increase during the iteration
     (`key`: "loss_increase" or "percent_increase"), coloured by task; the title gives the
@@ -153,7 +152,7 @@ def loss_increase_scatter(
     tasks = np.asarray(table["task"], int)
     share = 100.0 * np.asarray(table["share"], dtype=float)
     increase = np.asarray(table[key], dtype=float)
-    fig, ax = plt.subplots(figsize=(5.0, 3.8))
+    fig, ax = subplots(figsize=(5.0, 3.8))
     for j in np.unique(tasks):
         here = tasks == j
         ax.scatter(share[here], increase[here], color=colours[j], label=games[j], s=28)
@@ -166,18 +165,18 @@ def loss_increase_scatter(
     ax.legend(fontsize=7, title="task", title_fontsize=8)
     ax.grid(alpha=0.3)
     fig.tight_layout()
-    return _save(fig, path)
+    return _finish(fig, path)
 
 
 def loss_after_each_task(
     after_with: np.ndarray,
     after_without: np.ndarray,
     games: Sequence[str],
-    path: str | os.PathLike,
     trained_order: Sequence[int],
+    path: PathLike | None = None,
     *,
     linthresh: float = 1.0,
-) -> Path:
+) -> Figure:
     """Exp 1: the test loss of each task at the end of each iteration, as percent change from
     the task's own minimum (`analysis.percent_from_min`), solid = with rehearsal, dashed =
     without. A task's curve starts at the iteration it is first trained and its minimum is
@@ -192,7 +191,7 @@ def loss_after_each_task(
     n_iterations = after["with"].shape[0]
     if len(order) != n_iterations:
         raise ValueError(f"{n_iterations} iterations but {len(order)} trained tasks")
-    fig, ax = plt.subplots(figsize=(max(4.5, 0.9 * n_iterations + 1.5), 3.8))
+    fig, ax = subplots(figsize=(max(4.5, 0.9 * n_iterations + 1.5), 3.8))
     x = np.arange(n_iterations)
     for j in dict.fromkeys(order):
         first = order.index(j)
@@ -204,15 +203,15 @@ def loss_after_each_task(
     ax.tick_params(labelsize=8)
     ax.set_xlabel("after training task")
     ax.set_ylabel("% change from the task's minimum loss")
-    handles = [plt.Line2D([], [], color=colours[j], label=games[j]) for j in dict.fromkeys(order)]
+    handles = [Line2D([], [], color=colours[j], label=games[j]) for j in dict.fromkeys(order)]
     handles += [
-        plt.Line2D([], [], color="k", linestyle="-", label="with rehearsal"),
-        plt.Line2D([], [], color="k", linestyle="--", label="without rehearsal"),
+        Line2D([], [], color="k", linestyle="-", label="with rehearsal"),
+        Line2D([], [], color="k", linestyle="--", label="without rehearsal"),
     ]
     ax.legend(handles=handles, fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     ax.grid(alpha=0.3, which="both")
     fig.tight_layout()
-    return _save(fig, path)
+    return _finish(fig, path)
 
 
 def task_panels(
@@ -220,11 +219,11 @@ def task_panels(
     curves_without: np.ndarray,
     games: Sequence[str],
     spans: Sequence[tuple[str | int, int, int]],
-    path: str | os.PathLike,
+    path: PathLike | None = None,
     *,
     columns: int = 4,
     ylabel: str = "test loss",
-) -> Path:
+) -> Figure:
     """Exp 2: one panel per game (a grid of `columns` columns), its test loss over all epochs,
     solid = with rehearsal, dashed = without, each exposure's segment coloured by the task in
     training, grey boxes where the panel's game trains on its own data.
@@ -236,7 +235,7 @@ def task_panels(
     spans = [(t if isinstance(t, str) else games[int(t)], a, b) for t, a, b in spans]
     index = {g: j for j, g in enumerate(games)}
     rows = math.ceil(len(games) / columns)
-    fig, axes = plt.subplots(
+    fig, axes = subplots(
         rows, columns, figsize=(3.2 * columns, 2.3 * rows), sharex=True, squeeze=False
     )
     epochs = np.arange(1, curves["-"].shape[0] + 1)
@@ -266,15 +265,14 @@ def task_panels(
     for j in range(len(games), rows * columns):
         axes[j // columns, j % columns].axis("off")
     handles = [
-        plt.Line2D([], [], color=c, label=f"training {g}")
-        for g, c in zip(games, colours, strict=True)
+        Line2D([], [], color=c, label=f"training {g}") for g, c in zip(games, colours, strict=True)
     ]
     handles += [
-        plt.Line2D([], [], color="k", linestyle="-", label="with rehearsal"),
-        plt.Line2D([], [], color="k", linestyle="--", label="without rehearsal"),
+        Line2D([], [], color="k", linestyle="-", label="with rehearsal"),
+        Line2D([], [], color="k", linestyle="--", label="without rehearsal"),
     ]
     legend_columns = min(5, len(handles))
     fig.legend(handles=handles, loc="upper center", ncol=legend_columns, fontsize=7)
     legend_inches = 0.2 + 0.17 * math.ceil(len(handles) / legend_columns)
     fig.tight_layout(rect=(0, 0, 1, 1 - legend_inches / fig.get_figheight()))
-    return _save(fig, path)
+    return _finish(fig, path)

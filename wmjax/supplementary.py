@@ -20,6 +20,8 @@ is read off the finished run directory and the loop's programs:
 - Both: the test-loss curves with one panel per game, the percent-loss bars and the four
   paired-difference plots (total, transfer, preservation, reconsolidation; `metrics.json` holds
   them as summary.percent_loss and summary.decompositions).
+
+Every figure is written in `config.figures.format` (png | pdf) under `<run>/figures/`.
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from matplotlib.figure import Figure
 
 from wmjax import analysis, plots, plots_supp
 from wmjax.checkpoint import restore_checkpoint
@@ -45,6 +48,18 @@ Figures = list[tuple[str, str]]
 
 KNN_HOLDOUT_FRACTION = 0.25
 """Share of the sampled test latents held out to score the KNN labeller (`RunStream.SUPP1_KNN_HOLDOUT`)."""
+
+
+def _adder(
+    config: ExperimentConfig, out: Path, made: Figures
+) -> Callable[[str, str, Figure], None]:
+    """`add(caption, stem, figure)`: save the figure as `figures/<stem>.<figures.format>` and
+    record it for the report."""
+
+    def add(caption: str, stem: str, figure: Figure) -> None:
+        made.append((caption, plots.save_run_figure(figure, out, stem, config.figures.format)))
+
+    return add
 
 
 def check_dependencies() -> None:
@@ -86,7 +101,6 @@ def supp1_analysis(
     settings = config.analysis
     schedule = schedules_for(config)[0]
     replication = metrics["replications"][0]
-    figures_dir = out / "figures"
     test = {t: load_latents(out / "latents", t, "test") for t in tasks}
     x_test, y_test = _sample_test_latents(
         test, tasks, settings.samples_per_task, config.seed + SUPP1_TEST_LATENTS_OFFSET
@@ -153,49 +167,47 @@ def supp1_analysis(
 
     iterations = [f"iter {k + 1}: {schedule[k].task}" for k in range(1, len(schedule))]
     made: Figures = []
-
-    def add(caption: str, path: Path) -> None:
-        made.append((caption, str(path.relative_to(out))))
+    add = _adder(config, out, made)
 
     add(
         "Supplement 1: KNN labels of the pseudo-samples per iteration (share of each game; cells below 0.004 white)",
+        "supp1_label_heatmap",
         plots_supp.label_heatmap(
             proportions[1:],
             tasks,
-            figures_dir / "supp1_label_heatmap.png",
             trained_tasks=[e.task for e in schedule[1:]],
             iterations=list(range(2, len(schedule) + 1)),
         ),
     )
     add(
         "Supplement 1: UMAP of V's test latents by game, and each iteration's pseudo-samples projected into it",
+        "supp1_umap",
         plots_supp.umap_figure(
             embedding,
             y_test,
             tasks,
             projected,
-            figures_dir / "supp1_umap.png",
             pseudo_labels=[lab[: settings.umap_points] for lab in labels[1:]],
             titles=iterations,
         ),
     )
     add(
         "Supplement 1: a task's share of an iteration's pseudo-samples against its test-loss increase in that iteration, in % of the task's minimum (its loss after its own training)",
+        "supp1_loss_increase",
         plots_supp.loss_increase_scatter(
             table,
             correlation,
             tasks,
-            figures_dir / "supp1_loss_increase.png",
             key="percent_increase",
         ),
     )
     add(
         "Supplement 1: test loss after each task, % change from the task's own minimum (solid: with rehearsal, dashed: without)",
+        "supp1_loss_after_each_task",
         plots_supp.loss_after_each_task(
             after["with_rehearsal"],
             after["without_rehearsal"],
             tasks,
-            figures_dir / "supp1_loss_after_each_task.png",
             order,
         ),
     )
@@ -228,32 +240,31 @@ def supp_figures(config: ExperimentConfig, out: Path, metrics: dict) -> Figures:
     """Both supplements: loss curves with one panel per game (every replication), percent-loss
     bars and the four paired-difference plots."""
     tasks = list(config.tasks)
-    figures_dir = out / "figures"
     made: Figures = []
-
-    def add(caption: str, path: Path) -> None:
-        made.append((caption, str(path.relative_to(out))))
+    add = _adder(config, out, made)
 
     for r, replication in enumerate(metrics["replications"]):
         schedule = [Exposure(e["task"], e["epochs"]) for e in replication["schedule"]]
         add(
             f"Test loss of M per game, replication {r} (solid: with rehearsal, dashed: without; shaded: the game trains)",
+            f"task_panels_rep{r}",
             plots_supp.task_panels(
                 np.asarray(replication["test_loss"]["with_rehearsal"], float),
                 np.asarray(replication["test_loss"]["without_rehearsal"], float),
                 tasks,
                 exposure_spans(schedule),
-                figures_dir / f"task_panels_rep{r}.png",
             ),
         )
     summary = metrics["summary"]
     add(
         "Percent of total integrated test loss (mean ± SEM) and the paired difference with its 95% CI",
-        plots.percent_bars(summary["percent_loss"], tasks, figures_dir / "percent_loss.png"),
+        "percent_loss",
+        plots.percent_bars(summary["percent_loss"], tasks),
     )
     windows = {"total": summary["percent_loss"], **summary["decompositions"]}
     add(
         "Paired differences (with - without, 95% CI) of percent loss: total, transfer, preservation, reconsolidation",
-        plots.decomposition_plot(windows, tasks, figures_dir / "decompositions.png"),
+        "decompositions",
+        plots.decomposition_plot(windows, tasks),
     )
     return made
