@@ -39,7 +39,7 @@ def progress_iter(
 ):
     """`iterable` wrapped in a bar (see `progress_bar`)."""
     return tqdm(
-        iterable, desc=desc, unit=unit, leave=leave, disable=not enabled, dynamic_ncols=True
+        iterable, desc=desc, unit=unit, leave=leave, disable=not _shown(enabled), dynamic_ncols=True
     )
 
 
