@@ -9,6 +9,7 @@ import collections
 import csv
 import json
 import math
+import re
 import shutil
 import signal
 import sys
@@ -131,10 +132,9 @@ class _FakeRun:
         self.exit_code = exit_code
 
 
-def _fake_wandb(ids) -> types.ModuleType:
+def _fake_wandb() -> types.ModuleType:
     module = types.ModuleType("wandb")
     module.inits, module.runs = [], []
-    module.util = types.SimpleNamespace(generate_id=lambda: next(ids))
 
     def init(**kwargs):
         module.inits.append(kwargs)
@@ -146,15 +146,16 @@ def _fake_wandb(ids) -> types.ModuleType:
 
 
 def test_track_resumes_the_same_wandb_run_and_logs_each_point_once(tmp_path, monkeypatch):
-    wandb = _fake_wandb(iter(["first-id", "second-id"]))
+    wandb = _fake_wandb()
     monkeypatch.setitem(sys.modules, "wandb", wandb)
     with open_tracker(tmp_path, track=True, run_config={"seed": 3}) as tracker:
         tracker.scalars({"M/test_loss/a/with_rehearsal/rep0": 1.0}, 0, axis="M/epoch")
-    assert (tmp_path / WANDB_ID_FILE).read_text().strip() == "first-id"
+    first_id = (tmp_path / WANDB_ID_FILE).read_text().strip()
+    assert re.fullmatch(r"[0-9a-z]{8,}", first_id)  # W&B's id format
     with open_tracker(tmp_path, track=True, run_config={"seed": 3}) as tracker:
         for step in range(2):
             tracker.scalars({"M/test_loss/a/with_rehearsal/rep0": 2.0}, step, axis="M/epoch")
-    assert [i["id"] for i in wandb.inits] == ["first-id", "first-id"]
+    assert [i["id"] for i in wandb.inits] == [first_id, first_id]
     assert all(i["resume"] == "allow" and i["config"] == {"seed": 3} for i in wandb.inits)
     first, second = wandb.runs
     assert first.logged == [{"M/test_loss/a/with_rehearsal/rep0": 1.0, "M/epoch": 0}]

@@ -33,6 +33,7 @@ import math
 import os
 import struct
 import time
+import uuid
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -213,22 +214,24 @@ def open_tracker(
 def _open_wandb_run(out: Path, run_config: dict) -> Any:
     try:
         import wandb
-    except ImportError:
+    except ImportError as error:
+        missing = isinstance(error, ModuleNotFoundError) and error.name == "wandb"
+        reason = "which is not installed" if missing else f"which fails to import ({error})"
         raise ConfigError(
-            "track=True needs Weights & Biases, which is not installed: "
+            f"track=True needs Weights & Biases, {reason}: "
             "pip install -e '.[track]' (or run without --track)"
         ) from None
     id_path = out / WANDB_ID_FILE
     if id_path.exists():
         run_id = id_path.read_text().strip()
     else:
-        run_id = wandb.util.generate_id()
+        run_id = uuid.uuid4().hex[:12]  # W&B's id format: lowercase letters and digits
         write_text_atomic(id_path, run_id + "\n")  # before init: a kill after it resumes this id
     return wandb.init(
         project=os.environ.get("WANDB_PROJECT", "wmjax"),
         id=run_id,
         resume="allow",
-        name=out.name,
+        name=f"{out.parent.name}/{out.name}",  # e.g. cpu/seed0
         dir=str(out),
         config=run_config,
     )
