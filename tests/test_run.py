@@ -12,7 +12,7 @@ import time
 import pytest
 from cli_helpers import run_cli
 
-from wmjax.config import ConfigError
+from wmjax.config import ConfigError, FiguresConfig
 from wmjax.data import DatasetError
 from wmjax.presets import preset
 from wmjax.stages import collect_stage, prepare_run_dir
@@ -174,3 +174,22 @@ def test_a_run_recorded_before_data_seed_existed_resumes(tmp_path):
     assert prepare_run_dir(config) == path.parent
     with pytest.raises(ConfigError, match="data.seed"):
         prepare_run_dir(dataclasses.replace(config, data=SMOKE.data))
+
+
+def test_presentation_fields_may_change_on_resume_and_a_run_predating_them_resumes(tmp_path):
+    """figures.format, progress and track change no number: a resume may change them, and a
+    run recorded before they existed resumes; any other field is refused, named."""
+    config = dataclasses.replace(SMOKE, out=str(tmp_path / "run"))
+    path = prepare_run_dir(config) / "config.json"
+    legacy = json.loads(path.read_text())
+    for newer in ("figures", "progress", "track"):
+        del legacy[newer]
+    path.write_text(json.dumps(legacy))
+    changed = dataclasses.replace(
+        config, figures=FiguresConfig(format="pdf"), progress=False, track=True
+    )
+    assert prepare_run_dir(changed) == path.parent
+    with pytest.raises(ConfigError, match=r"changed: mdn\.hidden_size"):
+        prepare_run_dir(
+            dataclasses.replace(config, mdn=dataclasses.replace(SMOKE.mdn, hidden_size=7))
+        )
