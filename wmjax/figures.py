@@ -15,7 +15,6 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
-from matplotlib.figure import Figure
 
 from wmjax import plots
 from wmjax.checkpoint import restore_or_move_aside
@@ -42,24 +41,12 @@ def _adder(out: Path, made: Figures) -> Callable[[str, Path], None]:
     return add
 
 
-def _saver(
-    config: ExperimentConfig, out: Path, made: Figures
-) -> Callable[[str, str, Figure], None]:
-    """`save(caption, stem, figure)`: save the figure as `figures/<stem>.<figures.format>` and
-    record it for the report."""
-
-    def save(caption: str, stem: str, figure: Figure) -> None:
-        made.append((caption, plots.save_run_figure(figure, out, stem, config.figures.format)))
-
-    return save
-
-
 def summary_figures(config: ExperimentConfig, out: Path, metrics: dict) -> Figures:
     """Loss curves per replication, percent-loss bars, decompositions, and C's reward curves
     and bars when the run has them."""
     tasks = list(config.tasks)
     made: Figures = []
-    save = _saver(config, out, made)
+    save = plots.run_figure_recorder(out, config.figures.format, made)
     for r, replication in enumerate(metrics["replications"]):
         save(
             f"Test loss of M per task, replication {r} (solid: with rehearsal, dashed: without; grey: the task trains)",
@@ -125,7 +112,7 @@ def model_figures(
     tasks = list(config.tasks)
     made: Figures = []
     add = _adder(out, made)
-    save = _saver(config, out, made)
+    save = plots.run_figure_recorder(out, config.figures.format, made)
     schedule = schedules_for(config)[0]
     params = exposure_params(out, programs, len(schedule), log)
     if params is None:

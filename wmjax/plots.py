@@ -13,7 +13,7 @@ saves it: it is freed with its last reference.
 from __future__ import annotations
 
 import os
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import matplotlib.colors as mcolors
@@ -102,6 +102,18 @@ def save_run_figure(fig: Figure, out: PathLike, stem: str, fmt: str) -> str:
     returns that path relative to the run directory `out` (what report.md links)."""
     path = save_figure(fig, Path(out) / "figures" / f"{stem}.{fmt}")
     return str(path.relative_to(out))
+
+
+def run_figure_recorder(
+    out: PathLike, fmt: str, made: list[tuple[str, str]]
+) -> Callable[[str, str, Figure], None]:
+    """`record(caption, stem, figure)`: save the figure with `save_run_figure` and append
+    (caption, its path relative to the run directory) to `made`, the report's list."""
+
+    def record(caption: str, stem: str, figure: Figure) -> None:
+        made.append((caption, save_run_figure(figure, out, stem, fmt)))
+
+    return record
 
 
 def _finish(fig: Figure, path: PathLike | None) -> Figure:

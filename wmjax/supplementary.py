@@ -31,7 +31,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from matplotlib.figure import Figure
 
 from wmjax import analysis, plots, plots_supp
 from wmjax.checkpoint import restore_checkpoint
@@ -48,18 +47,6 @@ Figures = list[tuple[str, str]]
 
 KNN_HOLDOUT_FRACTION = 0.25
 """Share of the sampled test latents held out to score the KNN labeller (`RunStream.SUPP1_KNN_HOLDOUT`)."""
-
-
-def _adder(
-    config: ExperimentConfig, out: Path, made: Figures
-) -> Callable[[str, str, Figure], None]:
-    """`add(caption, stem, figure)`: save the figure as `figures/<stem>.<figures.format>` and
-    record it for the report."""
-
-    def add(caption: str, stem: str, figure: Figure) -> None:
-        made.append((caption, plots.save_run_figure(figure, out, stem, config.figures.format)))
-
-    return add
 
 
 def check_dependencies() -> None:
@@ -167,7 +154,7 @@ def supp1_analysis(
 
     iterations = [f"iter {k + 1}: {schedule[k].task}" for k in range(1, len(schedule))]
     made: Figures = []
-    add = _adder(config, out, made)
+    add = plots.run_figure_recorder(out, config.figures.format, made)
 
     add(
         "Supplement 1: KNN labels of the pseudo-samples per iteration (share of each game; cells below 0.004 white)",
@@ -241,7 +228,7 @@ def supp_figures(config: ExperimentConfig, out: Path, metrics: dict) -> Figures:
     bars and the four paired-difference plots."""
     tasks = list(config.tasks)
     made: Figures = []
-    add = _adder(config, out, made)
+    add = plots.run_figure_recorder(out, config.figures.format, made)
 
     for r, replication in enumerate(metrics["replications"]):
         schedule = [Exposure(e["task"], e["epochs"]) for e in replication["schedule"]]
