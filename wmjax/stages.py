@@ -91,18 +91,23 @@ def collect_stage(config: ExperimentConfig, log: Log = print, *, progress: bool 
     """Collect every game V and M need with the dataset's own seed (`data.seed`: every master
     seed shares one dataset), skipping games whose dataset is complete."""
     data = config.data
+    recorded = dict(  # what a game's manifest records, and collect draws with
+        seed=data.seed,
+        min_len=data.min_len,
+        max_len=data.max_len,
+        repeat_prob=data.repeat_prob,
+        train_fraction=data.train_fraction,
+    )
+    env = config.env
     for game in dict.fromkeys(config.vae_games + config.tasks):
-        expected = dict(
+        if is_complete(
+            config.data_dir,
+            game,
             n_rollouts=data.rollouts_per_game,
-            seed=data.seed,
-            min_len=data.min_len,
-            max_len=data.max_len,
-            repeat_prob=data.repeat_prob,
-            train_fraction=data.train_fraction,
-            frameskip=config.env.frameskip,
-            repeat_action_probability=config.env.repeat_action_probability,
-        )
-        if is_complete(config.data_dir, game, **expected):
+            frameskip=env.frameskip,
+            repeat_action_probability=env.repeat_action_probability,
+            **recorded,
+        ):
             log(f"[collect] {game}: complete in {config.data_dir}, skipped")
             continue
         try:
@@ -110,15 +115,11 @@ def collect_stage(config: ExperimentConfig, log: Log = print, *, progress: bool 
                 game,
                 data.rollouts_per_game,
                 config.data_dir,
-                seed=data.seed,
-                min_len=data.min_len,
-                max_len=data.max_len,
-                repeat_prob=data.repeat_prob,
                 rollouts_per_shard=data.rollouts_per_shard,
-                train_fraction=data.train_fraction,
                 n_envs=data.n_envs,
-                env_config=config.env,
+                env_config=env,
                 progress=progress,
+                **recorded,
             )
         except OtherSettings as error:
             raise DatasetError(error.message("--data-dir", RUN_DATA_FLAGS)) from None
