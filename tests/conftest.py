@@ -1,6 +1,8 @@
 """Shared fixtures: a tiny dataset collected once per test session; one persistent JAX
 compilation cache per session, so the CLI runs of the end-to-end tests (each a fresh process)
-reuse each other's compiles instead of repeating them (the cache starts empty every session)."""
+reuse each other's compiles instead of repeating them (the cache starts empty every session).
+The tests (and their CLI subprocesses) see two XLA host devices, as the entry point gives this
+2-core machine, so the groups' members train sharded (`wmjax.continual.placement`)."""
 
 from __future__ import annotations
 
@@ -15,6 +17,7 @@ _CACHE = tempfile.mkdtemp(prefix="wmjax-jax-cache-")
 atexit.register(shutil.rmtree, _CACHE, ignore_errors=True)
 os.environ["JAX_COMPILATION_CACHE_DIR"] = _CACHE  # inherited by the CLI subprocesses
 os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
+os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
 
 import jax  # noqa: E402
 

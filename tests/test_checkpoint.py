@@ -222,3 +222,30 @@ def test_restore_fails_in_one_line_when_no_step_verifies(tmp_path: Path) -> None
     with pytest.raises(CheckpointCorruptError, match="no checkpoint .* verifies.*delete"):
         restore_latest_verified(directory, _state(), warn=lambda _: None)
     assert restore_latest_verified(tmp_path / "missing", _state()) is None
+
+
+def test_a_process_of_several_saves_its_own_steps_and_they_verify(tmp_path, monkeypatch):
+    """In a run of several processes a step is `state.npz` + `metadata.json` under the same
+    manifest: it restores bit-identically (typed keys included), resumes retention, and a
+    flipped byte is caught like an orbax step's."""
+    from wmjax import distributed
+
+    monkeypatch.setattr(distributed, "_STARTED", distributed.Processes(1, 2))
+    state = dict(_state(), key=jax.random.key(3))
+    for step in (1, 2, 3):
+        save_checkpoint(tmp_path, step, state, {"epoch": step}, max_to_keep=2)
+    assert sorted(p.name for p in tmp_path.iterdir() if p.is_dir()) == ["2", "3"]
+    assert {p.name for p in (tmp_path / "3").iterdir()} == {"state.npz", "metadata.json"}
+    step, restored, metadata = restore_checkpoint(tmp_path, state)
+    assert (step, metadata) == (3, {"epoch": 3})
+    for a, b in zip(jax.tree.leaves(state), jax.tree.leaves(restored), strict=True):
+        if jnp.issubdtype(a.dtype, jax.dtypes.prng_key):
+            a, b = jax.random.key_data(a), jax.random.key_data(b)
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    blob = bytearray((tmp_path / "3" / "state.npz").read_bytes())
+    blob[len(blob) // 2] ^= 0xFF
+    (tmp_path / "3" / "state.npz").write_bytes(bytes(blob))
+    with pytest.raises(CheckpointCorruptError, match="does not match its SHA-256"):
+        restore_checkpoint(tmp_path, state, 3)
+    step, _, _ = restore_latest_verified(tmp_path, state, warn=lambda _: None)
+    assert step == 2

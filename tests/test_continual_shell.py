@@ -5,11 +5,13 @@ early stopping, and that no compiled entry point retraces across exposures."""
 import dataclasses
 import json
 
+import jax
 import numpy as np
 import pytest
 
 import wmjax.continual.shell as shell
-from wmjax.config import ScheduleConfig
+from wmjax import distributed
+from wmjax.config import ConfigError, ScheduleConfig
 from wmjax.continual import build_loop_programs, run_continual
 from wmjax.presets import preset
 from wmjax.schedule import schedules_for
@@ -72,10 +74,63 @@ def test_paired_conditions_deterministic_and_vmapped_equal(setup, run, reference
         np.testing.assert_allclose(
             np.array(rep_vmapped["test_loss"]["with_rehearsal"]), with_curve, rtol=1e-4
         )
-    log_lines = (tmp_path / "a" / "log.jsonl").read_text().splitlines()
-    assert len(log_lines) == 9 * 2 * config.replications
-    conditions = {json.loads(line)["members"][0]["condition"] for line in log_lines}
-    assert conditions == {"with_rehearsal", "without_rehearsal"}
+    rows = [
+        row
+        for line in (tmp_path / "a" / "log.jsonl").read_text().splitlines()
+        for row in json.loads(line)["members"]
+    ]
+    assert len(rows) == 9 * 2 * config.replications
+    assert {row["condition"] for row in rows} == {"with_rehearsal", "without_rehearsal"}
+
+
+@pytest.mark.parametrize("replications", [2, 3])
+def test_sharded_members_equal_sequential_members_bit_for_bit(
+    setup, run, reference, tmp_path, replications
+):
+    """Two XLA host devices (conftest): each group's members train on both devices at once;
+    `devices=1` trains them one after another on one. Same numbers, to the bit; with 3
+    replications the last group of each condition is padded with a masked member."""
+    assert len(jax.local_devices()) == 2
+    config = dataclasses.replace(setup[0], replications=replications)
+    sharded = reference if replications == 2 else run(config, tmp_path / "sharded")
+    sequential = run(dataclasses.replace(config, devices=1), tmp_path / "sequential")
+    assert sharded == sequential
+    out = tmp_path / ("sequential" if replications == 2 else "sharded")
+    layout = json.loads((out / "layout.json").read_text())
+    if replications == 3:
+        assert layout["devices"] == 2
+        assert layout["groups"][2] == ["rep2.with_rehearsal", "rep2.with_rehearsal.padding"]
+        rows = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
+        # padding is never logged: each real member once per epoch
+        assert sorted(len(r["members"]) for r in rows if r["epoch"] == 0) == [1, 1, 2, 2]
+    else:
+        assert layout["devices"] == 1 and len(layout["groups"]) == 4
+
+
+def test_a_run_keeps_its_layout_or_refuses_in_one_line(setup, tmp_path):
+    config = setup[0]
+    devices = jax.local_devices()
+    processes = distributed.Processes()
+    placement, groups = shell.member_layout(tmp_path, config, devices, processes)
+    assert placement.size == 2 and len(groups) == 2
+    # the recorded layout wins over a later devices setting...
+    again, _ = shell.member_layout(
+        tmp_path, dataclasses.replace(config, devices=1), devices, processes
+    )
+    assert again.size == 2
+    # ...and a process with fewer devices, or another process count, is refused
+    with pytest.raises(ConfigError, match=r"laid out over 2 device\(s\) per process"):
+        shell.member_layout(tmp_path, config, devices[:1], processes)
+    with pytest.raises(ConfigError, match="1 process"):
+        shell.member_layout(tmp_path, config, devices, distributed.Processes(0, 2))
+    with pytest.raises(ConfigError, match="devices=3 is invalid"):
+        shell.member_layout(
+            tmp_path / "new", dataclasses.replace(config, devices=3), devices, processes
+        )
+    # checkpoints from before layout.json: one member per group on one device
+    (tmp_path / "old" / "checkpoints").mkdir(parents=True)
+    old, old_groups = shell.member_layout(tmp_path / "old", config, devices, processes)
+    assert old.size == 1 and len(old_groups) == 2 * config.replications
 
 
 def crash_after_saves(monkeypatch, n):

@@ -74,10 +74,40 @@ def test_position_and_member_groups():
     )
     with pytest.raises(IndexError):
         position(schedule, last + 1)
-    assert len(member_groups(config)) == 2 * config.replications
-    vmapped = member_groups(dataclasses.replace(config, vmap_replications=True))
-    assert [{m.condition for m in group} for group in vmapped] == [
+
+
+def names(groups):
+    return [[m.name for m in group] for group in groups]
+
+
+def test_member_groups_fill_devices_and_pad_never_drop():
+    config = dataclasses.replace(preset("smoke"), replications=3)
+    # one member per group: the order checkpoints were named in before groups held several
+    assert names(member_groups(config)) == [
+        [f"rep{r}.{c}"] for r in range(3) for c in ("with_rehearsal", "without_rehearsal")
+    ]
+    by_condition = member_groups(config, 2)
+    assert names(by_condition) == [
+        ["rep0.with_rehearsal", "rep1.with_rehearsal"],
+        ["rep0.without_rehearsal", "rep1.without_rehearsal"],
+        ["rep2.with_rehearsal", "rep2.with_rehearsal.padding"],
+        ["rep2.without_rehearsal", "rep2.without_rehearsal.padding"],
+    ]
+    assert [m.padding for g in by_condition for m in g] == [False] * 5 + [True, False, True]
+    assert names(member_groups(config, 2, grouping="replication")) == [
+        [f"rep{r}.with_rehearsal", f"rep{r}.without_rehearsal"] for r in range(3)
+    ]
+    stacked = member_groups(config, 4)  # e.g. --vmap-replications on 2 devices: 2 per device
+    assert [len(g) for g in stacked] == [4, 4]
+    assert [{m.condition for m in g} for g in stacked] == [
         {"with_rehearsal"},
         {"without_rehearsal"},
     ]
-    assert all(len(group) == config.replications for group in vmapped)
+    for size in (1, 2, 3, 4, 7):
+        for grouping in ("condition", "replication"):
+            groups = member_groups(config, size, grouping=grouping)
+            real = [m.name for g in groups for m in g if not m.padding]
+            assert sorted(real) == sorted(m.name for g in member_groups(config) for m in g)
+            assert all(len(g) == size for g in groups)
+    with pytest.raises(ConfigError, match="grouping='members' is invalid"):
+        member_groups(config, 2, grouping="members")

@@ -36,6 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 
+from wmjax import distributed
 from wmjax.io import write_text_atomic
 
 MANIFEST_SUFFIX = ".integrity.json"
@@ -128,7 +129,7 @@ def _remove_step(directory: Path, step: int) -> None:
 
 
 def _abstract(host_tree: Any) -> Any:
-    sharding = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    sharding = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
     return jax.tree.map(
         lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding), host_tree
     )
@@ -150,6 +151,54 @@ def _match_template(template: Any, restored: Any) -> Any:
 
 
 # ---- public API --------------------------------------------------------------------------------
+
+
+def _manager(directory: Path, **options: Any) -> ocp.CheckpointManager:
+    """Orbax's manager of `directory`; in a run of several processes (`wmjax.distributed`)
+    one that only this process uses (orbax would otherwise wait for every process)."""
+    processes = distributed.current()
+    if processes.count > 1:
+        options["multiprocessing_options"] = ocp.options.MultiprocessingOptions(
+            primary_host=processes.index, active_processes={processes.index}
+        )
+    return ocp.CheckpointManager(
+        directory, options=ocp.CheckpointManagerOptions(max_to_keep=None, **options)
+    )
+
+
+# Orbax saves a checkpoint as one collective act of all of a run's processes (numpy arrays are
+# written by process 0 only, process-local arrays are refused). In a run of several processes
+# (`wmjax.distributed`) each saves its own members at its own pace, so there a process writes
+# its steps as `state.npz` + `metadata.json`, under the same manifest of SHA-256 digests.
+LOCAL_STATE, LOCAL_METADATA = "state.npz", "metadata.json"
+
+
+def _save_process_local(step_dir: Path, host_state: Any, metadata_json: str) -> None:
+    """Write a step without orbax (several processes): into a temporary folder, fsynced, then
+    renamed to `step_dir`."""
+    tmp = step_dir.with_name(f"{step_dir.name}.tmp-{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir()
+    leaves = jax.tree.leaves(host_state)
+    for name, write in (
+        (LOCAL_STATE, lambda h: np.savez(h, *leaves)),
+        (LOCAL_METADATA, lambda h: h.write(metadata_json.encode())),
+    ):
+        with open(tmp / name, "wb") as handle:
+            write(handle)
+            handle.flush()
+            os.fsync(handle.fileno())
+    os.replace(tmp, step_dir)
+
+
+def _restore_process_local(step_dir: Path, host_template: Any) -> tuple[Any, dict]:
+    with np.load(step_dir / LOCAL_STATE) as stored:
+        leaves = [stored[f"arr_{i}"] for i in range(len(stored.files))]
+    structure = jax.tree.structure(host_template)
+    if len(leaves) != structure.num_leaves:
+        raise ValueError(f"{len(leaves)} arrays stored, the state has {structure.num_leaves}")
+    metadata = json.loads((step_dir / LOCAL_METADATA).read_text())
+    return jax.tree.unflatten(structure, leaves), metadata
 
 
 def latest_step(directory: str | os.PathLike) -> int | None:
@@ -183,23 +232,24 @@ def save_checkpoint(
     metadata_json = _canonical_json(metadata)
     leaf_digests = _leaf_digests(host_state)
 
-    manager = ocp.CheckpointManager(
-        directory, options=ocp.CheckpointManagerOptions(max_to_keep=None, create=True)
-    )
-    try:
-        saved = manager.save(
-            step,
-            force=True,
-            args=ocp.args.Composite(
-                state=ocp.args.StandardSave(host_state),
-                metadata=ocp.args.JsonSave(json.loads(metadata_json)),
-            ),
-        )
-        manager.wait_until_finished()
-    finally:
-        manager.close()
-    if not saved:
-        raise RuntimeError(f"orbax declined to save step {step} in {directory}")
+    if distributed.current().count > 1:
+        _save_process_local(directory / str(step), host_state, metadata_json)
+    else:
+        manager = _manager(directory, create=True)
+        try:
+            saved = manager.save(
+                step,
+                force=True,
+                args=ocp.args.Composite(
+                    state=ocp.args.StandardSave(host_state),
+                    metadata=ocp.args.JsonSave(json.loads(metadata_json)),
+                ),
+            )
+            manager.wait_until_finished()
+        finally:
+            manager.close()
+        if not saved:
+            raise RuntimeError(f"orbax declined to save step {step} in {directory}")
 
     manifest = {
         "format_version": FORMAT_VERSION,
@@ -249,27 +299,32 @@ def restore_checkpoint(
 
     # 2. the decoded state and metadata match the digests taken before saving
     host_template = _to_host(template)
-    manager = ocp.CheckpointManager(directory)
     try:
-        restored = manager.restore(
-            step,
-            args=ocp.args.Composite(
-                state=ocp.args.StandardRestore(_abstract(host_template)),
-                metadata=ocp.args.JsonRestore(),
-            ),
-        )
-    except Exception as error:  # tensorstore/orbax decoding errors
+        if (step_dir / LOCAL_STATE).exists():  # saved by one of several processes
+            state, metadata = _restore_process_local(step_dir, host_template)
+        else:
+            manager = _manager(directory)
+            try:
+                restored = manager.restore(
+                    step,
+                    args=ocp.args.Composite(
+                        state=ocp.args.StandardRestore(_abstract(host_template)),
+                        metadata=ocp.args.JsonRestore(),
+                    ),
+                )
+            finally:
+                manager.close()
+            state, metadata = restored.state, restored.metadata
+    except Exception as error:  # tensorstore/orbax/numpy decoding errors
         raise CheckpointCorruptError(f"cannot decode checkpoint {step_dir}: {error}") from error
-    finally:
-        manager.close()
 
-    leaf_digests = _leaf_digests(_to_host(restored.state))
+    leaf_digests = _leaf_digests(_to_host(state))
     if _state_digest(leaf_digests) != manifest["state_sha256"]:
         bad = [p for p, h in leaf_digests.items() if manifest["leaf_sha256"].get(p) != h]
         raise CheckpointCorruptError(
             f"state in {step_dir / 'state'} does not match its SHA-256 (leaves: {bad or 'structure'})"
         )
-    metadata = dict(restored.metadata or {})
+    metadata = dict(metadata or {})
     if (
         hashlib.sha256(_canonical_json(metadata).encode()).hexdigest()
         != manifest["metadata_sha256"]
@@ -277,7 +332,7 @@ def restore_checkpoint(
         raise CheckpointCorruptError(
             f"metadata in {step_dir / 'metadata'} does not match its SHA-256"
         )
-    return step, _match_template(template, restored.state), metadata
+    return step, _match_template(template, state), metadata
 
 
 def _one_line(error: Exception) -> str:

@@ -486,6 +486,22 @@ class FiguresConfig:
 
 
 @dataclass(frozen=True)
+class DistributedConfig:
+    """The run's processes (`wmjax.distributed`); unset, JAX_COORDINATOR_ADDRESS,
+    JAX_NUM_PROCESSES and JAX_PROCESS_ID are read, else the run is one process."""
+
+    coordinator: str = ""
+    """host:port of process 0's coordination service (every process passes the same)."""
+    num_processes: int = 1
+    process_id: int = 0
+
+    def __post_init__(self) -> None:
+        n = self.num_processes
+        _check(n >= 1, "distributed.num_processes", "an integer >= 1", n)
+        _check(0 <= self.process_id < n, "distributed.process_id", f"0..{n - 1}", self.process_id)
+
+
+@dataclass(frozen=True)
 class ExperimentConfig:
     """A whole run: which experiment, its tasks, the stage configs, and where outputs go."""
 
@@ -509,7 +525,15 @@ class ExperimentConfig:
     replications: int = 10
     """Independent replications, each with its own exposure order."""
     vmap_replications: bool = False
-    """Run replications and conditions as one vmapped program instead of in sequence."""
+    """Stack several members per device (vmap): a condition's replications form one group,
+    spread over the devices; off, each device trains one member of a group at a time."""
+    devices: int = 0
+    """Devices per process that a group's members are sharded over (0: every local device;
+    on a CPU the entry point exposes one XLA host device per core)."""
+    grouping: Literal["condition", "replication"] = "condition"
+    """What fills a group: replications of one condition (`condition`, the faster here), or
+    both conditions of a replication side by side (`replication`)."""
+    distributed: DistributedConfig = field(default_factory=DistributedConfig)
     env: EnvConfig = field(default_factory=EnvConfig)
     data: DataConfig = field(default_factory=DataConfig)
     vae: VAEConfig = field(default_factory=VAEConfig)
@@ -542,6 +566,13 @@ class ExperimentConfig:
             self.vae_games,
         )
         _check(self.replications >= 1, "replications", "an integer >= 1", self.replications)
+        _check(self.devices >= 0, "devices", "0 (every local device) or a count", self.devices)
+        _check(
+            self.grouping in ("condition", "replication"),
+            "grouping",
+            "'condition' or 'replication'",
+            self.grouping,
+        )
         _check(
             self.rehearsal.data_mode == "random" or self.a2c.enabled,
             "rehearsal.data_mode",
@@ -601,9 +632,11 @@ def _from_dict(data: dict, cls: type, prefix: str = "") -> Any:
 
 def upgrade_recorded(data: dict) -> dict:
     """config.json of an older run, in today's fields: a run recorded before `data.seed`
-    existed collected its data with the master seed. `stages.prepare_run_dir` and
-    `wmjax.load_run` both read a recorded config through this."""
+    existed collected its data with the master seed; one recorded before `grouping` existed
+    grouped by condition. `stages.prepare_run_dir` and `wmjax.load_run` both read a recorded
+    config through this."""
     data = copy.deepcopy(data)
+    data.setdefault("grouping", "condition")  # before groups could hold several members
     if "seed" in data and isinstance(data.get("data"), dict):
         data["data"].setdefault("seed", data["seed"])
     return data

@@ -6,6 +6,7 @@ Shape legend: B batch, T time, L latent dims (32), G mixtures (5), A actions (6)
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from typing import Any
 
@@ -97,7 +98,7 @@ its gradient stay finite for any log σ (|log σ| = 50 included) and any |x − 
 (e.g. 40 clamped σ, or 40 units, away)."""
 LOG_SIGMA_MAX = 10.0
 """Upper clamp of the MDN's log σ (σ ≈ 2.2e4); see LOG_SIGMA_MIN."""
-_LOG_SQRT_2PI = 0.5 * float(jnp.log(2.0 * jnp.pi))
+_LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)  # a Python float: no JAX call at import
 
 
 def clamp_log_sigma(log_sigma: jax.Array) -> jax.Array:

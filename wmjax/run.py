@@ -19,13 +19,17 @@ import sys
 from pathlib import Path
 from types import ModuleType
 
-from wmjax.analysis import MissingAnalysisDeps
-from wmjax.checkpoint import CheckpointCorruptError
-from wmjax.cli import fail, parse_experiment, peek, preset_name
-from wmjax.config import ConfigError
-from wmjax.data import DatasetError
-from wmjax.guards import DirectoryLocked, Diverged, StopRequested, install_stop_handlers
-from wmjax.runtime import describe_devices, enable_compilation_cache
+from wmjax.runtime import describe_devices, enable_compilation_cache, expose_host_devices
+
+expose_host_devices()  # before anything below starts JAX: one XLA host device per core
+
+from wmjax import distributed  # noqa: E402
+from wmjax.analysis import MissingAnalysisDeps  # noqa: E402
+from wmjax.checkpoint import CheckpointCorruptError  # noqa: E402
+from wmjax.cli import fail, parse_experiment, peek, preset_name  # noqa: E402
+from wmjax.config import ConfigError  # noqa: E402
+from wmjax.data import DatasetError  # noqa: E402
+from wmjax.guards import DirectoryLocked, Diverged, StopRequested, install_stop_handlers  # noqa: E402
 
 EXPERIMENTS_DIR = Path(__file__).resolve().parent.parent / "experiments"
 """The paper's experiment definitions (main, supp1, supp2), beside the package."""
@@ -68,6 +72,11 @@ def main(argv: list[str] | None = None) -> int:
         fail(str(error))
     config = parse_experiment(argv, default=experiment.config(preset))
     install_stop_handlers()
+    try:
+        d = config.distributed
+        distributed.initialize(d.coordinator, d.num_processes, d.process_id)
+    except ConfigError as error:
+        fail(str(error))
     cache = enable_compilation_cache()
     print(f"[run] {describe_devices()}; compilation cache: {cache or 'off'}", flush=True)
     try:

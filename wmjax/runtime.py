@@ -1,13 +1,32 @@
-"""The JAX runtime of a run, set up once by the entry point before anything compiles: the
-persistent compilation cache (so a resumed or repeated run loads its programs instead of
-compiling them again) and a one-line description of the devices the run uses."""
+"""The JAX runtime of a run, set up once by the entry point before anything compiles: one XLA
+host device per core on a CPU (`host_devices_flag`, so the members of a group train on
+separate cores), the persistent compilation cache (so a resumed or repeated run loads its
+programs instead of compiling them again) and a one-line description of the devices. JAX is
+imported only inside the functions: the entry point imports this module before JAX starts."""
 
 from __future__ import annotations
 
 import os
 from pathlib import Path
 
-import jax
+HOST_DEVICES_FLAG = "--xla_force_host_platform_device_count"
+
+
+def expose_host_devices(environ: dict | None = None) -> int | None:
+    """Set `XLA_FLAGS` to one XLA host (CPU) device per core this process may run on, unless
+    the user set `XLA_FLAGS` (their flags win, unchanged); returns the count set, or None.
+    Must run before JAX starts its backend; it changes nothing on a GPU, whose devices are
+    the GPUs."""
+    environ = os.environ if environ is None else environ
+    if "XLA_FLAGS" in environ:
+        return None
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        cores = os.cpu_count() or 1
+    environ["XLA_FLAGS"] = f"{HOST_DEVICES_FLAG}={cores}"
+    return cores
+
 
 CACHE_ENV = "JAX_COMPILATION_CACHE_DIR"
 """JAX's own variable: where set, the run uses that directory as is."""
@@ -28,16 +47,20 @@ def enable_compilation_cache() -> str | None:
         Path(directory).mkdir(parents=True, exist_ok=True)
     except OSError:
         return None
+    import jax
+
     jax.config.update("jax_compilation_cache_dir", directory)
     return directory
 
 
 def describe_devices() -> str:
     """e.g. `JAX 0.10.2, backend cpu: 1 device (TFRT_CPU_0)`, or the GPUs' kinds."""
-    devices = jax.devices()
+    import jax
+
+    devices = jax.local_devices()
     kinds = sorted({d.device_kind for d in devices})
     return (
         f"JAX {jax.__version__}, backend {jax.default_backend()}: {len(devices)} device"
-        f"{'s' if len(devices) != 1 else ''} ({', '.join(kinds)}), "
+        f"{'s' if len(devices) != 1 else ''} per process ({', '.join(kinds)}), "
         f"{jax.process_count()} process{'es' if jax.process_count() != 1 else ''}"
     )

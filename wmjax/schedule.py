@@ -184,10 +184,13 @@ def schedules_for(config: ExperimentConfig) -> list[list[Exposure]]:
 
 @dataclass(frozen=True)
 class Member:
-    """One (replication, condition) of the experiment."""
+    """One (replication, condition) of the experiment; a `padding` member is a masked copy
+    that fills a group's last devices (`member_groups`): it computes but never trains, and
+    nothing of it is logged or saved."""
 
     replication: int
     condition: str
+    padding: bool = False
 
     @property
     def rehearses(self) -> bool:
@@ -195,14 +198,44 @@ class Member:
 
     @property
     def name(self) -> str:
-        return f"rep{self.replication}.{self.condition}"
+        return f"rep{self.replication}.{self.condition}" + (".padding" if self.padding else "")
 
 
-def member_groups(config: ExperimentConfig) -> list[list[Member]]:
-    """Members that train together as one program over a member axis: with `vmap_replications`
-    one group per condition (all replications), else one group per member. A group never mixes
-    conditions, so the group without rehearsal trains on its real batches alone (no masked
-    simulated half to compute)."""
-    if config.vmap_replications:
-        return [[Member(r, c) for r in range(config.replications)] for c in CONDITIONS]
-    return [[Member(r, c)] for r in range(config.replications) for c in CONDITIONS]
+GROUPINGS = ("condition", "replication")
+"""How members fill a group: one condition's replications (`condition`), or a replication's
+two conditions side by side (`replication`)."""
+
+
+def member_groups(
+    config: ExperimentConfig, group_size: int = 1, *, grouping: str = "condition"
+) -> list[list[Member]]:
+    """Members that train together as one program over a member axis of `group_size` (the
+    devices times the members per device, `wmjax.continual.placement`), padded to that size
+    with masked copies of the group's first member, never dropped.
+
+    With `grouping="condition"` a group holds consecutive replications of one condition (the
+    group without rehearsal trains on its real batches alone: no masked simulated half); with
+    `"replication"` the members in replication order, both conditions of a replication side
+    by side. Groups are ordered chunk by chunk, conditions within a chunk, so one member per
+    group gives rep0.with, rep0.without, rep1.with, ... (the order checkpoints were named in
+    before groups could hold several members)."""
+    if grouping not in GROUPINGS:
+        raise ConfigError(f"grouping={grouping!r} is invalid: allowed {' | '.join(GROUPINGS)}")
+    if group_size < 1:
+        raise ConfigError(f"group_size={group_size} is invalid: allowed an integer >= 1")
+    reps = range(config.replications)
+    if grouping == "replication":
+        flat = [Member(r, c) for r in reps for c in CONDITIONS]
+        chunks = [flat[i : i + group_size] for i in range(0, len(flat), group_size)]
+    else:
+        chunks = [
+            [Member(r, c) for r in reps[i : i + group_size]]
+            for i in range(0, len(reps), group_size)
+            for c in CONDITIONS
+        ]
+    return [
+        chunk
+        + [Member(chunk[0].replication, chunk[0].condition, padding=True)]
+        * (group_size - len(chunk))
+        for chunk in chunks
+    ]

@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from wmjax import distributed
 from wmjax.config import ConfigError, ExperimentConfig, upgrade_recorded
 from wmjax.continual import LoopPrograms, build_loop_programs, run_continual
 from wmjax.continual.results import METRICS_CSV, metrics_csv_text, metrics_rows
@@ -33,7 +34,17 @@ from wmjax.train_vae import VAEPrograms, encode_dataset, make_vae_programs, trai
 Log = Callable[[str], None]
 Figures = list[tuple[str, str]]
 
-LOCATION_FIELDS = ("out", "data_dir", "figures.format", "progress", "track")
+LOCATION_FIELDS = (
+    "out",
+    "data_dir",
+    "figures.format",
+    "progress",
+    "track",
+    "devices",
+    "distributed.coordinator",
+    "distributed.num_processes",
+    "distributed.process_id",
+)
 """Fields a resumed run may change: where a run lives (a moved folder) and how it presents and
 logs its results; everything else must match to resume."""
 
@@ -293,12 +304,42 @@ def run_experiment(
     `analyze` (the experiment's figures and analysis: (caption, relative path) figures), and
     the report, holding the run directory's lock throughout (a second process is refused).
     Returns the metrics."""
+    if not distributed.current().is_main:
+        return _run_member_process(config, log=log, progress=progress and config.progress)
     with exclusive(config.run_dir, what="a run"):
         out = prepare_run_dir(config)
         with open_tracker(out, track=config.track, run_config=config.to_dict()) as tracker:
             return _run_stages(
                 config, analyze, out, tracker, log=log, progress=progress and config.progress
             )
+
+
+def _run_member_process(config: ExperimentConfig, *, log: Log, progress: bool) -> dict:
+    """A process other than 0 of a run of several (`wmjax.distributed`): wait until process 0
+    has prepared the run (data, V, latents), train this process's groups of members (their
+    TensorBoard events in `tensorboard/process<k>/`), wait for every group, return {}:
+    process 0 writes the metrics, figures and report."""
+    index = distributed.current().index
+    out = Path(config.run_dir).absolute()
+    distributed.barrier("prepared")
+    with exclusive(out / "processes" / str(index), what=f"process {index} of a run"):
+        prepare_run_dir(config)  # process 0 wrote it: this only checks the config
+        vae = make_vae_programs(config.vae)
+        programs = build_loop_programs(config, vae=vae)
+        vae_params = vae_stage(config, out, vae, log, progress=False)  # restored, not trained
+        with Tracker(out / "tensorboard" / f"process{index}") as tracker:
+            run_continual(
+                programs,
+                load_task_latents(out, config.tasks, "train"),
+                load_task_latents(out, config.tasks, "test"),
+                out,
+                vae_params=vae_params,
+                progress=progress,
+                log=log,
+                tracker=tracker,
+            )
+    log(f"[run] process {index}: its members are done; process 0 writes the report")
+    return {}
 
 
 def _run_stages(
@@ -324,6 +365,7 @@ def _run_stages(
             config, out, vae, run.vae_params, config.tasks, log, progress=progress
         ),
     )
+    distributed.barrier("prepared")  # the other processes of the run may start their members
     run.metrics = run.timed(
         "continual",
         lambda: continual_stage(

@@ -296,7 +296,7 @@ def train_vae(
         record["best_test_loss"] = float(record["best_test_loss"])
     # restored arrays are committed to a device, fresh ones are not: commit both alike so the
     # train step compiles once either way
-    state = jax.device_put(state, jax.sharding.SingleDeviceSharding(jax.devices()[0]))
+    state = jax.device_put(state, jax.sharding.SingleDeviceSharding(jax.local_devices()[0]))
 
     def should_stop() -> bool:  # from the current config, so a finished run can be extended
         out_of_epochs = cfg.max_epochs is not None and record["epoch"] >= cfg.max_epochs

@@ -106,14 +106,49 @@ def stack_members(trees: Sequence[Any]) -> Any:
     return jax.tree.map(lambda *xs: jnp.stack(xs), *trees)
 
 
+def _member_rows(shard: Any, n: int) -> range:
+    """The members (rows of the leading axis) an addressable shard holds."""
+    rows = shard.index[0] if shard.index else slice(None)
+    return range(*rows.indices(n))
+
+
+def _is_sharded(leaf: Any) -> bool:
+    return isinstance(leaf, jax.Array) and len(leaf.sharding.device_set) > 1
+
+
 def member_slice(stacked: Any, index: int) -> Any:
-    """Member `index` of a member-stacked pytree."""
-    return jax.tree.map(lambda s: s[index], stacked)
+    """Member `index` of a member-stacked pytree, on the device it lives on (a sharded leaf's
+    own shard, `wmjax.continual.placement`, so C's phase runs where the member's M lives)."""
+
+    def take(s: Any) -> Any:
+        if not _is_sharded(s):
+            return s[index]
+        for shard in s.addressable_shards:
+            rows = _member_rows(shard, s.shape[0])
+            if index in rows:
+                return shard.data[index - rows.start]
+        raise IndexError(f"member {index} is on no device of this process")
+
+    return jax.tree.map(take, stacked)
 
 
 def set_member(stacked: Any, index: int, tree: Any) -> Any:
-    """`stacked` with member `index` replaced by `tree` (host-side phases only)."""
-    return jax.tree.map(lambda s, x: s.at[index].set(x), stacked, tree)
+    """`stacked` with member `index` replaced by `tree` (host-side phases only); a sharded
+    leaf keeps its sharding, only the member's own shard is rewritten."""
+
+    def put(s: Any, x: Any) -> Any:
+        if not _is_sharded(s):
+            return s.at[index].set(x)
+        shards = []
+        for shard in s.addressable_shards:
+            rows = _member_rows(shard, s.shape[0])
+            data = shard.data
+            if index in rows:
+                data = data.at[index - rows.start].set(jax.device_put(x, shard.device))
+            shards.append(data)
+        return jax.make_array_from_single_device_arrays(s.shape, s.sharding, shards)
+
+    return jax.tree.map(put, stacked, tree)
 
 
 def select_members(mask: jax.Array, new: Any, old: Any) -> Any:

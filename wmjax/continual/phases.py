@@ -51,7 +51,7 @@ def train_controllers(
     to `tracker`, which the shell flushes before the epoch's checkpoint)."""
     config, controller = programs.config, state.controller
     for i, (member, plan) in enumerate(zip(members, plans, strict=True)):
-        if not plan.ends_exposure:
+        if not plan.ends_exposure or member.padding:
             continue
         pos = plan.position
         pseudo = None
@@ -163,10 +163,11 @@ class RealData:
         config, pos = self.programs.config, plan.position
         if config.rehearsal.data_mode != "agent" or pos.exposure == 0:
             return self.train_latents[pos.task]
-        key = (member.name, pos.exposure)
+        name = Member(member.replication, member.condition).name  # a padding copy shares it
+        key = (name, pos.exposure)
         if key not in self._played:
             # one exposure's data per member at a time
-            self._played = {k: v for k, v in self._played.items() if k[0] != member.name}
+            self._played = {k: v for k, v in self._played.items() if k[0] != name}
             self._played[key] = collect_agent_latents(
                 self.programs.controller,
                 pos.task,

@@ -25,6 +25,7 @@ the epoch before (M's last epoch of the exposure is recomputed identically).
 
 from __future__ import annotations
 
+import json
 import os
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -35,9 +36,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from wmjax import distributed
 from wmjax.batches import MDNBatch
 from wmjax.checkpoint import restore_latest_verified, save_checkpoint
-from wmjax.config import ExperimentConfig
+from wmjax.config import ConfigError, ExperimentConfig
 from wmjax.continual.core import (
     GroupState,
     LoopPrograms,
@@ -50,11 +52,12 @@ from wmjax.continual.core import (
     train_keys,
 )
 from wmjax.continual.phases import RealData, train_controllers
+from wmjax.continual.placement import Placement, placement_for
 from wmjax.continual.plan import MemberPlan, member_mask, plan_epoch
 from wmjax.continual.results import EPOCH_LOG, REWARDS_LOG, collect_results
 from wmjax.continual.segments import fixed_test_segments, real_epoch_batches
 from wmjax.guards import Diverged, check_stop
-from wmjax.io import append_jsonl, repair_jsonl
+from wmjax.io import append_jsonl, repair_jsonl, write_json_atomic
 from wmjax.latents import Latents
 from wmjax.progress import progress_bar
 from wmjax.schedule import Exposure, Member, member_groups, schedules_for
@@ -73,6 +76,7 @@ class Loop:
     vae_params: Any
     log: Callable[[str], None]
     progress: bool
+    placement: Placement  # the devices of every group (`wmjax.continual.placement`)
     tracker: Tracker | None = None  # TensorBoard / W&B (`wmjax.tracking`)
 
     @property
@@ -94,19 +98,25 @@ def run_continual(
     progress: bool = True,
     log: Callable[[str], None] = print,
     tracker: Tracker | None = None,
-) -> list[dict]:
+) -> list[dict] | None:
     """Run every member group of `programs.config` through the whole schedule in `out_dir`
     (resuming each from its last checkpoint) and return the per-replication results
     (`wmjax.continual.results.collect_results`). `vae_params` (V's trained parameters) are
     needed when the controller is enabled: C acts on V's encoding of the real frames. A
-    `tracker` gets M's losses of every epoch and C's rewards of every exposure."""
+    `tracker` gets M's losses of every epoch and C's rewards of every exposure. In a run of
+    several processes (`wmjax.distributed`) each trains its own groups; process 0 returns
+    the results once all have finished, the others None."""
     config = programs.config
     if config.a2c.enabled and vae_params is None:
         raise ValueError("a2c.enabled needs vae_params: C acts on V's latents of real frames")
+    processes = distributed.current()
     out = Path(out_dir).absolute()
     out.mkdir(parents=True, exist_ok=True)
-    for name in (EPOCH_LOG, REWARDS_LOG):
-        repair_jsonl(out / name)
+    if processes.is_main:
+        for name in (EPOCH_LOG, REWARDS_LOG):
+            repair_jsonl(out / name)
+    placement, groups = member_layout(out, config, jax.local_devices(), processes)
+    distributed.barrier("continual-start")  # the logs are repaired, the layout recorded
     mdn = config.mdn
     test_segments = stack_members(
         [
@@ -118,22 +128,84 @@ def run_continual(
         programs=programs,
         out=out,
         schedules=schedules_for(config),
-        test_segments=test_segments,
+        test_segments=placement.replicate(test_segments),
         real_data=RealData(programs, train_latents, vae_params, log),
         vae_params=vae_params,
         log=log,
         progress=progress,
+        placement=placement,
         tracker=tracker,
     )
-    groups = member_groups(config)
     for index, members in enumerate(groups):
-        run_group(loop, index, members, n_groups=len(groups))
+        if processes.owns(index):
+            run_group(loop, index, members, n_groups=len(groups))
+    distributed.barrier("continual-done")
+    if not processes.is_main:
+        return None
     return collect_results(out, config, loop.schedules)
+
+
+LAYOUT_FILE = "layout.json"
+"""How the run's members were laid out when it started (groups, devices, processes)."""
+
+
+def member_layout(
+    out: Path, config: ExperimentConfig, devices: Sequence[Any], processes: distributed.Processes
+) -> tuple[Placement, list[list[Member]]]:
+    """The placement of every group and the groups of `config`'s members: the layout recorded
+    in `out/layout.json` when the run started (a resumed run keeps it, so its numbers do not
+    change), else the layout of `devices` (`config.devices` of them, 0 for all), recorded by
+    process 0. A run whose checkpoints predate the file had one member per device and one
+    device. A ConfigError (one line) when the recorded layout needs more devices than this
+    process has, or another number of processes."""
+    path = out / LAYOUT_FILE
+    if path.exists():
+        recorded = json.loads(path.read_text())
+        n_devices, per_device, n_processes = (
+            recorded["devices"],
+            recorded["per_device"],
+            recorded["processes"],
+        )
+    elif (out / "checkpoints").is_dir():
+        n_devices, n_processes = 1, 1
+        per_device = config.replications if config.vmap_replications else 1
+    else:
+        if config.devices > len(devices):
+            raise ConfigError(
+                f"devices={config.devices} is invalid: allowed 0 (every device) or 1.."
+                f"{len(devices)} (this process's devices)"
+            )
+        wanted = list(devices[: config.devices or len(devices)])
+        n_members = config.replications * (2 if config.grouping == "replication" else 1)
+        if not config.vmap_replications:
+            wanted = wanted[: max(1, min(len(wanted), n_members))]
+        placement = placement_for(config.replications, wanted, stack=config.vmap_replications)
+        n_devices, per_device, n_processes = len(wanted), placement.per_device, processes.count
+    if n_devices > len(devices) or n_processes != processes.count:
+        raise ConfigError(
+            f"out={str(out)!r} holds a run laid out over {n_devices} device(s) per process and "
+            f"{n_processes} process(es) ({LAYOUT_FILE}); this process has {len(devices)} and the "
+            f"run {processes.count}: resume with at least {n_devices} device(s) and "
+            f"{n_processes} process(es), or choose another --out"
+        )
+    placement = Placement(tuple(devices[:n_devices]), per_device)
+    groups = member_groups(config, placement.size, grouping=config.grouping)
+    if not path.exists() and processes.is_main:
+        write_json_atomic(
+            path,
+            {
+                "devices": n_devices,
+                "per_device": per_device,
+                "processes": n_processes,
+                "groups": [[m.name for m in g] for g in groups],
+            },
+        )
+    return placement, groups
 
 
 def run_group(loop: Loop, group_index: int, members: Sequence[Member], *, n_groups: int) -> None:
     """Train `members` through every epoch, resuming from the group's last checkpoint."""
-    config, programs = loop.config, loop.programs
+    config, programs, placement = loop.config, loop.programs, loop.placement
     ckpt_dir = loop.out / "checkpoints" / f"group{group_index}"
     state = initial_state(programs, members)
     start_epoch = 0
@@ -142,7 +214,8 @@ def run_group(loop: Loop, group_index: int, members: Sequence[Member], *, n_grou
         start_epoch, state, _ = restored
     if start_epoch >= loop.total_epochs:
         return
-    pools = empty_pools(config, members)
+    state = placement.place(state)
+    pools = placement.place(empty_pools(config, members))
     on_demand = config.rehearsal.generation == "on_demand"
     bar = progress_bar(
         loop.total_epochs,
@@ -203,21 +276,30 @@ def _begin_epoch(
     pools: Any,
 ) -> tuple[GroupState, Any]:
     """Freeze M*/C* and restart early stopping where the plan says so (saving the frozen
-    parameters as the previous exposure's), then regenerate the pools that need it."""
-    programs = loop.programs
+    parameters as the previous exposure's), then regenerate the pools that need it, on each
+    device for its own members."""
+    programs, placement = loop.programs, loop.placement
     freezes = member_mask(plans, "freezes")
-    state = programs.begin_epoch(
+    state = programs.begin_epoch(  # elementwise: one call over every device
         state, jnp.asarray(freezes), jnp.asarray(member_mask(plans, "new_exposure"))
     )
+    state = placement.place(state)  # XLA may return a leaf replicated: keep members apart
     for i in np.flatnonzero(freezes):
         _save_exposure_params(loop, members[i], plans[i].position.exposure - 1, state, int(i))
     regenerates = member_mask(plans, "regenerates")
     if regenerates.any():
-        pools = programs.make_pools(
+
+        def one(d, snapshot, c_snapshot, keys, regenerate, old, _):
+            if not regenerates[placement.shard_range(d)].any():
+                return old
+            return programs.make_pools(snapshot, c_snapshot, keys, regenerate, old)
+
+        pools = placement.map(
+            one,
             state.snapshot,
             state.controller_snapshot,
             pool_keys(loop.config, members, plans),
-            jnp.asarray(regenerates),
+            regenerates,
             pools,
         )
     return state, pools
@@ -232,32 +314,46 @@ def _train_and_score(
     state: GroupState,
     pools: Any,
 ) -> tuple[GroupState, dict]:
-    """One epoch of M for the group's active members (early-stopped ones keep their state),
-    every member's test loss, early stopping's update; returns the state and the log record."""
-    config, programs = loop.config, loop.programs
-    active = ~np.asarray(state.stopping.stopped)
-    train = state.train
-    if active.any():
-        rehearses = member_mask(plans, "rehearses")
-        with_sim = bool(rehearses.any())
-        train, losses, scores = programs.train_and_score[with_sim](
-            train,
-            _real_batches(loop, members, plans, state),
-            pools if with_sim else None,
-            jnp.asarray(rehearses, jnp.float32),
-            train_keys(config, members, plans),
-            jnp.asarray(active),
-            loop.test_segments,
+    """One epoch of M for the group's active members (early-stopped ones and padding keep
+    their state), every member's test loss, early stopping's update; returns the state and
+    the log record (of the real members). Each device runs its own members' program: with
+    simulated rollouts when one of them rehearses, the test loss alone when none trains."""
+    config, programs, placement = loop.config, loop.programs, loop.placement
+    padding = np.array([m.padding for m in members])
+    active = ~np.asarray(state.stopping.stopped) & ~padding
+    rehearses = member_mask(plans, "rehearses")
+    n_steps = config.mdn.batches_per_epoch
+
+    def one(d, train, real, pools, use_sim, keys, active_d, segments):
+        rows = placement.shard_range(d)
+        if not active[rows].any():
+            losses = jax.device_put(
+                np.zeros((len(rows), n_steps), np.float32), placement.devices[d]
+            )
+            return train, losses, programs.score(train.params, segments)
+        with_sim = bool(rehearses[rows].any())
+        return programs.train_and_score[with_sim](
+            train, real, pools if with_sim else None, use_sim, keys, active_d, segments
         )
-    else:
-        losses, scores = None, programs.score(train.params, loop.test_segments)
-    scores = jax.device_get(scores)
+
+    train, losses, scores = placement.map(
+        one,
+        state.train,
+        _real_batches(loop, members, plans, state) if active.any() else None,
+        pools,
+        jnp.asarray(rehearses, jnp.float32),
+        train_keys(config, members, plans),
+        active,
+        shared=loop.test_segments,
+    )
+    losses, scores = jax.device_get((losses, scores))
     stopping = state.stopping
     if config.schedule.early_stopping:
         current = np.array(
             [scores["loss"][i][config.tasks.index(p.position.task)] for i, p in enumerate(plans)]
         )
         stopping = early_stopping_update(stopping, current, active, config.schedule.early_stopping)
+        stopping = placement.place(stopping)
     record = {
         "group": group_index,
         "epoch": epoch,
@@ -268,13 +364,14 @@ def _train_and_score(
                 "task": p.position.task,
                 "exposure": p.position.exposure,
                 "trained": bool(active[i]),
-                "train_loss": float(np.mean(np.asarray(losses[i]))) if active[i] else None,
+                "train_loss": float(np.mean(losses[i])) if active[i] else None,
                 "test_loss": [float(x) for x in scores["loss"][i]],
                 "test_terms": {
                     k: [float(x) for x in scores[k][i]] for k in ("gmm", "reward", "done")
                 },
             }
             for i, (m, p) in enumerate(zip(members, plans, strict=True))
+            if not m.padding
         ],
     }
     return state._replace(train=train, stopping=stopping), record
@@ -287,7 +384,8 @@ def _check_divergence(
     member's M parameters or losses are not finite, or a loss exceeds mdn.divergence_loss."""
     limit = loop.config.mdn.divergence_loss
     finite_params = np.asarray(loop.programs.finite_per_member(state.train.params))
-    for i, (member, row) in enumerate(zip(members, record["members"], strict=True)):
+    real = [(i, m) for i, m in enumerate(members) if not m.padding]
+    for (i, member), row in zip(real, record["members"], strict=True):
         losses = {
             f"test loss of {t}": x for t, x in zip(loop.config.tasks, row["test_loss"], strict=True)
         }
@@ -334,7 +432,7 @@ def _save_exposure_params(
     """M's (and C's) parameters at the end of `exposure` (for the reconstruction grids, GIFs
     and the supplements' analysis); only replication 0 is kept. At an exposure boundary these
     are the just-frozen M*/C*; after the last epoch, the final M and C."""
-    if member.replication != 0:
+    if member.replication != 0 or member.padding:
         return
     last = exposure == len(loop.schedules[member.replication]) - 1
     params = state.train.params if last else state.snapshot
@@ -359,7 +457,8 @@ def _summarize_exposures(
     loop: Loop, members: Sequence[Member], plans: Sequence[MemberPlan], epoch: int, record: dict
 ) -> None:
     """One line per member whose exposure ended with this epoch: every task's test loss."""
-    for member, plan, row in zip(members, plans, record["members"], strict=True):
+    real = [(m, p) for m, p in zip(members, plans, strict=True) if not m.padding]
+    for (member, plan), row in zip(real, record["members"], strict=True):
         if not plan.ends_exposure:
             continue
         pos = plan.position

@@ -1,0 +1,121 @@
+"""Where a group's members live: the member axis of a group's state, sharded over a mesh of
+devices (`NamedSharding(Mesh(devices, ("member",)), P("member"))`), each device holding
+`per_device` consecutive members.
+
+A group's compiled programs run *shard-wise*: `Placement.map` dispatches the one
+single-shard program once per device on that device's slice (JAX dispatches asynchronously,
+so the devices compute at the same time) and assembles the outputs into member-sharded
+arrays again. Each device thus runs exactly the program a group of `per_device` members runs
+on one device, so a member's numbers do not depend on how many devices (or processes) the
+run uses: bit-identical for the same `per_device`. Measured on this CPU, one `jax.jit` over
+the sharded arguments (XLA's SPMD partitioner) gives the same speed-up but changes M's
+training step in the last bits (3e-8 after one step), so the run does not use it for M's
+programs; elementwise programs (`begin_epoch`, the finite check) do run as one SPMD call.
+
+A group whose members do not fill its devices is padded with masked copies of its first
+member (`Member.padding`): they compute and are never trained, logged or saved.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import jax
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+MEMBER_AXIS = "member"
+
+
+@dataclass(frozen=True, eq=False)
+class Placement:
+    """A group's devices: member i lives on `devices[i // per_device]`."""
+
+    devices: tuple[Any, ...]
+    per_device: int = 1
+
+    @property
+    def size(self) -> int:
+        """Members of a group on this placement (padding included)."""
+        return len(self.devices) * self.per_device
+
+    @property
+    def mesh(self) -> Mesh:
+        return Mesh(np.array(self.devices), (MEMBER_AXIS,))
+
+    @property
+    def sharding(self) -> NamedSharding:
+        """The member axis partitioned over the devices."""
+        return NamedSharding(self.mesh, PartitionSpec(MEMBER_AXIS))
+
+    @property
+    def replicated(self) -> NamedSharding:
+        return NamedSharding(self.mesh, PartitionSpec())
+
+    def place(self, tree: Any) -> Any:
+        """Every leaf (leading axis: the group's members) sharded over the member axis."""
+        return jax.device_put(tree, self.sharding)
+
+    def replicate(self, tree: Any) -> Any:
+        """Every leaf copied to every device (inputs all members read, like test segments)."""
+        return jax.device_put(tree, self.replicated)
+
+    def shards(self, tree: Any, *, stacked: bool = True) -> list[Any]:
+        """Per device, what it computes on, committed to it: of a member-stacked `tree` its
+        members' rows (a placed leaf's own shard; anything else, host arrays included, sliced
+        and copied there), of a `stacked=False` tree (inputs every member reads, like the
+        test segments) the whole, best from a `replicate`d copy already on the device."""
+        k = self.per_device
+
+        def local(leaf: Any, d: int) -> Any:
+            device, wanted = self.devices[d], range(d * k, (d + 1) * k)
+            if isinstance(leaf, jax.Array):
+                for shard in leaf.addressable_shards:
+                    if shard.device != device:
+                        continue
+                    data = shard.data
+                    if stacked:
+                        rows = range(*shard.index[0].indices(leaf.shape[0]))
+                        if rows != wanted:  # e.g. a replicated leaf: take this device's rows
+                            data = data[wanted.start - rows.start : wanted.stop - rows.start]
+                    return jax.device_put(data, device)
+            return jax.device_put(leaf[wanted.start : wanted.stop] if stacked else leaf, device)
+
+        return [jax.tree.map(lambda x, d=d: local(x, d), tree) for d in range(len(self.devices))]
+
+    def assemble(self, parts: Sequence[Any]) -> Any:
+        """The member-sharded pytree of per-device pytrees (each on its device)."""
+
+        def join(*xs: jax.Array) -> jax.Array:
+            shape = (sum(x.shape[0] for x in xs), *xs[0].shape[1:])
+            return jax.make_array_from_single_device_arrays(shape, self.sharding, list(xs))
+
+        return jax.tree.map(join, *parts)
+
+    def map(self, fn: Callable[..., Any], *trees: Any, shared: Any = None) -> Any:
+        """`fn(d, *shard_d_of_trees, shared_on_d)` on every device d (dispatched without
+        waiting, so the devices compute together), its outputs assembled into member-sharded
+        arrays. `trees` are member-stacked; `shared` (not member-stacked: every member reads
+        all of it) reaches each device whole. `fn` gets the device's index to pick a program
+        per device (e.g. with or without simulated rollouts)."""
+        per_tree = [self.shards(t) for t in trees]
+        per_shared = self.shards(shared, stacked=False)
+        outputs = [
+            fn(d, *(p[d] for p in per_tree), per_shared[d]) for d in range(len(self.devices))
+        ]
+        return self.assemble(outputs)
+
+    def shard_range(self, d: int) -> range:
+        """The members (group indices) on device d."""
+        return range(d * self.per_device, (d + 1) * self.per_device)
+
+
+def placement_for(n_members: int, devices: Sequence[Any], *, stack: bool) -> Placement:
+    """The placement of groups of a run over `devices`: one member per device, or with `stack`
+    (`--vmap-replications`) ceil(n_members / devices) members per device (a condition's
+    replications as one group)."""
+    per_device = math.ceil(n_members / len(devices)) if stack else 1
+    return Placement(tuple(devices), per_device)
