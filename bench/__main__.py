@@ -5,7 +5,9 @@
 
 Each section is a module `bench/bench_<section>.py` with `run(report)`; it calls
 `report(metric, value, unit)` per measurement (ratios use the unit "x"). Every line is also
-written to `bench.json` in the working directory.
+written to `bench.json` in the working directory. Like `python -m wmjax.run`, the benchmarks
+see one XLA host device per core unless XLA_FLAGS is set (`XLA_FLAGS=
+--xla_force_host_platform_device_count=1 make bench` measures the single-device setting).
 """
 
 from __future__ import annotations
@@ -18,7 +20,11 @@ import sys
 import time
 from pathlib import Path
 
-import bench
+from wmjax.runtime import expose_host_devices
+
+expose_host_devices()  # before any section starts JAX, as the run's entry point does
+
+import bench  # noqa: E402
 
 
 def available_sections() -> list[str]:

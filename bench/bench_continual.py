@@ -2,7 +2,10 @@
 train-and-score call (cpu/paper sizes: 100 batches of 16 real segments of 32 steps, plus 16
 simulated with rehearsal; H = 256, G = 5; then the test loss of the three tasks) with and without
 rehearsal, and of R = 3 replications (both conditions each) run member by member in sequence
-vs one vmapped group per condition.
+vs one vmapped group per condition. Then members in parallel on the XLA host devices
+(`wmjax.continual.placement`, one member per device): two members' epoch on 2 devices vs the
+same two one after another (R2), and the 20 members of 10 replications in groups by condition
+vs in sequence (R10), and grouped by replication instead (both conditions side by side).
 Synthetic latents: the cost does not depend on what the latents hold."""
 
 from __future__ import annotations
@@ -16,6 +19,7 @@ import numpy as np
 from bench.common import time_call
 from wmjax.continual import build_loop_programs, initial_state, pseudo_samples
 from wmjax.continual.core import member_slice, slim, stack_members
+from wmjax.continual.placement import Placement
 from wmjax.continual.segments import fixed_test_segments, real_epoch_batches
 from wmjax.latents import Latents
 from wmjax.presets import preset
@@ -77,7 +81,9 @@ def run(report) -> None:
             test_segments,
         )
         fn = programs.train_and_score[with_sim]
-        return lambda: jax.block_until_ready(fn(*args))
+        call = lambda: jax.block_until_ready(fn(*args))  # noqa: E731
+        call.args = args
+        return call
 
     compile_s, with_one = time_call(epoch_of(1, True), repeats=3)
     _, without_one = time_call(epoch_of(1, False), repeats=3)
@@ -91,3 +97,49 @@ def run(report) -> None:
     report("epoch_s_sequential_R3", sequential, "s")
     report("epoch_s_vmapped_R3", vmapped, "s")
     report("vmapped_vs_sequential_R3", sequential / vmapped, "x")
+    _members_in_parallel(report, programs, epoch_of)
+
+
+def _members_in_parallel(report, programs, epoch_of) -> None:
+    """Members on separate devices, shard-wise, as the shell runs a group (two host devices
+    here); `epoch_of(n, with_sim)` gives one member's arguments to copy per member."""
+    devices = jax.local_devices()
+    if len(devices) < 2:
+        print("(continual: one device; the members-in-parallel lines need two)")
+        return
+    placement = Placement(tuple(devices[:2]))
+    one_member = {w: epoch_of(1, w) for w in (True, False)}
+    args = {w: one_member[w].args for w in (True, False)}
+    fns = programs.train_and_score
+
+    def sequential(conditions):  # members one after another, one device
+        return lambda: jax.block_until_ready([fns[w](*args[w]) for w in conditions])
+
+    def parallel(groups):  # each group: its 2 members on the 2 devices at once
+        def step():
+            outs = []
+            for conditions in groups:
+                per_device = [
+                    jax.device_put(args[w], placement.devices[d]) for d, w in enumerate(conditions)
+                ]
+                outs.append([fns[w](*a) for w, a in zip(conditions, per_device, strict=True)])
+            return jax.block_until_ready(outs)
+
+        return step
+
+    time_call(parallel([(True, True), (False, False)]), repeats=1)  # compile on device 1
+    _, seq_r2 = time_call(sequential([True, True]), repeats=3)
+    _, par_r2 = time_call(parallel([(True, True)]), repeats=3)
+    report("epoch_s_members_sequential_R2", seq_r2, "s")
+    report("epoch_s_members_parallel_R2", par_r2, "s")
+    report("members_parallel_vs_sequential_R2", seq_r2 / par_r2, "x")
+    n = 10  # the paper's replications: 20 members
+    _, seq_r10 = time_call(sequential([True, False] * n), repeats=1)
+    by_condition = [(True, True)] * (n // 2) + [(False, False)] * (n // 2)
+    _, par_r10 = time_call(parallel(by_condition), repeats=1)
+    _, by_replication = time_call(parallel([(True, False)] * n), repeats=1)
+    report("epoch_s_members_sequential_R10", seq_r10, "s")
+    report("epoch_s_members_parallel_R10", par_r10, "s")
+    report("epoch_s_members_parallel_by_replication_R10", by_replication, "s")
+    report("members_parallel_vs_sequential_R10", seq_r10 / par_r10, "x")
+    report("grouping_condition_vs_replication_R10", by_replication / par_r10, "x")
