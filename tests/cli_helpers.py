@@ -3,17 +3,44 @@
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
 
+LOOP_OUTPUTS = ("checkpoints", "exposure_params", "exposure_controller", "figures", "tensorboard")
+LOOP_FILES = (
+    "log.jsonl",
+    "rewards.jsonl",
+    "metrics.json",
+    "metrics.csv",
+    "report.md",
+    "timings.json",
+    "layout.json",
+)
+
+
+def before_the_loop(smoke_run: Path, out: Path) -> Path:
+    """A copy of the reference run with data, V and latents, and nothing of the loop."""
+    shutil.copytree(smoke_run / "run", out)
+    for name in LOOP_OUTPUTS:
+        shutil.rmtree(out / name, ignore_errors=True)
+    for name in (*LOOP_FILES, ".lock"):  # the reference's lock file names its (dead) holder
+        (out / name).unlink(missing_ok=True)
+    return out
+
 
 def run_cli(
-    out: Path, data: Path, *extra: str, popen: bool = False, capture: bool = False
+    out: Path,
+    data: Path,
+    *extra: str,
+    popen: bool = False,
+    capture: bool = False,
+    env: dict | None = None,
 ) -> subprocess.CompletedProcess | subprocess.Popen:
     """`python -m wmjax.run --preset smoke --out OUT --data-dir DATA EXTRA...`: waited for
     (output captured), or with `popen` started and returned (output discarded unless
-    `capture`, then piped)."""
+    `capture`, then piped); `env` adds environment variables."""
     argv = [
         sys.executable,
         "-m",
@@ -26,7 +53,7 @@ def run_cli(
         str(data),
         *extra,
     ]
-    env = dict(os.environ, TQDM_DISABLE="1")
+    env = dict(os.environ, TQDM_DISABLE="1", **(env or {}))
     if popen:
         pipe = subprocess.PIPE if capture else subprocess.DEVNULL
         return subprocess.Popen(argv, env=env, stdout=pipe, stderr=pipe, text=True)

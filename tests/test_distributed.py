@@ -6,12 +6,10 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import socket
-import subprocess
-import sys
 
 import pytest
+from cli_helpers import before_the_loop, run_cli
 
 from wmjax import distributed
 from wmjax.config import ConfigError
@@ -25,42 +23,26 @@ def free_port() -> int:
 
 def test_two_processes_on_localhost_equal_one_process(smoke_run, tmp_path):
     reference = json.loads((smoke_run / "run" / "metrics.json").read_text())
-    out = tmp_path / "run"
-    shutil.copytree(smoke_run / "run", out)
-    # keep the data, V and the latents; drop what the continual loop and later stages wrote
-    for name in ("checkpoints", "exposure_params", "exposure_controller", "figures"):
-        shutil.rmtree(out / name)
-    for name in ("log.jsonl", "rewards.jsonl", "metrics.json", "report.md", "layout.json"):
-        (out / name).unlink()
+    out = before_the_loop(smoke_run, tmp_path / "run")
     port = free_port()
-    env = dict(os.environ, TQDM_DISABLE="1", XLA_FLAGS="--xla_force_host_platform_device_count=1")
+    one_device = {"XLA_FLAGS": "--xla_force_host_platform_device_count=1"}
     processes = [
-        subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "wmjax.run",
-                "--preset",
-                "smoke",
-                "--out",
-                str(out),
-                "--data-dir",
-                str(smoke_run / "data"),
-                "--distributed.coordinator",
-                f"localhost:{port}",
-                "--distributed.num-processes",
-                "2",
-                "--distributed.process-id",
-                str(k),
-            ],
-            env=env,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT,
-            text=True,
+        run_cli(
+            out,
+            smoke_run / "data",
+            "--distributed.coordinator",
+            f"localhost:{port}",
+            "--distributed.num-processes",
+            "2",
+            "--distributed.process-id",
+            str(k),
+            popen=True,
+            capture=True,
+            env=one_device,
         )
         for k in (0, 1)
     ]
-    outputs = [p.communicate(timeout=600)[0] for p in processes]
+    outputs = ["".join(p.communicate(timeout=600)) for p in processes]
     for k, (process, output) in enumerate(zip(processes, outputs, strict=True)):
         assert process.returncode == 0, f"process {k}:\n{output[-3000:]}"
     assert "2 processes" in outputs[0].splitlines()[0]

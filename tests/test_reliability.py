@@ -15,31 +15,11 @@ import time
 from pathlib import Path
 
 import pytest
-from cli_helpers import run_cli
-
-LOOP_OUTPUTS = ("checkpoints", "exposure_params", "exposure_controller", "figures", "tensorboard")
-LOOP_FILES = (
-    "log.jsonl",
-    "rewards.jsonl",
-    "metrics.json",
-    "metrics.csv",
-    "report.md",
-    "timings.json",
-)
+from cli_helpers import before_the_loop, run_cli
 
 
 def reference_metrics(smoke_run: Path) -> dict:
     return json.loads((smoke_run / "run" / "metrics.json").read_text())
-
-
-def before_the_loop(smoke_run: Path, out: Path) -> Path:
-    """A copy of the reference run with data, V and latents, and nothing of the loop."""
-    shutil.copytree(smoke_run / "run", out)
-    for name in LOOP_OUTPUTS:
-        shutil.rmtree(out / name, ignore_errors=True)
-    for name in (*LOOP_FILES, ".lock"):  # the reference's lock file names its (dead) holder
-        (out / name).unlink(missing_ok=True)
-    return out
 
 
 def error_lines(text: str) -> list[str]:

@@ -10,7 +10,7 @@ import sys
 import time
 
 import pytest
-from cli_helpers import run_cli
+from cli_helpers import before_the_loop, run_cli
 
 from wmjax.config import ConfigError, FiguresConfig
 from wmjax.data import DatasetError
@@ -86,13 +86,7 @@ def test_outputs(smoke_run):
 
 def test_resume_after_kill_is_bit_identical(smoke_run, tmp_path):
     reference = json.loads((smoke_run / "run" / "metrics.json").read_text())
-    out = tmp_path / "run"
-    shutil.copytree(smoke_run / "run", out)
-    # keep data, V and latents; drop everything the continual loop and later stages wrote
-    for name in ("checkpoints", "exposure_params", "exposure_controller", "figures"):
-        shutil.rmtree(out / name)
-    for name in ("log.jsonl", "rewards.jsonl", "metrics.json", "report.md", "timings.json"):
-        (out / name).unlink()
+    out = before_the_loop(smoke_run, tmp_path / "run")
     process = run_cli(out, smoke_run / "data", popen=True)
     deadline = time.time() + 300
     while time.time() < deadline and process.poll() is None:

@@ -222,7 +222,8 @@ def continual_stage(
 ) -> dict:
     """The continual loop over every member (resumable), then `metrics.json` and its tidy table
     `metrics.csv` (`wmjax.continual.results.metrics_rows`); returns the metrics. A `tracker`
-    gets M's and C's curves as they train and the percent-loss summary at the end."""
+    gets M's and C's curves as they train and the percent-loss summary at the end. In a run
+    of several processes only process 0 writes the metrics (the others return {})."""
     replications = run_continual(
         programs,
         load_task_latents(out, config.tasks, "train"),
@@ -233,6 +234,8 @@ def continual_stage(
         log=log,
         tracker=tracker,
     )
+    if replications is None:  # another process of the run: process 0 writes the metrics
+        return {}
     metrics = build_metrics(config.tasks, replications)
     write_json_atomic(out / "metrics.json", metrics)
     rows = metrics_rows(config.tasks, metrics["replications"])
@@ -328,15 +331,8 @@ def _run_member_process(config: ExperimentConfig, *, log: Log, progress: bool) -
         programs = build_loop_programs(config, vae=vae)
         vae_params = vae_stage(config, out, vae, log, progress=False)  # restored, not trained
         with Tracker(out / "tensorboard" / f"process{index}") as tracker:
-            run_continual(
-                programs,
-                load_task_latents(out, config.tasks, "train"),
-                load_task_latents(out, config.tasks, "test"),
-                out,
-                vae_params=vae_params,
-                progress=progress,
-                log=log,
-                tracker=tracker,
+            continual_stage(
+                config, out, programs, vae_params, log, progress=progress, tracker=tracker
             )
     log(f"[run] process {index}: its members are done; process 0 writes the report")
     return {}
