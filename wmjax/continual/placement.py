@@ -18,6 +18,7 @@ member (`Member.padding`): they compute and are never trained, logged or saved.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -42,16 +43,18 @@ class Placement:
         """Members of a group on this placement (padding included)."""
         return len(self.devices) * self.per_device
 
-    @property
+    # Built once per placement (cached in the instance's __dict__, which a frozen dataclass
+    # allows): `place`, `assemble` and `map` read them for every leaf of every epoch.
+    @functools.cached_property
     def mesh(self) -> Mesh:
         return Mesh(np.array(self.devices), (MEMBER_AXIS,))
 
-    @property
+    @functools.cached_property
     def sharding(self) -> NamedSharding:
         """The member axis partitioned over the devices."""
         return NamedSharding(self.mesh, PartitionSpec(MEMBER_AXIS))
 
-    @property
+    @functools.cached_property
     def replicated(self) -> NamedSharding:
         return NamedSharding(self.mesh, PartitionSpec())
 
