@@ -15,6 +15,15 @@ Metrics:
 - `random_median_score`: median raw score of every episode of SPEC §1's random data policy
   (repeat probability 0.5) on the same 16 envs (same reset seeds) for the same number of frames.
 - `learned_vs_random`: their ratio (target >= 1.2).
+- `env_only_frames_per_s`: the same 16 riverraid envs (one lockstep `VectorAtari`, its default
+  threads) stepped with random actions and nothing else: the emulators' ceiling on this machine.
+- `a2c_vs_env_only`: `a2c_frames_per_s` / `env_only_frames_per_s` (target >= 0.75).
+- `lockstep_frames_per_s`, `env_groups_frames_per_s`, `xla_frames_per_s` and the ratios
+  `env_groups_vs_lockstep`, `xla_vs_lockstep`: C's whole loop (acting and updates) per way of
+  stepping the envs: from Python in lockstep (`a2c.acting="host"`, `env_groups=1`), from Python
+  in two double-buffered env groups (`env_groups=2`), and from inside XLA (`acting="xla"`:
+  rollout and update one jitted program over ale-py's XLA env step); alternated over
+  SHORT_FRAMES each, twice, best of each.
 - `uniform_median_score`, `learned_vs_uniform`: context, not a target. C starts near-uniform
   (head kernels scaled by 1e-3, logits within ~1e-3 of 0), and a uniform i.i.d. policy already
   scores well above the repeat-0.5 data policy on riverraid (it swerves into the banks less), so
@@ -25,6 +34,7 @@ Metrics:
 
 from __future__ import annotations
 
+import dataclasses
 import time
 
 import jax
@@ -33,6 +43,8 @@ import numpy as np
 
 from wmjax.config import A2CConfig, VAEConfig
 from wmjax.controller import make_controller_trainer, random_policy_episodes, train_controller
+from wmjax.controller.a2c import env_seeds
+from wmjax.envs import VectorAtari
 from wmjax.metrics import median_reward_windows
 from wmjax.models.mdn_rnn import MDNRNN
 from wmjax.models.vae import init_vae_params
@@ -41,6 +53,7 @@ from wmjax.train_vae import make_vae
 GAME = "riverraid"
 LEARN_FRAMES = 300_000  # about 8 minutes of training on this 2-core machine
 WARMUP_FRAMES = 800
+SHORT_FRAMES = 30_000  # each timing of one way of stepping the envs
 LAST_FRACTION = 0.25  # the learned median uses the episodes ending in this last share
 SEED = 0
 
@@ -106,8 +119,61 @@ def run(report) -> None:
     uniform = float(np.median(uniform_log.raw_score))
     print(f"  uniform policy: {len(uniform_log.frame)} episodes")
 
+    env_only = _env_only_frames_per_s(a2c.n_envs, LEARN_FRAMES // 4)
+    report("env_only_frames_per_s", env_only, "frames/s")
+    report("a2c_vs_env_only", (LEARN_FRAMES / elapsed) / env_only, "x")
+    _acting_modes(report, a2c, vae, mdn, vae_params, mdn_params)
+
     report("learned_median_score", learned, "score")
     report("random_median_score", random, "score")
     report("learned_vs_random", learned / random, "x")
     report("uniform_median_score", uniform, "score")
     report("learned_vs_uniform", learned / uniform, "x")
+
+
+def _env_only_frames_per_s(n_envs: int, frames: int) -> float:
+    rng = np.random.default_rng(SEED)
+    with VectorAtari(GAME, n_envs) as env:
+        env.reset(env_seeds(SEED, n_envs))
+        steps = frames // n_envs
+        start = time.perf_counter()
+        for _ in range(steps):
+            env.step(rng.integers(0, 6, n_envs, dtype=np.int32))
+        return steps * n_envs / (time.perf_counter() - start)
+
+
+def _acting_modes(report, a2c, vae, mdn, vae_params, mdn_params) -> None:
+    """C's whole loop per way of stepping the envs, alternated, best of two runs each."""
+    modes = {"lockstep": ("host", 1), "env_groups": ("host", 2), "xla": ("xla", 1)}
+    trainers = {
+        name: make_controller_trainer(
+            dataclasses.replace(a2c, acting=acting, env_groups=groups), vae, mdn
+        )
+        for name, (acting, groups) in modes.items()
+    }
+
+    def run(trainer, frames: int) -> float:
+        start = time.perf_counter()
+        train_controller(
+            trainer,
+            trainer.init(jax.random.key(SEED)),
+            GAME,
+            vae_params,
+            mdn_params,
+            seed=SEED,
+            frames=frames,
+            progress=False,
+        )
+        return frames / (time.perf_counter() - start)
+
+    for trainer in trainers.values():  # compile each first
+        run(trainer, WARMUP_FRAMES)
+    rates: dict[str, list[float]] = {name: [] for name in modes}
+    for _ in range(2):
+        for name, trainer in trainers.items():
+            rates[name].append(run(trainer, SHORT_FRAMES))
+    best = {name: max(r) for name, r in rates.items()}
+    for name, rate in best.items():
+        report(f"{name}_frames_per_s", rate, "frames/s")
+    report("env_groups_vs_lockstep", best["env_groups"] / best["lockstep"], "x")
+    report("xla_vs_lockstep", best["xla"] / best["lockstep"], "x")

@@ -100,7 +100,9 @@ def test_from_dict_defaults_sections_a_run_predates():
     for newer in ("figures", "progress", "track"):
         recorded.pop(newer)
     recorded["data"].pop("seed", None)
+    recorded["a2c"].pop("env_groups")
     config = ExperimentConfig.from_dict(upgrade_recorded(recorded))
+    assert config.a2c.env_groups == 1  # stepped its envs in lockstep
     assert config.figures.format == "png" and config.progress and not config.track
     assert config.tasks == ExperimentConfig().tasks and isinstance(config.tasks, tuple)
     assert config.data.seed == 3  # collected with the master seed before data.seed existed

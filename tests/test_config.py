@@ -6,6 +6,7 @@ from wmjax.cli import parse_experiment
 from wmjax.config import (
     ALL_GAMES,
     PRESETS,
+    A2CConfig,
     ConfigError,
     DataConfig,
     ExperimentConfig,
@@ -83,6 +84,8 @@ def test_configs_are_frozen():
         (lambda: ExperimentConfig(out="runs/{preset}"), "out"),
         (lambda: ExperimentConfig(out="runs/{"), "out"),
         (lambda: ExperimentConfig(out=""), "out"),
+        (lambda: A2CConfig(n_envs=4, env_groups=5), "a2c.env_groups"),
+        (lambda: A2CConfig(env_groups=0), "a2c.env_groups"),
     ],
 )
 def test_validation_names_the_field(make, field):

@@ -285,6 +285,9 @@ class MDNConfig:
         )
 
 
+ACTING = ("host", "xla")
+
+
 @dataclass(frozen=True)
 class A2CConfig:
     """C: the A2C controller on [z, h] and its distillation from C* (SPEC §4)."""
@@ -329,6 +332,14 @@ class A2CConfig:
     """Simulated rollouts per distillation minibatch [decision] (16 x 32 steps = 512 frames)."""
     head_init_scale: float = 1e-3
     """Scale of C's actor and critic kernels at init [decision] (DeepRL's layer_init(..., 1e-3))."""
+    env_groups: int = 1
+    """Groups the n_envs envs are stepped in [decision]: with 2, one group's emulators step in
+    their threads while C acts on the other (double-buffered acting). 1: all envs in lockstep.
+    The A2C update is the same either way (`wmjax.controller.loop`). Host acting only."""
+    acting: str = "host"
+    """Where C's envs are stepped [decision]: "host" (from Python, one jitted act per step) or
+    "xla" (a whole rollout and its update in one jitted program, the env step an XLA call into
+    ale-py's C++ vector env)."""
 
     def __post_init__(self) -> None:
         for name in (
@@ -341,9 +352,17 @@ class A2CConfig:
             "distill_every",
             "distill_frames",
             "reward_window",
+            "env_groups",
         ):
             value = getattr(self, name)
             _check(value >= 1, f"a2c.{name}", "an integer >= 1", value)
+        _check(self.acting in ACTING, "a2c.acting", " | ".join(ACTING), self.acting)
+        _check(
+            self.env_groups <= self.n_envs,
+            "a2c.env_groups",
+            f"an integer in 1..a2c.n_envs ({self.n_envs})",
+            self.env_groups,
+        )
         _check(0.0 <= self.gamma <= 1.0, "a2c.gamma", "a number in [0, 1]", self.gamma)
         for name in ("entropy_weight", "value_weight"):
             value = getattr(self, name)
@@ -633,10 +652,14 @@ def _from_dict(data: dict, cls: type, prefix: str = "") -> Any:
 def upgrade_recorded(data: dict) -> dict:
     """config.json of an older run, in today's fields: a run recorded before `data.seed`
     existed collected its data with the master seed; one recorded before `grouping` existed
-    grouped by condition. `stages.prepare_run_dir` and `wmjax.load_run` both read a recorded
+    grouped by condition; one recorded before `a2c.env_groups` existed stepped its envs in
+    lockstep. `stages.prepare_run_dir` and `wmjax.load_run` both read a recorded
     config through this."""
     data = copy.deepcopy(data)
     data.setdefault("grouping", "condition")  # before groups could hold several members
+    if isinstance(data.get("a2c"), dict):
+        data["a2c"].setdefault("env_groups", 1)  # before double-buffered acting
+        data["a2c"].setdefault("acting", "host")  # before acting inside XLA
     if "seed" in data and isinstance(data.get("data"), dict):
         data["data"].setdefault("seed", data["seed"])
     return data

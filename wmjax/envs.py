@@ -19,6 +19,8 @@ import os
 from typing import NamedTuple
 
 import gymnasium as gym
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 from wmjax.config import EnvConfig, ale_env_id, check_game
@@ -128,6 +130,12 @@ class VectorAtari:
 
     def step(self, actions: np.ndarray) -> StepResult:
         """Step every env with actions in 0..5; envs that ended last step reset instead."""
+        self.send(actions)
+        return self.recv()
+
+    def send(self, actions: np.ndarray) -> None:
+        """Start a step of every env (actions in 0..5) and return at once: the emulators step
+        in their C++ threads until `recv`, so the caller can compute meanwhile."""
         actions = np.asarray(actions, dtype=np.int32)
         if (
             actions.shape != (self.n_envs,)
@@ -137,7 +145,11 @@ class VectorAtari:
             raise ValueError(
                 f"actions must be ({self.n_envs},) ints in 0..{self.config.n_actions - 1}"
             )
-        obs, raw_reward, terminated, truncated, info = self._env.step(actions)
+        self._env.send(actions)
+
+    def recv(self) -> StepResult:
+        """Wait for the step `send` started; envs that ended the step before only reset."""
+        obs, raw_reward, terminated, truncated, info = self._env.recv()
         is_reset_step = self._was_done.copy()
         terminated = terminated.astype(bool) & ~is_reset_step
         truncated = truncated.astype(bool) & ~is_reset_step & ~terminated
@@ -153,6 +165,13 @@ class VectorAtari:
             is_reset_step=is_reset_step,
         )
 
+    def xla_handle(self):
+        """These envs' handle for `xla_env_step` inside a jitted program ((8,) uint8; the FFI
+        targets are registered on first use). Step them either from Python or from XLA: the
+        handle does not see `_was_done`, so `recv` after XLA steps would misflag resets."""
+        handle, _, _ = self._env.xla()
+        return handle
+
     def close(self) -> None:
         self._env.close()
 
@@ -161,6 +180,48 @@ class VectorAtari:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+class XLAStep(NamedTuple):
+    """One vectorized step inside XLA (`xla_env_step`), with `StepResult`'s semantics."""
+
+    obs: jax.Array  # (N, 64, 64, 3) uint8
+    raw_reward: jax.Array  # (N,) float32, 0 at reset steps
+    terminated: jax.Array  # (N,) bool, game over
+    truncated: jax.Array  # (N,) bool, step limit without game over
+    is_reset_step: jax.Array  # (N,) bool: this step only reset the env (no transition)
+
+
+def xla_env_step(handle, actions, was_done, *, obs_size: int = 64):
+    """Step the vector env behind `handle` (`VectorAtari.xla_handle`) with `actions` (N,) int32
+    from inside a jitted program: ale-py's C++ step as an XLA FFI call (`AtariVectorEnv.xla`'s
+    target `atari_vector_xla_step`, called here directly so that one compiled program serves
+    every env of the same shape; ale-py's own wrapper is a closure per env). `was_done` (N,)
+    bool: the envs whose previous step ended an episode, so this step only resets them (next-step
+    autoreset, as `VectorAtari.step` flags it). Returns (handle, `XLAStep`)."""
+    n = actions.shape[0]
+    vector = (n,)
+    handle, obs, reward, terminated, truncated, *_ = jax.ffi.ffi_call(
+        "atari_vector_xla_step",
+        (
+            jax.ShapeDtypeStruct((8,), jnp.uint8),  # handle
+            jax.ShapeDtypeStruct((n, 1, obs_size, obs_size, 3), jnp.uint8),  # frames
+            jax.ShapeDtypeStruct(vector, jnp.int32),  # rewards
+            jax.ShapeDtypeStruct(vector, jnp.bool_),  # terminations
+            jax.ShapeDtypeStruct(vector, jnp.bool_),  # truncations
+            jax.ShapeDtypeStruct(vector, jnp.int32),  # env ids
+            jax.ShapeDtypeStruct(vector, jnp.int32),  # lives
+            jax.ShapeDtypeStruct(vector, jnp.int32),  # frame numbers
+            jax.ShapeDtypeStruct(vector, jnp.int32),  # episode frame numbers
+        ),
+        vmap_method="broadcast_all",
+        has_side_effect=True,
+    )(handle, actions.astype(jnp.int32), jnp.ones(vector, jnp.float32))
+    is_reset = was_done
+    terminated = terminated & ~is_reset
+    truncated = truncated & ~is_reset & ~terminated
+    raw = jnp.where(is_reset, 0.0, reward.astype(jnp.float32))
+    return handle, XLAStep(obs[:, 0], raw, terminated, truncated, is_reset)
 
 
 def make_gym_env(game: str, env_config: EnvConfig = EnvConfig(), **kwargs) -> gym.Env:

@@ -12,6 +12,16 @@ where `make_policy_fn` (C and the action draw only) samples a_n with the updated
 every frame goes through V and M exactly once and the rollouts stay exactly on-policy (DeepRL,
 baselines and purejaxrl instead re-run the whole network on s_n, here +20% of V's work).
 
+Env groups (`a2c.env_groups` = G) [decision]: the N envs are G vector envs of consecutive envs
+(reset seeds as for one: `env_seeds(seed, N)` split), and each step runs group by group: receive
+group g's previous step, act on it, send its actions, so group g's emulators step in their C++
+threads while C acts on the groups after it (double-buffered sampling, as in Sample Factory or
+envpool's async mode). Each group acts with its own LSTM carries and its own key (split from the
+exposure's); G = 1 is the plain lockstep loop, bit for bit. Only the order in which the
+emulators are stepped changes: every env still takes its step t with the actions of the same
+parameters, the rollout is the same (n, N) block in env order and the update the same
+synchronous A2C step over all N envs (so is the bootstrap, per group).
+
 Frames: a frame is one agent step of one env (SPEC §4), reset steps included; an exposure runs
 ceil(frames / (N·n)) rollouts of N envs × n steps. Frame indices in the episode log count from
 the exposure's start.
@@ -26,7 +36,9 @@ on its own RMSprop statistics (`wmjax.controller.a2c`).
 
 from __future__ import annotations
 
+import contextlib
 import math
+from collections.abc import Callable, Iterator
 from typing import Any
 
 import jax
@@ -45,7 +57,7 @@ from wmjax.controller.a2c import (
     env_seeds,
 )
 from wmjax.controller.programs import ControllerTrainer
-from wmjax.envs import StepResult, VectorAtari, random_policy_actions
+from wmjax.envs import StepResult, VectorAtari, clip_reward, random_policy_actions
 from wmjax.guards import Diverged, all_finite, check_stop
 from wmjax.models.mdn_rnn import zero_carry
 from wmjax.progress import progress_bar
@@ -85,6 +97,26 @@ class _EpisodeTracker:
         """Median raw score of the episodes ending after `since_frame` (NaN if none)."""
         scores = [raw for frame, raw, _, _ in self.records if frame > since_frame]
         return float(np.median(scores)) if scores else float("nan")
+
+
+# ---- env groups ------------------------------------------------------------------------------
+
+
+def env_groups(n_envs: int, n_groups: int) -> list[slice]:
+    """The envs 0..n_envs-1 as `n_groups` consecutive slices, sizes differing by at most one."""
+    if not 1 <= n_groups <= n_envs:
+        raise ValueError(f"n_groups must be in 1..{n_envs}, got {n_groups}")
+    bounds = [round(i * n_envs / n_groups) for i in range(n_groups + 1)]
+    return [slice(lo, hi) for lo, hi in zip(bounds[:-1], bounds[1:], strict=True)]
+
+
+def _joined(parts: list[Any]) -> Any:
+    """The groups' parts of one step along the env axis (arrays or `StepResult`s)."""
+    if len(parts) == 1:
+        return parts[0]
+    if isinstance(parts[0], StepResult):
+        return StepResult(*(np.concatenate(field) for field in zip(*parts, strict=True)))
+    return jnp.concatenate(parts)
 
 
 # ---- the exposure loop -------------------------------------------------------------------------
@@ -132,53 +164,13 @@ def train_controller(
         leave=False,
         unit_scale=True,
     )
-    frame = frames_since_distill = distill_phases = 0
+    frames_since_distill = distill_phases = 0
     next_check = a2c.reward_window
-    carry = ActorCarry(zero_carry((n_envs,), trainer.mdn_model.hidden_size), act_key)
-    with VectorAtari(
-        task, n_envs, env_config=trainer.env_config, max_steps=trainer.max_episode_steps
-    ) as env:
-        obs = env.reset(env_seeds(seed, n_envs))
-        episode_start = np.ones(n_envs, bool)
-        rewards = np.zeros((n_steps, n_envs), np.float32)
-        dones = np.zeros((n_steps, n_envs), np.float32)
-        mask = np.zeros((n_steps, n_envs), np.float32)
-        observed: ActOutputs | None = None
+    acting = _xla_acting if a2c.acting == "xla" else _host_acting
+    with acting(trainer, task, seed, act_key, vae_params, mdn_params, tracker) as rollout_step:
         for rollout_index in range(n_rollouts):
-            # ---- act for n steps, storing [z_t, h_t] of each step
-            features_z, features_h, actions = [], [], []
-            for t in range(n_steps):
-                if t == 0 and observed is not None:  # s_0 went through V and M as a bootstrap
-                    outputs, carry = trainer.policy(state.params, observed.z, observed.h, carry)
-                else:
-                    outputs, carry = trainer.act(
-                        state.params, vae_params, mdn_params, carry, obs, episode_start
-                    )
-                result = env.step(np.asarray(outputs.actions))
-                frame += n_envs
-                tracker.update(result, frame)
-                features_z.append(outputs.z)
-                features_h.append(outputs.h)
-                actions.append(outputs.actions)
-                rewards[t] = result.reward
-                dones[t] = result.terminated | result.truncated
-                mask[t] = ~result.is_reset_step
-                obs, episode_start = result.obs, result.is_reset_step
-            # ---- bootstrap V(s_n) with the same parameters; s_n's features start the next rollout
-            bootstrap, carry = trainer.act(
-                state.params, vae_params, mdn_params, carry, obs, episode_start
-            )
-            observed = bootstrap
-            rollout = A2CRollout(
-                jnp.stack(features_z),
-                jnp.stack(features_h),
-                jnp.stack(actions),
-                rewards.copy(),
-                dones.copy(),
-                mask.copy(),
-                bootstrap.value,
-            )
-            state, _ = trainer.a2c_step(state, rollout)
+            state = rollout_step(state)  # n steps of the envs and one A2C update
+            frame = (rollout_index + 1) * rollout_frames
 
             # ---- distillation from C* every distill_every real frames
             frames_since_distill += rollout_frames
@@ -208,6 +200,157 @@ def train_controller(
                 bar.update(frame - bar.n)
     bar.close()
     return state, tracker.log()
+
+
+RolloutStep = Callable[[ControllerState], ControllerState]
+
+
+@contextlib.contextmanager
+def _host_acting(
+    trainer: ControllerTrainer,
+    task: str,
+    seed: int,
+    key: jax.Array,
+    vae_params: Any,
+    mdn_params: Any,
+    tracker: _EpisodeTracker,
+) -> Iterator[RolloutStep]:
+    """`a2c.acting = "host"`: the envs stepped from Python, one jitted `act` per step and env
+    group (`a2c.env_groups`, module docstring); yields `rollout_step(state) -> state`, one
+    rollout and its A2C update."""
+    a2c = trainer.a2c
+    n_envs, n_steps = a2c.n_envs, a2c.n_steps
+    groups = env_groups(n_envs, a2c.env_groups)
+    group_keys = [key] if len(groups) == 1 else list(jax.random.split(key, len(groups)))
+    sizes = [g.stop - g.start for g in groups]
+    hidden = trainer.mdn_model.hidden_size
+    carries = [
+        ActorCarry(zero_carry((n,), hidden), k) for n, k in zip(sizes, group_keys, strict=True)
+    ]
+    seeds = env_seeds(seed, n_envs)
+    frame = 0
+    with contextlib.ExitStack() as stack:
+        envs = [
+            stack.enter_context(
+                VectorAtari(
+                    task, n, env_config=trainer.env_config, max_steps=trainer.max_episode_steps
+                )
+            )
+            for n in sizes
+        ]
+        obs = [env.reset(seeds[g]) for env, g in zip(envs, groups, strict=True)]
+        episode_start = [np.ones(n, bool) for n in sizes]
+        rewards = np.zeros((n_steps, n_envs), np.float32)
+        dones = np.zeros((n_steps, n_envs), np.float32)
+        mask = np.zeros((n_steps, n_envs), np.float32)
+        observed: list[ActOutputs | None] = [None] * len(groups)
+        pending: list[StepResult | None] = [None] * len(groups)  # a step's results so far
+
+        def receive(g: int, t: int) -> None:
+            """Group g's step t from its emulators; once every group has it, step t is logged."""
+            nonlocal frame
+            result = envs[g].recv()
+            rows = groups[g]
+            rewards[t, rows] = result.reward
+            dones[t, rows] = result.terminated | result.truncated
+            mask[t, rows] = ~result.is_reset_step
+            obs[g], episode_start[g] = result.obs, result.is_reset_step
+            pending[g] = result
+            if g == len(groups) - 1:
+                frame += n_envs
+                tracker.update(_joined(pending), frame)
+
+        def rollout_step(state: ControllerState) -> ControllerState:
+            # ---- act for n steps, storing [z_t, h_t] of each step. Group g's step t is sent to
+            # its emulators as soon as C has acted on it, and received just before C acts on
+            # g's step t+1: meanwhile C acts on the other groups (module docstring).
+            features_z, features_h, actions = [], [], []
+            for t in range(n_steps):
+                step_z, step_h, step_actions = [], [], []
+                for g in range(len(groups)):
+                    if t > 0:
+                        receive(g, t - 1)
+                    if t == 0 and observed[g] is not None:  # s_0 went through V and M already
+                        outputs, carries[g] = trainer.policy(
+                            state.params, observed[g].z, observed[g].h, carries[g]
+                        )
+                    else:
+                        outputs, carries[g] = trainer.act(
+                            state.params,
+                            vae_params,
+                            mdn_params,
+                            carries[g],
+                            obs[g],
+                            episode_start[g],
+                        )
+                    envs[g].send(np.asarray(outputs.actions))
+                    step_z.append(outputs.z)
+                    step_h.append(outputs.h)
+                    step_actions.append(outputs.actions)
+                features_z.append(_joined(step_z))
+                features_h.append(_joined(step_h))
+                actions.append(_joined(step_actions))
+            # ---- bootstrap V(s_n) with the same parameters; s_n's features start the next rollout
+            for g in range(len(groups)):
+                receive(g, n_steps - 1)
+                observed[g], carries[g] = trainer.act(
+                    state.params, vae_params, mdn_params, carries[g], obs[g], episode_start[g]
+                )
+            rollout = A2CRollout(
+                jnp.stack(features_z),
+                jnp.stack(features_h),
+                jnp.stack(actions),
+                rewards.copy(),
+                dones.copy(),
+                mask.copy(),
+                _joined([o.value for o in observed]),
+            )
+            state, _ = trainer.a2c_step(state, rollout)
+            return state
+
+        yield rollout_step
+
+
+@contextlib.contextmanager
+def _xla_acting(
+    trainer: ControllerTrainer,
+    task: str,
+    seed: int,
+    key: jax.Array,
+    vae_params: Any,
+    mdn_params: Any,
+    tracker: _EpisodeTracker,
+) -> Iterator[RolloutStep]:
+    """`a2c.acting = "xla"`: each rollout and its update one jitted program
+    (`make_xla_rollout_fn`), stepping the envs from inside XLA; the host reads each step's
+    rewards and episode ends back for the episode log (module docstring)."""
+    n_envs = trainer.a2c.n_envs
+    with VectorAtari(
+        task, n_envs, env_config=trainer.env_config, max_steps=trainer.max_episode_steps
+    ) as env:
+        frames = env.reset(env_seeds(seed, n_envs))
+        acting = trainer.xla_start(vae_params, mdn_params, env.xla_handle(), frames, key)
+        frame = 0
+
+        def rollout_step(state: ControllerState) -> ControllerState:
+            nonlocal acting, frame
+            state, acting, _, log = trainer.xla_rollout(state, vae_params, mdn_params, acting)
+            raw, terminated, truncated, reset = jax.device_get(log)
+            for t in range(raw.shape[0]):
+                frame += n_envs
+                step = StepResult(
+                    obs=None,
+                    raw_reward=raw[t],
+                    reward=clip_reward(raw[t]),
+                    terminated=terminated[t],
+                    truncated=truncated[t],
+                    lives=None,
+                    is_reset_step=reset[t],
+                )
+                tracker.update(step, frame)
+            return state
+
+        yield rollout_step
 
 
 # ---- baseline ----------------------------------------------------------------------------------

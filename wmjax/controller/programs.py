@@ -14,8 +14,12 @@ Compiled entry points, each made once by a factory that closes over the modules 
   it does not even receive): n-step returns (`nstep_returns`), `a2c_loss`, clip, RMSprop.
 - `make_policy_fn`: C and the action draw alone, on features `act` already computed.
 - `make_distill_step`: one distillation phase, `lax.scan` over minibatches of simulated steps.
+- `make_xla_rollout_fn` (`a2c.acting = "xla"`): a whole rollout in one program: n steps of
+  C's action draw, the env step as an XLA call into ale-py's C++ vector env (`xla_env_step`)
+  and V + M on the new frame, in a `lax.scan`, then the bootstrap value and `a2c_step`. The
+  host only reads each step's rewards and episode ends back for the episode log.
 
-`make_controller_trainer` builds all four once per run, in a `ControllerTrainer`; the env loop
+`make_controller_trainer` builds them all once per run, in a `ControllerTrainer`; the env loop
 that drives them is `wmjax.controller.loop`.
 
 Shape legend: N envs, T rollout steps (n = 5), L latent (32), H LSTM hidden (256), A actions (6),
@@ -27,7 +31,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 from collections.abc import Callable
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -48,9 +52,10 @@ from wmjax.controller.a2c import (
     make_controller,
     make_controller_optimizer,
 )
+from wmjax.envs import xla_env_step
 from wmjax.losses import a2c_loss, controller_distillation_loss, nstep_returns
 from wmjax.models.controller import Controller
-from wmjax.models.mdn_rnn import MDNRNN
+from wmjax.models.mdn_rnn import MDNRNN, Carry, zero_carry
 from wmjax.models.vae import VAE, to_unit_float
 
 
@@ -173,6 +178,95 @@ def make_distill_step(
     return jax.jit(distill)
 
 
+# ---- acting inside XLA ----------------------------------------------------------------------
+
+
+class ActingState(NamedTuple):
+    """What one jitted rollout hands the next (`make_xla_rollout_fn`): the envs and C's view."""
+
+    handle: jax.Array  # (8,) uint8: ale-py's vector env (`VectorAtari.xla_handle`)
+    lstm: Carry  # M's LSTM carry per env, after the current frame
+    key: jax.Array  # typed PRNG key of the action draws
+    z: jax.Array  # (N, L) the current frame's features: V's z ...
+    h: jax.Array  # (N, H) ... and M's h, so each frame goes through V and M once
+    was_done: jax.Array  # (N,) bool: the last step ended an episode (the next only resets)
+
+
+class StepLog(NamedTuple):
+    """Per step of a rollout (T, N), what the host's episode log needs."""
+
+    raw_reward: jax.Array  # float32, 0 at reset steps
+    terminated: jax.Array  # bool
+    truncated: jax.Array  # bool
+    is_reset_step: jax.Array  # bool
+
+
+def make_xla_rollout_fn(
+    vae_model: VAE,
+    mdn_model: MDNRNN,
+    controller_model: Controller,
+    a2c_step: Callable[[ControllerState, A2CRollout], tuple[ControllerState, dict]],
+    *,
+    n_steps: int,
+    obs_size: int,
+) -> tuple[Callable[..., ActingState], Callable[..., tuple[Any, ...]]]:
+    """Jitted `(start, rollout)` of acting inside XLA:
+
+    - `start(vae_params, mdn_params, handle, frames, key) -> ActingState`: the exposure's
+      first frames (N, 64, 64, 3) through V and M (LSTM from zero).
+    - `rollout(state, vae_params, mdn_params, acting) -> (state, acting, rollout, StepLog)`
+      (`rollout`: the `A2CRollout` the update trained on): n steps
+      of a_t ~ C([z_t, h_t]), the env step and [z_{t+1}, h_{t+1}] of the frame it returns (the
+      LSTM carry zeroed first where that frame starts an episode), then the bootstrap value
+      C's v(z_n, h_n) with the same parameters and one `a2c_step` on the rollout. Rewards are
+      clipped to their sign, dones are game over or time limit, reset steps are masked: the
+      rollout `a2c_step` gets is the host loop's, computed in another order."""
+
+    def observe(vae_params, mdn_params, lstm, frames, starts):
+        vae_params = jax.lax.stop_gradient(vae_params)
+        mdn_params = jax.lax.stop_gradient(mdn_params)
+        z, _ = vae_model.apply(vae_params, to_unit_float(frames), method=VAE.encode)
+        lstm = jax.tree.map(lambda x: jnp.where(starts[:, None], 0.0, x), lstm)
+        return z, mdn_model.apply(mdn_params, lstm, z, method=MDNRNN.lstm_step)
+
+    def start(vae_params, mdn_params, handle, frames, key) -> ActingState:
+        n = frames.shape[0]
+        lstm = zero_carry((n,), mdn_model.hidden_size)
+        z, lstm = observe(vae_params, mdn_params, lstm, frames, jnp.ones(n, bool))
+        return ActingState(handle, lstm, key, z, lstm[1], jnp.zeros(n, bool))
+
+    def rollout(state, vae_params, mdn_params, acting: ActingState):
+        def step(acting: ActingState, _):
+            outputs, key = _sample_policy(
+                controller_model, state.params, acting.z, acting.h, acting.key
+            )
+            handle, result = xla_env_step(
+                acting.handle, outputs.actions, acting.was_done, obs_size=obs_size
+            )
+            z, lstm = observe(vae_params, mdn_params, acting.lstm, result.obs, result.is_reset_step)
+            ended = result.terminated | result.truncated
+            logged = StepLog(
+                result.raw_reward, result.terminated, result.truncated, result.is_reset_step
+            )
+            return ActingState(handle, lstm, key, z, lstm[1], ended), (outputs, logged)
+
+        acting, (outputs, log) = jax.lax.scan(step, acting, None, length=n_steps)
+        bootstrap = controller_model.apply(state.params, acting.z, acting.h).value
+        rollout = A2CRollout(
+            outputs.z,
+            outputs.h,
+            outputs.actions,
+            jnp.sign(log.raw_reward),
+            (log.terminated | log.truncated).astype(jnp.float32),
+            (~log.is_reset_step).astype(jnp.float32),
+            bootstrap,
+        )
+        state, _ = a2c_step(state, rollout)
+        return state, acting, rollout, log
+
+    return jax.jit(start), jax.jit(rollout)
+
+
 # ---- the trainer -------------------------------------------------------------------------------
 
 
@@ -192,6 +286,8 @@ class ControllerTrainer:
     policy: Callable[..., tuple[ActOutputs, ActorCarry]]
     a2c_step: Callable[[ControllerState, A2CRollout], tuple[ControllerState, dict]]
     distill_step: Callable[[ControllerState, DistillBatch, jax.Array], tuple[ControllerState, dict]]
+    xla_start: Callable[..., ActingState]
+    xla_rollout: Callable[..., tuple[ControllerState, ActingState, A2CRollout, StepLog]]
     max_episode_steps: int = MAX_EPISODE_STEPS
     distill_batch_rollouts: int = DISTILL_BATCH_ROLLOUTS
     head_init_scale: float = HEAD_INIT_SCALE
@@ -223,7 +319,7 @@ def make_controller_trainer(
     distill_batch_rollouts: int | None = None,
     head_init_scale: float | None = None,
 ) -> ControllerTrainer:
-    """Build C (from `config.a2c`, or an `A2CConfig`), its optimizer and the four jitted entry
+    """Build C (from `config.a2c`, or an `A2CConfig`), its optimizer and the jitted entry
     points once. `env_config` defaults to `config.env` (or `EnvConfig()` for an A2CConfig); the
     other keyword arguments override the A2CConfig fields of the same name."""
     if isinstance(config, ExperimentConfig):
@@ -240,6 +336,21 @@ def make_controller_trainer(
         raise ValueError(f"max_episode_steps must be >= 1, got {max_episode_steps}")
     controller_model = make_controller(a2c, env_config.n_actions)
     optimizer = make_controller_optimizer(a2c)
+    a2c_step = make_a2c_step(
+        controller_model,
+        optimizer,
+        gamma=a2c.gamma,
+        value_weight=a2c.value_weight,
+        entropy_weight=a2c.entropy_weight,
+    )
+    xla_start, xla_rollout = make_xla_rollout_fn(
+        vae_model,
+        mdn_model,
+        controller_model,
+        a2c_step,
+        n_steps=a2c.n_steps,
+        obs_size=env_config.obs_size,
+    )
     return ControllerTrainer(
         a2c=a2c,
         env_config=env_config,
@@ -249,16 +360,12 @@ def make_controller_trainer(
         optimizer=optimizer,
         act=make_act_fn(vae_model, mdn_model, controller_model),
         policy=make_policy_fn(controller_model),
-        a2c_step=make_a2c_step(
-            controller_model,
-            optimizer,
-            gamma=a2c.gamma,
-            value_weight=a2c.value_weight,
-            entropy_weight=a2c.entropy_weight,
-        ),
+        a2c_step=a2c_step,
         distill_step=make_distill_step(
             controller_model, optimizer, tau=a2c.distill_tau, batch_rollouts=distill_batch_rollouts
         ),
+        xla_start=xla_start,
+        xla_rollout=xla_rollout,
         max_episode_steps=max_episode_steps,
         distill_batch_rollouts=distill_batch_rollouts,
         head_init_scale=head_init_scale,
