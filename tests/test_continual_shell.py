@@ -83,28 +83,27 @@ def test_paired_conditions_deterministic_and_vmapped_equal(setup, run, reference
     assert {row["condition"] for row in rows} == {"with_rehearsal", "without_rehearsal"}
 
 
-@pytest.mark.parametrize("replications", [2, 3])
-def test_sharded_members_equal_sequential_members_bit_for_bit(
-    setup, run, reference, tmp_path, replications
-):
+def test_sharded_members_equal_sequential_members_bit_for_bit(setup, run, reference, tmp_path):
     """Two XLA host devices (conftest): each group's members train on both devices at once;
-    `devices=1` trains them one after another on one. Same numbers, to the bit; with 3
-    replications the last group of each condition is padded with a masked member."""
+    `devices=1` trains them one after another on one. Same numbers, to the bit. With 3
+    replications the last group of each condition is padded with a masked member, and the
+    first two replications are those of the 2-replication reference (padding changes no one)."""
     assert len(jax.local_devices()) == 2
-    config = dataclasses.replace(setup[0], replications=replications)
-    sharded = reference if replications == 2 else run(config, tmp_path / "sharded")
+    config = dataclasses.replace(setup[0], replications=3)
+    sharded = run(config, tmp_path / "sharded")
     sequential = run(dataclasses.replace(config, devices=1), tmp_path / "sequential")
     assert sharded == sequential
-    out = tmp_path / ("sequential" if replications == 2 else "sharded")
-    layout = json.loads((out / "layout.json").read_text())
-    if replications == 3:
-        assert layout["devices"] == 2
-        assert layout["groups"][2] == ["rep2.with_rehearsal", "rep2.with_rehearsal.padding"]
-        rows = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
-        # padding is never logged: each real member once per epoch
-        assert sorted(len(r["members"]) for r in rows if r["epoch"] == 0) == [1, 1, 2, 2]
-    else:
-        assert layout["devices"] == 1 and len(layout["groups"]) == 4
+    assert sharded[:2] == reference
+    layout = json.loads((tmp_path / "sharded" / "layout.json").read_text())
+    assert layout["devices"] == 2
+    assert layout["groups"][2] == ["rep2.with_rehearsal", "rep2.with_rehearsal.padding"]
+    rows = [
+        json.loads(line) for line in (tmp_path / "sharded" / "log.jsonl").read_text().splitlines()
+    ]
+    # padding is never logged: each real member once per epoch
+    assert sorted(len(r["members"]) for r in rows if r["epoch"] == 0) == [1, 1, 2, 2]
+    layout = json.loads((tmp_path / "sequential" / "layout.json").read_text())
+    assert layout["devices"] == 1 and len(layout["groups"]) == 6
 
 
 def test_a_run_keeps_its_layout_or_refuses_in_one_line(setup, tmp_path):
