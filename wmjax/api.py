@@ -92,7 +92,7 @@ class Run:
         """V's module, optimizer and jitted programs for this config (built on first use)."""
         from wmjax.train_vae import make_vae_programs
 
-        return make_vae_programs(self.config.vae)
+        return make_vae_programs(self.config.vae, self.config.precision.compute_dtype)
 
     @cached_property
     def programs(self) -> LoopPrograms:
@@ -215,13 +215,13 @@ def train_v(
 ) -> Any:
     """Stage 2: train V on the collected frames in `config.run_dir` (resumes; returns at once
     when trained) and return its best parameters. `vae`: V's programs to reuse
-    (`make_vae_programs(config.vae)`, built here by default)."""
+    (`make_vae_programs(config.vae, config.precision.compute_dtype)`, built here by default)."""
     from wmjax.guards import exclusive
     from wmjax.stages import prepare_run_dir, vae_stage
     from wmjax.tracking import open_tracker
     from wmjax.train_vae import make_vae_programs
 
-    vae = make_vae_programs(config.vae) if vae is None else vae
+    vae = make_vae_programs(config.vae, config.precision.compute_dtype) if vae is None else vae
     with exclusive(config.run_dir, what="a run"):
         out = prepare_run_dir(config)
         with open_tracker(out, track=config.track, run_config=config.to_dict()) as tracker:
@@ -245,7 +245,7 @@ def encode(
     from wmjax.stages import encode_stage, prepare_run_dir
     from wmjax.train_vae import make_vae_programs
 
-    vae = make_vae_programs(config.vae) if vae is None else vae
+    vae = make_vae_programs(config.vae, config.precision.compute_dtype) if vae is None else vae
     games = config.tasks if games is None else games
     with exclusive(config.run_dir, what="a run"):
         out = prepare_run_dir(config)

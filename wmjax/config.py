@@ -505,6 +505,25 @@ class FiguresConfig:
 
 
 @dataclass(frozen=True)
+class PrecisionConfig:
+    """The dtype V, M and C compute their matmuls and convolutions in (`wmjax.models.precision`)."""
+
+    compute_dtype: str = "float32"
+    """float32 | bfloat16: the inputs of every matmul and convolution of V, M, C and the
+    rehearsal generator; they accumulate in float32, and parameters, optimizer states, losses
+    and the MDN's log-density stay float32."""
+
+    def __post_init__(self) -> None:
+        allowed = ("float32", "bfloat16")
+        _check(
+            self.compute_dtype in allowed,
+            "precision.compute_dtype",
+            " | ".join(allowed),
+            self.compute_dtype,
+        )
+
+
+@dataclass(frozen=True)
 class DistributedConfig:
     """The run's processes (`wmjax.distributed`); unset, JAX_COORDINATOR_ADDRESS,
     JAX_NUM_PROCESSES and JAX_PROCESS_ID are read, else the run is one process."""
@@ -553,6 +572,7 @@ class ExperimentConfig:
     """What fills a group: replications of one condition (`condition`, the faster here), or
     both conditions of a replication side by side (`replication`)."""
     distributed: DistributedConfig = field(default_factory=DistributedConfig)
+    precision: PrecisionConfig = field(default_factory=PrecisionConfig)
     env: EnvConfig = field(default_factory=EnvConfig)
     data: DataConfig = field(default_factory=DataConfig)
     vae: VAEConfig = field(default_factory=VAEConfig)
@@ -591,6 +611,12 @@ class ExperimentConfig:
             "grouping",
             "'condition' or 'replication'",
             self.grouping,
+        )
+        _check(
+            self.precision.compute_dtype == "float32" or self.vae.formulation == "fast",
+            "precision.compute_dtype",
+            "float32 with vae.formulation=plain (the reference formulation)",
+            self.precision.compute_dtype,
         )
         _check(
             self.rehearsal.data_mode == "random" or self.a2c.enabled,

@@ -327,7 +327,7 @@ def _run_member_process(config: ExperimentConfig, *, log: Log, progress: bool) -
     distributed.barrier("prepared")
     with exclusive(out / "processes" / str(index), what=f"process {index} of a run"):
         prepare_run_dir(config)  # process 0 wrote it: this only checks the config
-        vae = make_vae_programs(config.vae)
+        vae = make_vae_programs(config.vae, config.precision.compute_dtype)
         programs = build_loop_programs(config, vae=vae)
         vae_params = vae_stage(config, out, vae, log, progress=False)  # restored, not trained
         with Tracker(out / "tensorboard" / f"process{index}") as tracker:
@@ -348,7 +348,7 @@ def _run_stages(
     progress: bool,
 ) -> dict:
     started = time.perf_counter()
-    vae = make_vae_programs(config.vae)
+    vae = make_vae_programs(config.vae, config.precision.compute_dtype)
     programs = build_loop_programs(config, vae=vae)
     run = FinishedRun(config, out, {}, vae, None, programs, log, {}, tracker=tracker)
     run.timed("collect", lambda: collect_stage(config, log, progress=progress))

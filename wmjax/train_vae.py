@@ -66,9 +66,10 @@ def kl_tolerance_of(cfg: Any) -> float | None:
     return cfg.kl_tolerance_per_dim * cfg.latent_dim if cfg.kl_tolerance else None
 
 
-def make_vae(cfg: Any) -> VAE:
-    """The V module of a `VAEConfig` (latent size and formulation)."""
-    return VAE(latent_dim=cfg.latent_dim, formulation=cfg.formulation)
+def make_vae(cfg: Any, compute_dtype: str = "float32") -> VAE:
+    """The V module of a `VAEConfig` (latent size and formulation) computing in `compute_dtype`
+    (`precision.compute_dtype`, `wmjax.models.precision`)."""
+    return VAE(latent_dim=cfg.latent_dim, formulation=cfg.formulation, compute_dtype=compute_dtype)
 
 
 def make_vae_optimizer(learning_rate: float = 1e-4) -> optax.GradientTransformation:
@@ -226,10 +227,10 @@ class VAEPrograms(NamedTuple):
     encoder: Callable
 
 
-def make_vae_programs(cfg: Any) -> VAEPrograms:
-    """Build V, Adam and every jitted program of V once (pass the result to `train_vae` and
-    `encode_dataset`, so a run compiles each once)."""
-    model = make_vae(cfg)
+def make_vae_programs(cfg: Any, compute_dtype: str = "float32") -> VAEPrograms:
+    """Build V (computing in `compute_dtype`), Adam and every jitted program of V once (pass
+    the result to `train_vae` and `encode_dataset`, so a run compiles each once)."""
+    model = make_vae(cfg, compute_dtype)
     optimizer = make_vae_optimizer(cfg.learning_rate)
     kl_tolerance = kl_tolerance_of(cfg)
     return VAEPrograms(

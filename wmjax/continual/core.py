@@ -199,12 +199,21 @@ def build_loop_programs(
     retraces across exposures, epochs or a resume)."""
     mdn, rehearsal = config.mdn, config.rehearsal
     model = MDNRNN(
-        latent_dim=config.vae.latent_dim, hidden_size=mdn.hidden_size, n_mixtures=mdn.n_mixtures
+        latent_dim=config.vae.latent_dim,
+        hidden_size=mdn.hidden_size,
+        n_mixtures=mdn.n_mixtures,
+        compute_dtype=config.precision.compute_dtype,
     )
     optimizer = make_mdn_optimizer(mdn.learning_rate, mdn.grad_clip)
-    vae = make_vae_programs(config.vae) if vae is None else vae
+    vae = make_vae_programs(config.vae, config.precision.compute_dtype) if vae is None else vae
     controller = (
-        make_controller_trainer(config.a2c, vae.model, model, env_config=config.env)
+        make_controller_trainer(
+            config.a2c,
+            vae.model,
+            model,
+            env_config=config.env,
+            compute_dtype=config.precision.compute_dtype,
+        )
         if config.a2c.enabled
         else None
     )

@@ -115,9 +115,12 @@ class EpisodeLog(NamedTuple):
 # ---- builders ----------------------------------------------------------------------------------
 
 
-def make_controller(a2c: A2CConfig, n_actions: int = 6) -> Controller:
-    """C of an `A2CConfig`: one hidden layer of `hidden_size` ReLU units, actor and critic heads."""
-    return Controller(n_actions=n_actions, hidden_size=a2c.hidden_size)
+def make_controller(
+    a2c: A2CConfig, n_actions: int = 6, compute_dtype: str = "float32"
+) -> Controller:
+    """C of an `A2CConfig`: one hidden layer of `hidden_size` ReLU units, actor and critic heads
+    (matmuls in `compute_dtype`)."""
+    return Controller(n_actions=n_actions, hidden_size=a2c.hidden_size, compute_dtype=compute_dtype)
 
 
 def make_controller_optimizer(a2c: A2CConfig) -> optax.GradientTransformation:

@@ -318,10 +318,12 @@ def make_controller_trainer(
     max_episode_steps: int | None = None,
     distill_batch_rollouts: int | None = None,
     head_init_scale: float | None = None,
+    compute_dtype: str = "float32",
 ) -> ControllerTrainer:
     """Build C (from `config.a2c`, or an `A2CConfig`), its optimizer and the jitted entry
     points once. `env_config` defaults to `config.env` (or `EnvConfig()` for an A2CConfig); the
-    other keyword arguments override the A2CConfig fields of the same name."""
+    other keyword arguments override the A2CConfig fields of the same name; C computes in
+    `compute_dtype` (`precision.compute_dtype`)."""
     if isinstance(config, ExperimentConfig):
         a2c = config.a2c
         env_config = env_config or config.env
@@ -334,7 +336,7 @@ def make_controller_trainer(
     head_init_scale = a2c.head_init_scale if head_init_scale is None else head_init_scale
     if max_episode_steps < 1:
         raise ValueError(f"max_episode_steps must be >= 1, got {max_episode_steps}")
-    controller_model = make_controller(a2c, env_config.n_actions)
+    controller_model = make_controller(a2c, env_config.n_actions, compute_dtype)
     optimizer = make_controller_optimizer(a2c)
     a2c_step = make_a2c_step(
         controller_model,

@@ -11,6 +11,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from wmjax.models import precision
+
 
 class ControllerOutputs(NamedTuple):
     logits: jax.Array  # (..., A) actor logits π_t
@@ -22,11 +24,15 @@ class Controller(nn.Module):
 
     n_actions: int = 6
     hidden_size: int = 512
+    compute_dtype: str = "float32"
+    """Inputs of the matmuls (`wmjax.models.precision`); everything else stays float32."""
 
     @nn.compact
     def __call__(self, z: jax.Array, h: jax.Array) -> ControllerOutputs:
         """z (..., L), h (..., H) -> ControllerOutputs(logits (..., A), value (...))."""
-        x = nn.relu(nn.Dense(self.hidden_size, name="hidden")(jnp.concatenate([z, h], axis=-1)))
-        logits = nn.Dense(self.n_actions, name="actor")(x)
-        value = nn.Dense(1, name="critic")(x)[..., 0]
+        dense = precision.dense_kwargs(self.compute_dtype)
+        features = jnp.concatenate([z, h], axis=-1)
+        x = nn.relu(nn.Dense(self.hidden_size, name="hidden", **dense)(features))
+        logits = nn.Dense(self.n_actions, name="actor", **dense)(x)
+        value = nn.Dense(1, name="critic", **dense)(x)[..., 0]
         return ControllerOutputs(logits, value)

@@ -16,11 +16,14 @@ Shape legend: B batch, T time, L latent (32), G mixtures (5), A actions (6), H h
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+
+from wmjax.models import precision
 
 Carry = tuple[jax.Array, jax.Array]  # (c, h), each (..., H)
 
@@ -59,10 +62,17 @@ def _lstm_update(carry: Carry, gates: jax.Array) -> Carry:
     return c, o * jnp.tanh(c)
 
 
-def _lstm_forward(projected: jax.Array, recurrent_kernel: jax.Array, carry: Carry, residuals: bool):
+def _lstm_forward(
+    projected: jax.Array,
+    recurrent_kernel: jax.Array,
+    carry: Carry,
+    residuals: bool,
+    compute_dtype: str = "float32",
+):
     def body(carry: Carry, projected_t: jax.Array):
         c_prev, h_prev = carry
-        i, f, g, o = _gate_activations(projected_t + h_prev @ recurrent_kernel)
+        recurrent = precision.matmul(h_prev, recurrent_kernel, compute_dtype)
+        i, f, g, o = _gate_activations(projected_t + recurrent)
         c = f * c_prev + i * g
         tanh_c = jnp.tanh(c)
         h = o * tanh_c
@@ -71,28 +81,37 @@ def _lstm_forward(projected: jax.Array, recurrent_kernel: jax.Array, carry: Carr
     return jax.lax.scan(body, carry, projected)
 
 
-@jax.custom_vjp
+@functools.partial(jax.custom_vjp, nondiff_argnums=(4,))
 def lstm_recurrence(
-    projected: jax.Array, recurrent_kernel: jax.Array, c0: jax.Array, h0: jax.Array
+    projected: jax.Array,
+    recurrent_kernel: jax.Array,
+    c0: jax.Array,
+    h0: jax.Array,
+    compute_dtype: str = "float32",
 ) -> tuple[jax.Array, Carry]:
     """The LSTM over time from projected inputs: projected (T, B, 4H) (= x_t W_in + b),
-    recurrent_kernel (H, 4H), carry (c0, h0) (B, H) -> (h (T, B, H), final carry).
+    recurrent_kernel (H, 4H), carry (c0, h0) (B, H) -> (h (T, B, H), final carry); its
+    matmuls (forward and backward) take `compute_dtype` inputs (`wmjax.models.precision`).
 
     Its hand-written VJP (reverse-mode only) runs one matmul per step backwards (dgates W^T) and
     forms the recurrent kernel's gradient Σ_t h_{t-1}^T dgates_t as one large matmul after the
     loop, instead of accumulating it step by step as autodiff of `lax.scan` does."""
-    (c, h), hs = _lstm_forward(projected, recurrent_kernel, (c0, h0), residuals=False)
+    (c, h), hs = _lstm_forward(
+        projected, recurrent_kernel, (c0, h0), residuals=False, compute_dtype=compute_dtype
+    )
     return hs, (c, h)
 
 
-def _lstm_recurrence_fwd(projected, recurrent_kernel, c0, h0):
-    (c, h), saved = _lstm_forward(projected, recurrent_kernel, (c0, h0), residuals=True)
+def _lstm_recurrence_fwd(projected, recurrent_kernel, c0, h0, compute_dtype):
+    (c, h), saved = _lstm_forward(
+        projected, recurrent_kernel, (c0, h0), residuals=True, compute_dtype=compute_dtype
+    )
     hs = saved[0]
     h_prev = jnp.concatenate([h0[None], hs[:-1]], axis=0)
     return (hs, (c, h)), (recurrent_kernel, h_prev, *saved[1:])
 
 
-def _lstm_recurrence_bwd(residuals, cotangents):
+def _lstm_recurrence_bwd(compute_dtype, residuals, cotangents):
     recurrent_kernel, h_prev, *saved = residuals
     d_hs, (d_c_last, d_h_last) = cotangents
     kernel_t = recurrent_kernel.T  # transposed once, outside the loop
@@ -111,10 +130,10 @@ def _lstm_recurrence_bwd(residuals, cotangents):
             ],
             axis=-1,
         )
-        return (d_c * f, d_gates @ kernel_t), d_gates
+        return (d_c * f, precision.matmul(d_gates, kernel_t, compute_dtype)), d_gates
 
     (d_c0, d_h0), d_gates = jax.lax.scan(body, (d_c_last, d_h_last), (d_hs, *saved), reverse=True)
-    d_kernel = jnp.einsum("tbh,tbg->hg", h_prev, d_gates)
+    d_kernel = precision.einsum("tbh,tbg->hg", h_prev, d_gates, compute_dtype)
     return d_gates, d_kernel, d_c0, d_h0
 
 
@@ -128,6 +147,7 @@ class FusedLSTM(nn.Module):
 
     input_size: int
     hidden_size: int
+    compute_dtype: str = "float32"
 
     def setup(self) -> None:
         hidden = self.hidden_size
@@ -149,15 +169,21 @@ class FusedLSTM(nn.Module):
 
     def __call__(self, carry: Carry, x: jax.Array) -> tuple[Carry, jax.Array]:
         """`nn.LSTMCell` interface: (carry, x (..., L)) -> (new carry, h (..., H))."""
-        gates = x @ self.input_kernel + self.bias + carry[1] @ self.recurrent_kernel
+        dtype = self.compute_dtype
+        gates = (
+            precision.matmul(x, self.input_kernel, dtype)
+            + self.bias
+            + precision.matmul(carry[1], self.recurrent_kernel, dtype)
+        )
         carry = _lstm_update(carry, gates)
         return carry, carry[1]
 
     def sequence(self, carry: Carry, x: jax.Array) -> tuple[Carry, jax.Array]:
         """x (B, T, L) -> (final carry, h (B, T, H)): every input projected in one matmul, then
         `lstm_recurrence` (one `lax.scan` over time) for the recurrent part."""
-        projected = jnp.swapaxes(x @ self.input_kernel + self.bias, 0, 1)  # (T, B, 4H)
-        h, carry = lstm_recurrence(projected, self.recurrent_kernel, *carry)
+        projected = precision.matmul(x, self.input_kernel, self.compute_dtype) + self.bias
+        projected = jnp.swapaxes(projected, 0, 1)  # (T, B, 4H)
+        h, carry = lstm_recurrence(projected, self.recurrent_kernel, *carry, self.compute_dtype)
         return carry, jnp.swapaxes(h, 0, 1)
 
 
@@ -168,10 +194,15 @@ class MDNRNN(nn.Module):
     hidden_size: int = 256
     n_mixtures: int = 5
     n_actions: int = 6
+    compute_dtype: str = "float32"
+    """Inputs of the matmuls (`wmjax.models.precision`); everything else stays float32."""
 
     def setup(self) -> None:
-        self.lstm = FusedLSTM(self.latent_dim, self.hidden_size)
-        self.mdn_head = nn.Dense(3 * self.n_mixtures * self.latent_dim + 2, name="head")
+        dtype = self.compute_dtype
+        self.lstm = FusedLSTM(self.latent_dim, self.hidden_size, dtype)
+        self.mdn_head = nn.Dense(
+            3 * self.n_mixtures * self.latent_dim + 2, name="head", **precision.dense_kwargs(dtype)
+        )
 
     @property
     def n_outputs(self) -> int:

@@ -27,6 +27,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from wmjax.models import precision
+
 Formulation = Literal["fast", "plain"]
 
 IMAGE_SHAPE = (64, 64, 3)
@@ -60,12 +62,23 @@ def depth_to_space(x: jax.Array) -> jax.Array:
 _DIMENSIONS = ("NHWC", "HWIO", "NHWC")
 
 
-def conv_stride1_valid(x: jax.Array, kernel: jax.Array) -> jax.Array:
+def conv_stride1_valid(
+    x: jax.Array, kernel: jax.Array, compute_dtype: str = "float32"
+) -> jax.Array:
     """Stride-1 VALID cross-correlation, NHWC input and HWIO kernel."""
-    return jax.lax.conv_general_dilated(x, kernel, (1, 1), "VALID", dimension_numbers=_DIMENSIONS)
+    return precision.conv(
+        x,
+        kernel,
+        compute_dtype,
+        window_strides=(1, 1),
+        padding="VALID",
+        dimension_numbers=_DIMENSIONS,
+    )
 
 
-def conv_stride2_via_space_to_depth(x: jax.Array, kernel: jax.Array) -> jax.Array:
+def conv_stride2_via_space_to_depth(
+    x: jax.Array, kernel: jax.Array, compute_dtype: str = "float32"
+) -> jax.Array:
     """VALID stride-2 conv with an even k×k HWIO kernel, as space-to-depth + stride-1 conv.
 
     Equals `lax.conv_general_dilated(x, kernel, (2, 2), "VALID")`: with k = 2K', tap k_i = 2a + b
@@ -79,7 +92,7 @@ def conv_stride2_via_space_to_depth(x: jax.Array, kernel: jax.Array) -> jax.Arra
     c, o = kernel.shape[2], kernel.shape[3]
     kernel = kernel.reshape(half, 2, half, 2, c, o).transpose(0, 2, 1, 3, 4, 5)
     kernel = kernel.reshape(half, half, 4 * c, o)
-    return conv_stride1_valid(space_to_depth(x), kernel)
+    return conv_stride1_valid(space_to_depth(x), kernel, compute_dtype)
 
 
 def _pad_front_to_even(kernel: jax.Array) -> jax.Array:
@@ -88,7 +101,9 @@ def _pad_front_to_even(kernel: jax.Array) -> jax.Array:
     return jnp.pad(kernel, ((pad_h, 0), (pad_w, 0), (0, 0), (0, 0)))
 
 
-def conv_transpose_stride2_via_phases(x: jax.Array, kernel: jax.Array) -> jax.Array:
+def conv_transpose_stride2_via_phases(
+    x: jax.Array, kernel: jax.Array, compute_dtype: str = "float32"
+) -> jax.Array:
     """Flax `nn.ConvTranspose(strides=2, padding="VALID")` (kernel not flipped) as one stride-1
     conv producing the 4 output phases, then depth-to-space; output (B, 2H+k-2, 2W+k-2, O).
 
@@ -104,18 +119,21 @@ def conv_transpose_stride2_via_phases(x: jax.Array, kernel: jax.Array) -> jax.Ar
     kernel = kernel.reshape(half_h, 2, half_w, 2, c, o)[:, ::-1, :, ::-1]  # (t, 1-r, t', 1-r')
     kernel = kernel.transpose(0, 2, 4, 1, 3, 5).reshape(half_h, half_w, c, 4 * o)
     x = jnp.pad(x, ((0, 0), (half_h - 1, half_h - 1), (half_w - 1, half_w - 1), (0, 0)))
-    phases = conv_stride1_valid(x, kernel)
+    phases = conv_stride1_valid(x, kernel, compute_dtype)
     return depth_to_space(phases)[:, :out_h, :out_w]
 
 
-def conv_transpose_of_1x1_as_dense(x: jax.Array, kernel: jax.Array) -> jax.Array:
+def conv_transpose_of_1x1_as_dense(
+    x: jax.Array, kernel: jax.Array, compute_dtype: str = "float32"
+) -> jax.Array:
     """Flax `nn.ConvTranspose(padding="VALID")` of a (B, 1, 1, C) input as a dense layer.
 
     With one input pixel the output is y[m] = x·w[k-1-m]: the flipped kernel as a C×(k·k·O) matrix.
     """
     kh, kw, c, o = kernel.shape
     matrix = kernel[::-1, ::-1].transpose(2, 0, 1, 3).reshape(c, kh * kw * o)
-    return (x.reshape(x.shape[0], c) @ matrix).reshape(x.shape[0], kh, kw, o)
+    out = precision.matmul(x.reshape(x.shape[0], c), matrix, compute_dtype)
+    return out.reshape(x.shape[0], kh, kw, o)
 
 
 # ---- layers -------------------------------------------------------------------------------------
@@ -126,6 +144,7 @@ class FastConv(nn.Module):
 
     features: int
     kernel_size: int = ENCODER_KERNEL
+    compute_dtype: str = "float32"
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
@@ -133,7 +152,7 @@ class FastConv(nn.Module):
         shape = (self.kernel_size, self.kernel_size, x.shape[-1], self.features)
         kernel = self.param("kernel", _kernel_init, shape)
         bias = self.param("bias", _bias_init, (self.features,))
-        return conv_stride2_via_space_to_depth(x, kernel) + bias
+        return conv_stride2_via_space_to_depth(x, kernel, self.compute_dtype) + bias
 
 
 class FastConvTranspose(nn.Module):
@@ -141,6 +160,7 @@ class FastConvTranspose(nn.Module):
 
     features: int
     kernel_size: int
+    compute_dtype: str = "float32"
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
@@ -149,22 +169,24 @@ class FastConvTranspose(nn.Module):
         kernel = self.param("kernel", _kernel_init, shape)
         bias = self.param("bias", _bias_init, (self.features,))
         if x.shape[1] == x.shape[2] == 1:
-            return conv_transpose_of_1x1_as_dense(x, kernel) + bias
-        return conv_transpose_stride2_via_phases(x, kernel) + bias
+            return conv_transpose_of_1x1_as_dense(x, kernel, self.compute_dtype) + bias
+        return conv_transpose_stride2_via_phases(x, kernel, self.compute_dtype) + bias
 
 
-def _conv(formulation: Formulation, features: int) -> nn.Module:
+def _conv(formulation: Formulation, features: int, compute_dtype: str) -> nn.Module:
     if formulation == "plain":
         k = ENCODER_KERNEL
         return nn.Conv(features, (k, k), (STRIDE, STRIDE), padding="VALID")
-    return FastConv(features, ENCODER_KERNEL)
+    return FastConv(features, ENCODER_KERNEL, compute_dtype)
 
 
-def _conv_transpose(formulation: Formulation, features: int, kernel_size: int) -> nn.Module:
+def _conv_transpose(
+    formulation: Formulation, features: int, kernel_size: int, compute_dtype: str
+) -> nn.Module:
     if formulation == "plain":
         k = kernel_size
         return nn.ConvTranspose(features, (k, k), (STRIDE, STRIDE), padding="VALID")
-    return FastConvTranspose(features, kernel_size)
+    return FastConvTranspose(features, kernel_size, compute_dtype)
 
 
 def to_unit_float(images: jax.Array) -> jax.Array:
@@ -189,15 +211,23 @@ class VAE(nn.Module):
 
     latent_dim: int = 32
     formulation: Formulation = "fast"
+    compute_dtype: str = "float32"
 
     def setup(self) -> None:
         if self.formulation not in ("fast", "plain"):
             raise ValueError(f"formulation must be 'fast' or 'plain', got {self.formulation!r}")
-        self.encoder_convs = [_conv(self.formulation, f) for f in ENCODER_FILTERS]
-        self.encoder_mu = nn.Dense(self.latent_dim)
-        self.encoder_logvar = nn.Dense(self.latent_dim)
-        self.decoder_dense = nn.Dense(4 * ENCODER_FILTERS[-1])
-        self.decoder_deconvs = [_conv_transpose(self.formulation, f, k) for f, k in DECODER_LAYERS]
+        dtype = self.compute_dtype
+        precision.check_compute_dtype(dtype)
+        if self.formulation == "plain" and dtype != "float32":
+            raise ValueError("the plain formulation (the reference) computes in float32 only")
+        self.encoder_convs = [_conv(self.formulation, f, dtype) for f in ENCODER_FILTERS]
+        dense = precision.dense_kwargs(dtype)
+        self.encoder_mu = nn.Dense(self.latent_dim, **dense)
+        self.encoder_logvar = nn.Dense(self.latent_dim, **dense)
+        self.decoder_dense = nn.Dense(4 * ENCODER_FILTERS[-1], **dense)
+        self.decoder_deconvs = [
+            _conv_transpose(self.formulation, f, k, dtype) for f, k in DECODER_LAYERS
+        ]
 
     def encode(self, x: jax.Array) -> tuple[jax.Array, jax.Array]:
         """Images (B, 64, 64, 3) in [0, 1] → (μ, log σ²), each (B, L)."""
