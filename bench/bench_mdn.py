@@ -1,5 +1,6 @@
 """M training throughput: the jitted MDN-RNN step (z drawn in the step, clipped Adam) at T = 32,
-B = 16 and 32, against the same network and step in PyTorch on the CPU (skipped without torch)."""
+B = 16 and 32, against the same network and step in PyTorch on the CPU (skipped without torch),
+and the step with `precision.compute_dtype=bfloat16` against float32 (`bf16_vs_f32`, B = 16)."""
 
 from __future__ import annotations
 
@@ -30,9 +31,11 @@ def _batch(batch_size: int, seed: int = 0) -> MDNBatch:
     )
 
 
-def _jax_steps_per_s(batch_size: int) -> tuple[float, float]:
+def _jax_steps_per_s(batch_size: int, compute_dtype: str = "float32") -> tuple[float, float]:
     """(compile seconds, steps per second) of the jitted train step."""
-    model = MDNRNN(latent_dim=L, hidden_size=H, n_mixtures=G, n_actions=A)
+    model = MDNRNN(
+        latent_dim=L, hidden_size=H, n_mixtures=G, n_actions=A, compute_dtype=compute_dtype
+    )
     optimizer = make_mdn_optimizer(1e-3, 1.0)
     train_step = make_mdn_train_step(model, optimizer)
     state = init_mdn_state(model, optimizer, jax.random.key(0), seq_len=T)
@@ -131,3 +134,8 @@ def run(report) -> None:
         report(f"torch_train_steps_per_s_1thread_B{batch_size}", rates["1"], "steps/s")
         print(f"note: torch ran in a child process with {rates['threads']} threads and with 1")
         report(f"vs_torch_B{batch_size}", steps_per_s / max(rates["default"], rates["1"]), "x")
+    # precision.compute_dtype=bfloat16 against float32 at B = 16, timed back to back
+    _, bf16 = _jax_steps_per_s(16, "bfloat16")
+    _, f32 = _jax_steps_per_s(16)
+    report("train_steps_per_s_bf16_B16", bf16, "steps/s")
+    report("bf16_vs_f32", bf16 / f32, "x")

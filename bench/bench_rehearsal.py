@@ -3,7 +3,8 @@ against (a) a Python loop over rollouts of a jitted one-rollout scan, (b) a Pyth
 rollouts and steps of a jitted single step, and (c) a batched PyTorch loop over steps (CPU,
 skipped without torch). Real sizes (L 32, G 5, H 256, C* 512), 1000 rollouts of 32 and 256 steps.
 
-The loops (a) and (b) are timed on a subset of the rollouts and scaled to 1000 (their cost is
+Also the generator with `precision.compute_dtype=bfloat16` against float32 at T = 32
+(`bf16_vs_f32_T32`). The loops (a) and (b) are timed on a subset of the rollouts and scaled to 1000 (their cost is
 linear in the number of rollouts); the subset sizes are printed."""
 
 from __future__ import annotations
@@ -178,3 +179,17 @@ def run(report) -> None:
         report(f"torch_rollouts_per_s_1thread_T{length}", rates["1"], "rollouts/s")
         print(f"note: torch ran in a child process with {rates['threads']} threads and with 1")
         report(f"vs_torch_T{length}", rollouts_per_s / max(rates["default"], rates["1"]), "x")
+
+    # precision.compute_dtype=bfloat16 against float32 at T = 32, the same snapshot
+    rates = {}
+    for dtype in ("bfloat16", "float32"):
+        bf_generate = make_generator(MDNRNN(compute_dtype=dtype), Controller(compute_dtype=dtype))
+        _, median = time_call(
+            lambda g=bf_generate: jax.block_until_ready(
+                g(snapshot, jax.random.key(2), N_ROLLOUTS, 32)
+            ),
+            repeats=3,
+        )
+        rates[dtype] = N_ROLLOUTS / median
+    report("rollouts_per_s_bf16_T32", rates["bfloat16"], "rollouts/s")
+    report("bf16_vs_f32_T32", rates["bfloat16"] / rates["float32"], "x")

@@ -4,7 +4,8 @@
 Metrics: compile_s_{fast,plain} (first call: trace + compile + one step), train_images_per_s_
 {fast,plain} (median step), speedup_fast_vs_plain (target >= 3), and, when torch is installed,
 torch_train_images_per_s (default threads), torch_train_images_per_s_1thread, fast_vs_torch
-(target >= 1.5, against the better of torch's two thread settings). The two JAX steps are
+(target >= 1.5, against the better of torch's two thread settings), train_images_per_s_bf16
+and bf16_vs_f32 (the fast step with `precision.compute_dtype=bfloat16` against float32). The two JAX steps are
 timed interleaved, so background load hits both alike; torch runs in a child process, so its
 idle-spinning OpenMP threads do not slow the JAX timings.
 """
@@ -37,10 +38,10 @@ def _frames(seed: int = 0) -> np.ndarray:
     return np.repeat(np.repeat(coarse, 8, axis=1), 8, axis=2).astype(np.uint8)
 
 
-def _jax_step(formulation: str) -> tuple[float, Callable[[], None]]:
+def _jax_step(formulation: str, compute_dtype: str = "float32") -> tuple[float, Callable[[], None]]:
     """(first-call seconds, a callable running one blocking train step) for a formulation."""
     cfg = VAEConfig(formulation=formulation)
-    model = VAE(latent_dim=cfg.latent_dim, formulation=formulation)
+    model = VAE(latent_dim=cfg.latent_dim, formulation=formulation, compute_dtype=compute_dtype)
     optimizer = make_vae_optimizer(cfg.learning_rate)
     step = make_vae_train_step(model, optimizer, KL_TOLERANCE)
     state = init_vae_train_state(model, optimizer, jax.random.PRNGKey(0))
@@ -121,13 +122,16 @@ def run(report: Callable[[str, float, str], None]) -> None:
     print(f"note: load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores at the start")
     compile_fast, step_fast = _jax_step("fast")
     compile_plain, step_plain = _jax_step("plain")
+    _, step_bf16 = _jax_step("fast", "bfloat16")
     report("compile_s_fast", compile_fast, "s")
     report("compile_s_plain", compile_plain, "s")
-    medians = _interleaved_medians({"fast": step_fast, "plain": step_plain})
+    medians = _interleaved_medians({"fast": step_fast, "plain": step_plain, "bf16": step_bf16})
     fast_rate, plain_rate = BATCH / medians["fast"], BATCH / medians["plain"]
     report("train_images_per_s_fast", fast_rate, "images/s")
     report("train_images_per_s_plain", plain_rate, "images/s")
     report("speedup_fast_vs_plain", fast_rate / plain_rate, "x")
+    report("train_images_per_s_bf16", BATCH / medians["bf16"], "images/s")
+    report("bf16_vs_f32", medians["fast"] / medians["bf16"], "x")
 
     if not torch_available():
         print("note: torch is not installed; skipping the PyTorch reference (pip install torch)")
