@@ -23,7 +23,9 @@ Metrics:
   stepping the envs: from Python in lockstep (`a2c.acting="host"`, `env_groups=1`), from Python
   in two double-buffered env groups (`env_groups=2`), and from inside XLA (`acting="xla"`:
   rollout and update one jitted program over ale-py's XLA env step); alternated over
-  SHORT_FRAMES each, twice, best of each.
+  SHORT_FRAMES each, twice, best of each; `best_acting_vs_env_only`, the fastest of them
+  against the env alone; and `<mode>_cpu_ceiling_frames_per_s`, cores / the CPU seconds (all
+  threads) per frame of that loop: what perfect overlap of the same work could reach.
 - `uniform_median_score`, `learned_vs_uniform`: context, not a target. C starts near-uniform
   (head kernels scaled by 1e-3, logits within ~1e-3 of 0), and a uniform i.i.d. policy already
   scores well above the repeat-0.5 data policy on riverraid (it swerves into the banks less), so
@@ -35,6 +37,8 @@ Metrics:
 from __future__ import annotations
 
 import dataclasses
+import os
+import resource
 import time
 
 import jax
@@ -122,7 +126,8 @@ def run(report) -> None:
     env_only = _env_only_frames_per_s(a2c.n_envs, LEARN_FRAMES // 4)
     report("env_only_frames_per_s", env_only, "frames/s")
     report("a2c_vs_env_only", (LEARN_FRAMES / elapsed) / env_only, "x")
-    _acting_modes(report, a2c, vae, mdn, vae_params, mdn_params)
+    best = _acting_modes(report, a2c, vae, mdn, vae_params, mdn_params)
+    report("best_acting_vs_env_only", max(best.values()) / env_only, "x")
 
     report("learned_median_score", learned, "score")
     report("random_median_score", random, "score")
@@ -152,7 +157,10 @@ def _acting_modes(report, a2c, vae, mdn, vae_params, mdn_params) -> None:
         for name, (acting, groups) in modes.items()
     }
 
-    def run(trainer, frames: int) -> float:
+    cpu_per_frame: dict[str, list[float]] = {name: [] for name in modes}
+
+    def run(trainer, frames: int, name: str | None = None) -> float:
+        cpu = _process_cpu_s()
         start = time.perf_counter()
         train_controller(
             trainer,
@@ -164,16 +172,30 @@ def _acting_modes(report, a2c, vae, mdn, vae_params, mdn_params) -> None:
             frames=frames,
             progress=False,
         )
-        return frames / (time.perf_counter() - start)
+        rate = frames / (time.perf_counter() - start)
+        if name is not None:
+            cpu_per_frame[name].append((_process_cpu_s() - cpu) / frames)
+        return rate
 
     for trainer in trainers.values():  # compile each first
         run(trainer, WARMUP_FRAMES)
     rates: dict[str, list[float]] = {name: [] for name in modes}
     for _ in range(2):
         for name, trainer in trainers.items():
-            rates[name].append(run(trainer, SHORT_FRAMES))
+            rates[name].append(run(trainer, SHORT_FRAMES, name))
     best = {name: max(r) for name, r in rates.items()}
     for name, rate in best.items():
         report(f"{name}_frames_per_s", rate, "frames/s")
     report("env_groups_vs_lockstep", best["env_groups"] / best["lockstep"], "x")
     report("xla_vs_lockstep", best["xla"] / best["lockstep"], "x")
+    # No schedule of the same work beats (cores / CPU seconds per frame): the loop's ceiling
+    for name in modes:
+        ceiling = (os.cpu_count() or 1) / min(cpu_per_frame[name])
+        report(f"{name}_cpu_ceiling_frames_per_s", ceiling, "frames/s")
+    return best
+
+
+def _process_cpu_s() -> float:
+    """CPU seconds of this process so far, every thread (ALE's C++ threads and XLA's) included."""
+    usage = resource.getrusage(resource.RUSAGE_SELF)
+    return usage.ru_utime + usage.ru_stime
