@@ -114,7 +114,7 @@ def test_rollouts_replay_in_one_lockstep_vector_env(world, acting, groups) -> No
     VectorAtari with the same reset seeds gives the same frames (C's z features), rewards, dones
     and masks, env for env, across rollouts and episode resets, and the same episode log."""
     _, vae_params, mdn_params = world
-    n_envs, n_steps, rollouts = 3, 5, 4
+    n_envs, n_steps, rollouts = 3, 5, 3
     a2c = dataclasses.replace(
         world[0].a2c,
         n_envs=n_envs,

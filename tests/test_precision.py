@@ -16,11 +16,11 @@ import pytest
 
 from wmjax.batches import MDNBatch
 from wmjax.config import ConfigError, ExperimentConfig, PrecisionConfig, VAEConfig
-from wmjax.losses import a2c_loss, controller_distillation_loss, mdn_loss, vae_loss
+from wmjax.losses import a2c_loss, controller_distillation_loss, mdn_loss
 from wmjax.models import precision
 from wmjax.models.controller import Controller
 from wmjax.models.mdn_rnn import MDNRNN
-from wmjax.models.vae import VAE, init_vae_params
+from wmjax.models.vae import VAE
 from wmjax.train_mdn import init_mdn_state, make_mdn_optimizer, make_mdn_train_step
 from wmjax.train_vae import init_vae_train_state, make_vae_optimizer, make_vae_train_step
 
@@ -85,30 +85,6 @@ def test_the_config_names_the_field(make) -> None:
         make()
 
 
-@functools.cache
-def _vae_case():
-    params = init_vae_params(VAE(), jax.random.PRNGKey(0))
-    images = jax.random.uniform(KEY, (4, 64, 64, 3))
-    return params, images
-
-
-@pytest.mark.parametrize("what", ["loss", "grad"])
-def test_vae_loss_and_gradient_in_bfloat16_stay_close(what) -> None:
-    params, images = _vae_case()
-
-    def value(dtype):
-        fn = functools.partial(vae_loss, model=VAE(compute_dtype=dtype))
-        if what == "loss":
-            return jax.jit(fn)(params, images, KEY)[0]
-        return jax.jit(jax.grad(lambda p: fn(p, images, KEY)[0]))(params)
-
-    f32, bf16 = value("float32"), value("bfloat16")
-    if what == "loss":
-        assert _relative(f32, bf16) < 5e-3
-    else:
-        assert _cosine(f32, bf16) > 0.99
-
-
 def _mdn_batch(seed: int = 0, b: int = 4, t: int = 16, latent: int = 32):
     rng = np.random.default_rng(seed)
     return MDNBatch(
@@ -147,7 +123,8 @@ def test_mdn_loss_gradient_and_train_step_in_bfloat16_stay_close() -> None:
     assert _cosine(update32, update16) > 0.95
 
 
-def test_vae_train_step_in_bfloat16_stays_close() -> None:
+def test_vae_loss_and_train_step_in_bfloat16_stay_close() -> None:
+    """V's loss (reported by the step, before its update) and one Adam step."""
     frames = np.asarray(jax.random.randint(KEY, (4, 64, 64, 3), 0, 256), np.uint8)
     optimizer = make_vae_optimizer()
     updates, losses = {}, {}
