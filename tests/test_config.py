@@ -86,6 +86,8 @@ def test_configs_are_frozen():
         (lambda: ExperimentConfig(out=""), "out"),
         (lambda: A2CConfig(n_envs=4, env_groups=5), "a2c.env_groups"),
         (lambda: A2CConfig(env_groups=0), "a2c.env_groups"),
+        (lambda: A2CConfig(acting="xla", env_groups=2), "a2c.env_groups"),
+        (lambda: A2CConfig(acting="gpu"), "a2c.acting"),
     ],
 )
 def test_validation_names_the_field(make, field):

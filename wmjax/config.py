@@ -358,6 +358,12 @@ class A2CConfig:
             _check(value >= 1, f"a2c.{name}", "an integer >= 1", value)
         _check(self.acting in ACTING, "a2c.acting", " | ".join(ACTING), self.acting)
         _check(
+            self.acting == "host" or self.env_groups == 1,
+            "a2c.env_groups",
+            "1 with a2c.acting=xla (env groups are a way of host acting)",
+            self.env_groups,
+        )
+        _check(
             self.env_groups <= self.n_envs,
             "a2c.env_groups",
             f"an integer in 1..a2c.n_envs ({self.n_envs})",

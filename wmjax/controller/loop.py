@@ -22,6 +22,12 @@ emulators are stepped changes: every env still takes its step t with the actions
 parameters, the rollout is the same (n, N) block in env order and the update the same
 synchronous A2C step over all N envs (so is the bootstrap, per group).
 
+Acting inside XLA (`a2c.acting = "xla"`) [decision]: each rollout and its update are one jitted
+program (`wmjax.controller.programs.make_xla_rollout_fn`) that steps the envs through ale-py's
+XLA env step; the same rollout, computed in another order (C's draw, the env step, then V and M
+on the returned frame), and the host reads each step's rewards and episode ends back for the
+episode log.
+
 Frames: a frame is one agent step of one env (SPEC §4), reset steps included; an exposure runs
 ceil(frames / (N·n)) rollouts of N envs × n steps. Frame indices in the episode log count from
 the exposure's start.
