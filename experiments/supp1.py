@@ -15,7 +15,7 @@ from __future__ import annotations
 import dataclasses
 
 from wmjax import claims, supplementary
-from wmjax.config import ALL_GAMES, SUPP1_GAMES, ExperimentConfig
+from wmjax.config import ALL_GAMES, SUPP1_GAMES, ExperimentConfig, PrecisionConfig
 from wmjax.presets import preset
 from wmjax.stages import Figures, FinishedRun, run_experiment
 
@@ -38,6 +38,9 @@ def config(preset_name: str) -> ExperimentConfig:
         tasks=SUPP1_GAMES,
         vae_games=ALL_GAMES,
         replications=1,
+        # On a CPU the supplements compute in float32: V on 13 games is their larger cost, and
+        # XLA:CPU's bf16 convolutions are slower than float32's (`vae.bf16_vs_f32` 0.87x).
+        precision=base.precision if preset_name == "paper" else PrecisionConfig(),
         a2c=dataclasses.replace(base.a2c, enabled=False),
         schedule=dataclasses.replace(
             base.schedule,

@@ -60,7 +60,14 @@ def test_cpu_preset_keeps_the_paper_m_schedule():
     c = preset("cpu")
     assert (c.schedule.epochs_per_task, c.schedule.exposures_per_task) == (30, 3)
     assert (c.mdn.batches_per_epoch, c.rehearsal.real_per_batch) == (100, 16)
-    assert c.replications == 3
+    assert c.replications == 6
+    assert c.precision.compute_dtype == "bfloat16" and c.vae.formulation == "fast"
+
+
+def test_precision_per_preset():
+    # smoke stays float32 (CI's digests); the paper preset is for GPUs, all with bf16 cores.
+    assert preset("smoke").precision.compute_dtype == "float32"
+    assert preset("paper").precision.compute_dtype == "bfloat16"
 
 
 def test_configs_are_frozen():

@@ -1,15 +1,21 @@
 """The three presets of the main experiment; every other experiment starts from one of them.
 
 - `smoke`: CI-sized, seconds to a minute, tiny data and networks; shows the plumbing works.
-- `cpu`: the default; the paper's M schedule at reduced data size, within the hour on 2 cores.
-- `paper`: SPEC's numbers exactly, for a GPU (the dataclasses' defaults).
+- `cpu`: the default; the paper's M schedule at reduced data size and 6 replications, in
+  bfloat16, within the hour on 2 cores.
+- `paper`: SPEC's numbers exactly, for a GPU (the dataclasses' defaults, computed in bfloat16).
 """
 
 from __future__ import annotations
 
 import dataclasses
 
-from wmjax.config import PRESETS, ConfigError, ExperimentConfig
+from wmjax.config import PRESETS, ConfigError, ExperimentConfig, PrecisionConfig
+
+# V, M, C and the generator compute in bfloat16 (float32 parameters, optimizer state and
+# losses): on this 2-core CPU the `cpu` preset ran 1.29x faster end to end with the same
+# percent-loss results (README), and every GPU the `paper` preset is meant for has bf16 cores.
+BF16 = PrecisionConfig(compute_dtype="bfloat16")
 
 
 def _replace(config, **changes):
@@ -19,7 +25,9 @@ def _replace(config, **changes):
 def preset(name: str) -> ExperimentConfig:
     """The complete config of preset `name` (smoke | cpu | paper) of the main experiment."""
     if name == "paper":
-        return ExperimentConfig(preset="paper", out="runs/paper/seed{seed}", data_dir="data/paper")
+        return ExperimentConfig(
+            preset="paper", out="runs/paper/seed{seed}", data_dir="data/paper", precision=BF16
+        )
     if name == "cpu":
         base = ExperimentConfig()
         return _replace(
@@ -27,7 +35,9 @@ def preset(name: str) -> ExperimentConfig:
             preset="cpu",
             out="runs/cpu/seed{seed}",
             data_dir="data/cpu",
-            replications=3,
+            # As many of the paper's 10 replications as fit the hour here (README: measured).
+            replications=6,
+            precision=BF16,
             data=_replace(
                 base.data, rollouts_per_game=100, min_len=100, max_len=400, rollouts_per_shard=25
             ),
