@@ -5,12 +5,15 @@ rehearsal, and of R = 3 replications (both conditions each) run member by member
 vs one vmapped group per condition. Then members in parallel on the XLA host devices
 (`wmjax.continual.placement`, one member per device): two members' epoch on 2 devices vs the
 same two one after another (R2), and the 20 members of 10 replications in groups by condition
-vs in sequence (R10), and grouped by replication instead (both conditions side by side).
+vs in sequence (R10), and grouped by replication instead (both conditions side by side); and
+the ceiling of the R2 ratio on this machine: one member's epoch pinned to one core against the
+same with both cores (`members_parallel_ceiling_R2`, `_one_member_ceiling`).
 Synthetic latents: the cost does not depend on what the latents hold."""
 
 from __future__ import annotations
 
 import dataclasses
+import os
 
 import jax
 import jax.numpy as jnp
@@ -40,7 +43,9 @@ def _latents(rng: np.random.Generator, n_rollouts: int = 20, length: int = 200) 
     )
 
 
-def run(report) -> None:
+def _setup():
+    """(programs, epoch_of): the loop's programs at cpu sizes and `epoch_of(n, with_sim)`, a
+    blocking call of one epoch of n members (its arguments in `.args`)."""
     cpu = preset("cpu")
     # M's epochs only: C (on by default in `cpu`) is timed in the controller section
     config = dataclasses.replace(
@@ -85,6 +90,51 @@ def run(report) -> None:
         call.args = args
         return call
 
+    return programs, epoch_of
+
+
+def one_member_epoch_s() -> float:
+    """Median seconds of one member's epoch with rehearsal (run in a child process, pinned or
+    not, by `_one_member_ceiling`)."""
+    _, epoch_of = _setup()
+    return time_call(epoch_of(1, True), repeats=3)[1]
+
+
+def _one_member_ceiling(report) -> None:
+    """How far two members on two cores can beat them one after another: each member alone on
+    one core (a child pinned with taskset) against alone with both cores (a child unpinned).
+    Two members at once can at best take the pinned time, one after another take twice the
+    unpinned time, so 2 * unpinned / pinned bounds `members_parallel_vs_sequential_R2`."""
+    import shutil
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    if shutil.which("taskset") is None or (os.cpu_count() or 1) < 2:
+        print("(continual: no taskset or one core; skipping the one-core ceiling)")
+        return
+    code = "from bench.bench_continual import one_member_epoch_s; print(one_member_epoch_s())"
+    root = Path(__file__).resolve().parents[1]
+
+    def child(prefix: list[str]) -> float:
+        out = subprocess.run(
+            [*prefix, sys.executable, "-c", code],
+            cwd=root,
+            capture_output=True,
+            text=True,
+            check=True,
+        )
+        return float(out.stdout.strip().splitlines()[-1])
+
+    pinned = child(["taskset", "-c", "0"])
+    unpinned = child([])
+    report("epoch_s_one_member_1core", pinned, "s")
+    report("epoch_s_one_member_2cores", unpinned, "s")
+    report("members_parallel_ceiling_R2", 2 * unpinned / pinned, "x")
+
+
+def run(report) -> None:
+    programs, epoch_of = _setup()
     compile_s, with_one = time_call(epoch_of(1, True), repeats=3)
     _, without_one = time_call(epoch_of(1, False), repeats=3)
     _, with_group = time_call(epoch_of(REPLICATIONS, True), repeats=3)
@@ -98,6 +148,7 @@ def run(report) -> None:
     report("epoch_s_vmapped_R3", vmapped, "s")
     report("vmapped_vs_sequential_R3", sequential / vmapped, "x")
     _members_in_parallel(report, programs, epoch_of)
+    _one_member_ceiling(report)
 
 
 def _members_in_parallel(report, programs, epoch_of) -> None:

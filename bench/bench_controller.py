@@ -26,6 +26,9 @@ Metrics:
   SHORT_FRAMES each, twice, best of each; `best_acting_vs_env_only`, the fastest of them
   against the env alone; and `<mode>_cpu_ceiling_frames_per_s`, cores / the CPU seconds (all
   threads) per frame of that loop: what perfect overlap of the same work could reach.
+- `side_by_side_bound_E8`, `side_by_side_bound_E16` (and `envs16_frames_per_s`,
+  `envs32_frames_per_s`): C's loop with twice the envs against once (8: the cpu preset's, 16:
+  the paper's), the upper bound of training two members' C's side by side in one batch of envs.
 - `uniform_median_score`, `learned_vs_uniform`: context, not a target. C starts near-uniform
   (head kernels scaled by 1e-3, logits within ~1e-3 of 0), and a uniform i.i.d. policy already
   scores well above the repeat-0.5 data policy on riverraid (it swerves into the banks less), so
@@ -128,6 +131,7 @@ def run(report) -> None:
     report("a2c_vs_env_only", (LEARN_FRAMES / elapsed) / env_only, "x")
     best = _acting_modes(report, a2c, vae, mdn, vae_params, mdn_params)
     report("best_acting_vs_env_only", max(best.values()) / env_only, "x")
+    _side_by_side_bound(report, a2c, vae, mdn, vae_params, mdn_params)
 
     report("learned_median_score", learned, "score")
     report("random_median_score", random, "score")
@@ -193,6 +197,38 @@ def _acting_modes(report, a2c, vae, mdn, vae_params, mdn_params) -> None:
         ceiling = (os.cpu_count() or 1) / min(cpu_per_frame[name])
         report(f"{name}_cpu_ceiling_frames_per_s", ceiling, "frames/s")
     return best
+
+
+def _side_by_side_bound(report, a2c, vae, mdn, vae_params, mdn_params) -> None:
+    """The most that training two members' C's side by side (one batch of envs, one jitted
+    act/update over both) could gain: C's loop with twice the envs against once, same network.
+    Two members stacked would do the same env work and the same FLOPs in batched matmuls with
+    two sets of weights, so this ratio bounds theirs from above."""
+    for n_envs in (8, 16):  # the cpu preset's envs, and the paper's
+        trainers = {
+            n: make_controller_trainer(dataclasses.replace(a2c, n_envs=n), vae, mdn)
+            for n in (n_envs, 2 * n_envs)
+        }
+
+        def rate(n: int, frames: int, trainers=trainers) -> float:
+            start = time.perf_counter()
+            train_controller(
+                trainers[n],
+                trainers[n].init(jax.random.key(SEED)),
+                GAME,
+                vae_params,
+                mdn_params,
+                seed=SEED,
+                frames=frames,
+                progress=False,
+            )
+            return frames / (time.perf_counter() - start)
+
+        for n in trainers:
+            rate(n, WARMUP_FRAMES * 2)  # compile
+        rates = {n: max(rate(n, SHORT_FRAMES) for _ in range(2)) for n in trainers}
+        report(f"envs{2 * n_envs}_frames_per_s", rates[2 * n_envs], "frames/s")
+        report(f"side_by_side_bound_E{n_envs}", rates[2 * n_envs] / rates[n_envs], "x")
 
 
 def _process_cpu_s() -> float:

@@ -1,6 +1,7 @@
 """M training throughput: the jitted MDN-RNN step (z drawn in the step, clipped Adam) at T = 32,
 B = 16 and 32, against the same network and step in PyTorch on the CPU (skipped without torch),
-and the step with `precision.compute_dtype=bfloat16` against float32 (`bf16_vs_f32`, B = 16)."""
+and the step with `precision.compute_dtype=bfloat16` against float32 (`bf16_vs_f32`, B = 16) and
+against torch in bf16 autocast (`vs_torch_bf16_B16`)."""
 
 from __future__ import annotations
 
@@ -56,8 +57,10 @@ def _jax_steps_per_s(batch_size: int, compute_dtype: str = "float32") -> tuple[f
     return compile_s, STEPS_PER_CALL / median
 
 
-def _torch_step_factory(batch_size: int) -> Callable[[], None]:
-    """The same network, loss and clipped-Adam step in PyTorch (CPU)."""
+def _torch_step_factory(batch_size: int, bf16: bool = False) -> Callable[[], None]:
+    """The same network, loss and clipped-Adam step in PyTorch (CPU); with `bf16` the LSTM and
+    the head run under CPU autocast (bfloat16 inputs, float32 parameters) and the loss in
+    float32, like `precision.compute_dtype=bfloat16`."""
     import torch
 
     torch.manual_seed(0)
@@ -74,8 +77,10 @@ def _torch_step_factory(batch_size: int) -> Callable[[], None]:
 
     def step() -> None:
         z = mu.float() + torch.exp(0.5 * logvar.float()) * torch.randn(batch_size, T, L)
-        h, _ = lstm(z)
-        out = head(torch.cat([h, actions], -1))
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            h, _ = lstm(z)
+            out = head(torch.cat([h, actions], -1))
+        out = out.float()
         gl = G * L
         pi = out[..., :gl].reshape(batch_size, T, L, G)
         means = out[..., gl : 2 * gl].reshape(batch_size, T, L, G)
@@ -101,13 +106,14 @@ def _torch_step_factory(batch_size: int) -> Callable[[], None]:
     return step
 
 
-def torch_steps_per_s(threads: int | None, batch_size: int) -> float:
-    """Torch's train steps/s at `threads` (None: its default); runs in a child process."""
+def torch_steps_per_s(threads: int | None, batch_size: int, bf16: bool = False) -> float:
+    """Torch's train steps/s at `threads` (None: its default), in bf16 autocast with `bf16`;
+    runs in a child process."""
     import torch
 
     if threads is not None:
         torch.set_num_threads(threads)
-    torch_step = _torch_step_factory(batch_size)
+    torch_step = _torch_step_factory(batch_size, bf16)
 
     def run_torch() -> None:
         for _ in range(STEPS_PER_CALL):
@@ -139,3 +145,9 @@ def run(report) -> None:
     _, f32 = _jax_steps_per_s(16)
     report("train_steps_per_s_bf16_B16", bf16, "steps/s")
     report("bf16_vs_f32", bf16 / f32, "x")
+    if torch_available():  # both sides in bf16 (torch under CPU autocast), B = 16
+        rates = torch_rates_in_subprocess("bench.bench_mdn", "torch_steps_per_s", 16, True)
+        _, bf16 = _jax_steps_per_s(16, "bfloat16")
+        best = max(rates["default"], rates["1"])
+        report("torch_train_steps_per_s_bf16_B16", best, "steps/s")
+        report("vs_torch_bf16_B16", bf16 / best, "x")

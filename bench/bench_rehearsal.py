@@ -4,7 +4,7 @@ rollouts and steps of a jitted single step, and (c) a batched PyTorch loop over 
 skipped without torch). Real sizes (L 32, G 5, H 256, C* 512), 1000 rollouts of 32 and 256 steps.
 
 Also the generator with `precision.compute_dtype=bfloat16` against float32 at T = 32
-(`bf16_vs_f32_T32`). The loops (a) and (b) are timed on a subset of the rollouts and scaled to 1000 (their cost is
+(`bf16_vs_f32_T32`), and against torch in bf16 autocast (`vs_torch_bf16_T32`). The loops (a) and (b) are timed on a subset of the rollouts and scaled to 1000 (their cost is
 linear in the number of rollouts); the subset sizes are printed."""
 
 from __future__ import annotations
@@ -104,16 +104,21 @@ def _torch_generator(snapshot: Snapshot):
     return generate
 
 
-def torch_rollouts_per_s(threads: int | None, length: int) -> float:
+def torch_rollouts_per_s(threads: int | None, length: int, bf16: bool = False) -> float:
     """Torch's rollouts/s for N_ROLLOUTS of `length` at `threads` (None: its default), from the
-    same snapshot; runs in a child process."""
+    same snapshot, under CPU bf16 autocast with `bf16`; runs in a child process."""
     import torch
 
     if threads is not None:
         torch.set_num_threads(threads)
     torch.manual_seed(0)
     torch_generate = _torch_generator(_snapshot(MDNRNN(), Controller()))
-    _, torch_s = time_call(lambda: torch_generate(N_ROLLOUTS, length), repeats=2)
+
+    def run() -> None:
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            torch_generate(N_ROLLOUTS, length)
+
+    _, torch_s = time_call(run, repeats=2)
     return N_ROLLOUTS / torch_s
 
 
@@ -193,3 +198,10 @@ def run(report) -> None:
         rates[dtype] = N_ROLLOUTS / median
     report("rollouts_per_s_bf16_T32", rates["bfloat16"], "rollouts/s")
     report("bf16_vs_f32_T32", rates["bfloat16"] / rates["float32"], "x")
+    if torch_available():  # both sides in bf16 (torch under CPU autocast)
+        torch_bf16 = torch_rates_in_subprocess(
+            "bench.bench_rehearsal", "torch_rollouts_per_s", 32, True
+        )
+        best = max(torch_bf16["default"], torch_bf16["1"])
+        report("torch_rollouts_per_s_bf16_T32", best, "rollouts/s")
+        report("vs_torch_bf16_T32", rates["bfloat16"] / best, "x")

@@ -5,7 +5,9 @@ Metrics: compile_s_{fast,plain} (first call: trace + compile + one step), train_
 {fast,plain} (median step), speedup_fast_vs_plain (target >= 3), and, when torch is installed,
 torch_train_images_per_s (default threads), torch_train_images_per_s_1thread, fast_vs_torch
 (target >= 1.5, against the better of torch's two thread settings), train_images_per_s_bf16
-and bf16_vs_f32 (the fast step with `precision.compute_dtype=bfloat16` against float32). The two JAX steps are
+and bf16_vs_f32 (the fast step with `precision.compute_dtype=bfloat16` against float32), and
+torch_train_images_per_s_bf16 / fast_vs_torch_bf16 (both sides in bf16: torch under CPU autocast,
+the better of its two thread settings). The JAX steps are
 timed interleaved, so background load hits both alike; torch runs in a child process, so its
 idle-spinning OpenMP threads do not slow the JAX timings.
 """
@@ -67,8 +69,10 @@ def _interleaved_medians(runs: dict[str, Callable[[], None]]) -> dict[str, float
     return {name: statistics.median(values) for name, values in durations.items()}
 
 
-def torch_images_per_s(threads: int | None) -> float:
-    """Images/s of the same VAE training step (Adam, Ha's loss with KL floor) in PyTorch."""
+def torch_images_per_s(threads: int | None, bf16: bool = False) -> float:
+    """Images/s of the same VAE training step (Adam, Ha's loss with KL floor) in PyTorch; with
+    `bf16` the forward pass runs under CPU autocast (convs and linears in bfloat16, float32
+    parameters and Adam state) and the loss in float32, like `precision.compute_dtype`."""
     import torch
     from torch import nn
 
@@ -106,7 +110,9 @@ def torch_images_per_s(threads: int | None) -> float:
     images = images.contiguous()
 
     def run() -> None:
-        reconstruction, mu, logvar = model(images)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            reconstruction, mu, logvar = model(images)
+        reconstruction, mu, logvar = reconstruction.float(), mu.float(), logvar.float()
         reconstruction_b = ((reconstruction - images) ** 2).sum(dim=(1, 2, 3))
         kl_b = -0.5 * (1 + logvar - mu**2 - logvar.exp()).sum(dim=1)
         loss = (reconstruction_b + kl_b.clamp(min=KL_TOLERANCE)).mean()
@@ -149,3 +155,9 @@ def run(report: Callable[[str, float, str], None]) -> None:
     # against torch's better setting: under background load its 2 OpenMP threads can collapse
     best_torch = max(torch_rates["default"], torch_rates["1"])
     report("fast_vs_torch", fast_again / best_torch, "x")
+
+    # both sides in bf16: JAX's fast step with compute_dtype=bfloat16 against torch's autocast
+    torch_bf16 = torch_rates_in_subprocess("bench.bench_vae", "torch_images_per_s", True)
+    bf16_again = BATCH / _interleaved_medians({"bf16": step_bf16})["bf16"]
+    report("torch_train_images_per_s_bf16", max(torch_bf16["default"], torch_bf16["1"]), "images/s")
+    report("fast_vs_torch_bf16", bf16_again / max(torch_bf16["default"], torch_bf16["1"]), "x")
