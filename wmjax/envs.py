@@ -151,10 +151,10 @@ class VectorAtari:
         """Wait for the step `send` started; envs that ended the step before only reset."""
         obs, raw_reward, terminated, truncated, info = self._env.recv()
         is_reset_step = self._was_done.copy()
-        terminated = terminated.astype(bool) & ~is_reset_step
-        truncated = truncated.astype(bool) & ~is_reset_step & ~terminated
+        raw_reward, terminated, truncated = flag_resets(
+            np, is_reset_step, raw_reward, terminated, truncated
+        )
         self._was_done = terminated | truncated
-        raw_reward = np.where(is_reset_step, 0.0, raw_reward).astype(np.float32)
         return StepResult(
             obs=obs[:, 0],
             raw_reward=raw_reward,
@@ -217,11 +217,19 @@ def xla_env_step(handle, actions, was_done, *, obs_size: int = 64):
         vmap_method="broadcast_all",
         has_side_effect=True,
     )(handle, actions.astype(jnp.int32), jnp.ones(vector, jnp.float32))
-    is_reset = was_done
-    terminated = terminated & ~is_reset
-    truncated = truncated & ~is_reset & ~terminated
-    raw = jnp.where(is_reset, 0.0, reward.astype(jnp.float32))
-    return handle, XLAStep(obs[:, 0], raw, terminated, truncated, is_reset)
+    raw, terminated, truncated = flag_resets(jnp, was_done, reward, terminated, truncated)
+    return handle, XLAStep(obs[:, 0], raw, terminated, truncated, was_done)
+
+
+def flag_resets(xp, was_done, reward, terminated, truncated):
+    """Next-step autoreset's flags, for `VectorAtari.recv` (`xp` numpy) and `xla_env_step`
+    (`xp` jax.numpy): an env whose previous step ended an episode (`was_done`) only resets in
+    this step, so it reports no reward and no episode end; truncation excludes termination.
+    Returns (raw reward float32, terminated, truncated)."""
+    terminated = terminated.astype(bool) & ~was_done
+    truncated = truncated.astype(bool) & ~was_done & ~terminated
+    raw = xp.where(was_done, 0.0, reward).astype(xp.float32)
+    return raw, terminated, truncated
 
 
 def make_gym_env(game: str, env_config: EnvConfig = EnvConfig(), **kwargs) -> gym.Env:
