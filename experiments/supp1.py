@@ -39,7 +39,7 @@ def config(preset_name: str) -> ExperimentConfig:
         vae_games=ALL_GAMES,
         replications=1,
         # On a CPU the supplements compute in float32: V on 13 games is their larger cost, and
-        # XLA:CPU's bf16 convolutions are slower than float32's (`vae.bf16_vs_f32` 0.87x).
+        # XLA:CPU's bf16 convolutions are slower than float32's (`vae.bf16_vs_f32` 0.85x).
         precision=base.precision if preset_name == "paper" else PrecisionConfig(),
         a2c=dataclasses.replace(base.a2c, enabled=False),
         schedule=dataclasses.replace(

@@ -68,6 +68,10 @@ def test_precision_per_preset():
     # smoke stays float32 (CI's digests); the paper preset is for GPUs, all with bf16 cores.
     assert preset("smoke").precision.compute_dtype == "float32"
     assert preset("paper").precision.compute_dtype == "bfloat16"
+    for experiment in ("supp1", "supp2"):  # V on 13 games: float32 on a CPU, bf16 on the GPU
+        definition = load_experiment(experiment)
+        assert definition.config("cpu").precision.compute_dtype == "float32"
+        assert definition.config("paper").precision.compute_dtype == "bfloat16"
 
 
 def test_configs_are_frozen():
