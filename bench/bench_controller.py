@@ -164,21 +164,9 @@ def _acting_modes(report, a2c, vae, mdn, vae_params, mdn_params) -> None:
     cpu_per_frame: dict[str, list[float]] = {name: [] for name in modes}
 
     def run(trainer, frames: int, name: str | None = None) -> float:
-        cpu = _process_cpu_s()
-        start = time.perf_counter()
-        train_controller(
-            trainer,
-            trainer.init(jax.random.key(SEED)),
-            GAME,
-            vae_params,
-            mdn_params,
-            seed=SEED,
-            frames=frames,
-            progress=False,
-        )
-        rate = frames / (time.perf_counter() - start)
+        rate, cpu_s = _timed_loop(trainer, vae_params, mdn_params, frames)
         if name is not None:
-            cpu_per_frame[name].append((_process_cpu_s() - cpu) / frames)
+            cpu_per_frame[name].append(cpu_s)
         return rate
 
     for trainer in trainers.values():  # compile each first
@@ -211,24 +199,30 @@ def _side_by_side_bound(report, a2c, vae, mdn, vae_params, mdn_params) -> None:
         }
 
         def rate(n: int, frames: int, trainers=trainers) -> float:
-            start = time.perf_counter()
-            train_controller(
-                trainers[n],
-                trainers[n].init(jax.random.key(SEED)),
-                GAME,
-                vae_params,
-                mdn_params,
-                seed=SEED,
-                frames=frames,
-                progress=False,
-            )
-            return frames / (time.perf_counter() - start)
+            return _timed_loop(trainers[n], vae_params, mdn_params, frames)[0]
 
         for n in trainers:
             rate(n, WARMUP_FRAMES * 2)  # compile
         rates = {n: max(rate(n, SHORT_FRAMES) for _ in range(2)) for n in trainers}
         report(f"envs{2 * n_envs}_frames_per_s", rates[2 * n_envs], "frames/s")
         report(f"side_by_side_bound_E{n_envs}", rates[2 * n_envs] / rates[n_envs], "x")
+
+
+def _timed_loop(trainer, vae_params, mdn_params, frames: int) -> tuple[float, float]:
+    """(frames/s, CPU seconds per frame) of C's whole loop for `frames` from a fresh state."""
+    cpu = _process_cpu_s()
+    start = time.perf_counter()
+    train_controller(
+        trainer,
+        trainer.init(jax.random.key(SEED)),
+        GAME,
+        vae_params,
+        mdn_params,
+        seed=SEED,
+        frames=frames,
+        progress=False,
+    )
+    return frames / (time.perf_counter() - start), (_process_cpu_s() - cpu) / frames
 
 
 def _process_cpu_s() -> float:
