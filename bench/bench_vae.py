@@ -159,5 +159,6 @@ def run(report: Callable[[str, float, str], None]) -> None:
     # both sides in bf16: JAX's fast step with compute_dtype=bfloat16 against torch's autocast
     torch_bf16 = torch_rates_in_subprocess("bench.bench_vae", "torch_images_per_s", True)
     bf16_again = BATCH / _interleaved_medians({"bf16": step_bf16})["bf16"]
-    report("torch_train_images_per_s_bf16", max(torch_bf16["default"], torch_bf16["1"]), "images/s")
-    report("fast_vs_torch_bf16", bf16_again / max(torch_bf16["default"], torch_bf16["1"]), "x")
+    best_torch_bf16 = max(torch_bf16["default"], torch_bf16["1"])
+    report("torch_train_images_per_s_bf16", best_torch_bf16, "images/s")
+    report("fast_vs_torch_bf16", bf16_again / best_torch_bf16, "x")
