@@ -20,7 +20,7 @@ import sys
 import time
 from pathlib import Path
 
-from wmjax.runtime import expose_host_devices
+from wmjax.infra.runtime import expose_host_devices
 
 expose_host_devices()  # before any section starts JAX, as the run's entry point does
 

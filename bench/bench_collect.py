@@ -16,9 +16,9 @@ import time
 import numpy as np
 from PIL import Image
 
+from wmjax.config.presets import preset
 from wmjax.data import collect
-from wmjax.envs import VectorAtari, make_gym_env, random_policy_actions
-from wmjax.presets import preset
+from wmjax.data.envs import VectorAtari, make_gym_env, random_policy_actions
 
 GAME = "riverraid"
 DATA = preset("cpu").data

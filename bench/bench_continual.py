@@ -20,13 +20,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from bench.common import time_call
+from wmjax.config.presets import preset
 from wmjax.continual import build_loop_programs, initial_state, pseudo_samples
 from wmjax.continual.core import member_slice, slim, stack_members
 from wmjax.continual.placement import Placement
+from wmjax.continual.schedule import CONDITIONS, Member, Position
 from wmjax.continual.segments import fixed_test_segments, real_epoch_batches
-from wmjax.latents import Latents
-from wmjax.presets import preset
-from wmjax.schedule import CONDITIONS, Member, Position
+from wmjax.data.latents import Latents
 
 REPLICATIONS = 3
 

@@ -51,11 +51,11 @@ import numpy as np
 from wmjax.config import A2CConfig, VAEConfig
 from wmjax.controller import make_controller_trainer, random_policy_episodes, train_controller
 from wmjax.controller.a2c import env_seeds
-from wmjax.envs import VectorAtari
-from wmjax.metrics import median_reward_windows
+from wmjax.controller.reward import median_reward_windows
+from wmjax.data.envs import VectorAtari
 from wmjax.models.mdn_rnn import MDNRNN
 from wmjax.models.vae import init_vae_params
-from wmjax.train_vae import make_vae
+from wmjax.world_model.train_vae import make_vae
 
 GAME = "riverraid"
 LEARN_FRAMES = 300_000  # about 8 minutes of training on this 2-core machine

@@ -12,9 +12,9 @@ import jax
 import numpy as np
 
 from bench.common import time_call, torch_available, torch_rates_in_subprocess
-from wmjax.batches import MDNBatch
 from wmjax.models.mdn_rnn import MDNRNN
-from wmjax.train_mdn import init_mdn_state, make_mdn_optimizer, make_mdn_train_step
+from wmjax.world_model.batches import MDNBatch
+from wmjax.world_model.train_mdn import init_mdn_state, make_mdn_optimizer, make_mdn_train_step
 
 T, L, G, A, H = 32, 32, 5, 6, 256
 STEPS_PER_CALL = 10

@@ -14,10 +14,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from bench.common import time_call, torch_available, torch_rates_in_subprocess
-from wmjax.losses import LOG_SIGMA_MAX, LOG_SIGMA_MIN
 from wmjax.models.controller import Controller
+from wmjax.models.losses import LOG_SIGMA_MAX, LOG_SIGMA_MIN
 from wmjax.models.mdn_rnn import MDNRNN, zero_carry
-from wmjax.rehearsal import Snapshot, make_generator, sample_mixture
+from wmjax.world_model.rehearsal import Snapshot, make_generator, sample_mixture
 
 N_ROLLOUTS = 1000
 LENGTHS = (32, 256)

@@ -24,9 +24,13 @@ import numpy as np
 
 from bench.common import time_call, torch_available, torch_rates_in_subprocess
 from wmjax.config import VAEConfig
-from wmjax.losses import KL_TOLERANCE
+from wmjax.models.losses import KL_TOLERANCE
 from wmjax.models.vae import VAE
-from wmjax.train_vae import init_vae_train_state, make_vae_optimizer, make_vae_train_step
+from wmjax.world_model.train_vae import (
+    init_vae_train_state,
+    make_vae_optimizer,
+    make_vae_train_step,
+)
 
 BATCH = 32
 REPEATS = 7  # timed steps per formulation (per round, see _interleaved_medians)

@@ -4,17 +4,17 @@ V on the three main games; M and C learn riverraid, tutankham and crazy_climber 
 exposures (the first fixed), with and without pseudo-rehearsal from M*/C*, paired, over the
 preset's replications. Analysis: every figure of SPEC §7 (loss curves, percent-loss bars and
 paired CIs, decompositions, C's reward curves and bars, reconstruction grids, GIFs), and the
-scorecard of SPEC §9's claims (`wmjax.claims.main_claims`).
+scorecard of SPEC §9's claims (`wmjax.analysis.claims.main_claims`).
 """
 
 from __future__ import annotations
 
 import dataclasses
 
-from wmjax import claims, figures
+from wmjax.analysis import claims, figures
 from wmjax.config import ExperimentConfig
-from wmjax.presets import preset
-from wmjax.stages import Figures, FinishedRun, run_experiment
+from wmjax.config.presets import preset
+from wmjax.pipeline.stages import Figures, FinishedRun, run_experiment
 
 
 def config(preset_name: str) -> ExperimentConfig:

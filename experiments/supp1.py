@@ -7,17 +7,17 @@ replication. Analysis: a KNN classifier on V's test latents labels each iteratio
 pseudo-samples by game (heatmap), a UMAP of the latents with the pseudo-samples projected in,
 the Spearman correlation of a game's share of the pseudo-samples with its loss increase (paper:
 r = -0.58, p = 0.02), the loss after each game, the loss curves with one panel per game, and
-the scorecard of its claims (`wmjax.claims.supp1_claims`).
+the scorecard of its claims (`wmjax.analysis.claims.supp1_claims`).
 """
 
 from __future__ import annotations
 
 import dataclasses
 
-from wmjax import claims, supplementary
+from wmjax.analysis import claims, supplementary
 from wmjax.config import ALL_GAMES, SUPP1_GAMES, ExperimentConfig, PrecisionConfig
-from wmjax.presets import preset
-from wmjax.stages import Figures, FinishedRun, run_experiment
+from wmjax.config.presets import preset
+from wmjax.pipeline.stages import Figures, FinishedRun, run_experiment
 
 ANALYSIS_SIZES = {
     "smoke": dict(samples_per_task=60, pseudo_samples=100, umap_points=50),

@@ -5,17 +5,17 @@ epochs per game in total) with early stopping (patience 5), over 10 replications
 (2 on the cpu preset, 1 on smoke). Analysis: the loss curves with one panel per game, the
 percent-loss bars and the four paired-difference plots (total, transfer, preservation,
 reconsolidation; `summary.decompositions` of metrics.json), and the scorecard of its claim
-(`wmjax.claims.supp2_claims`).
+(`wmjax.analysis.claims.supp2_claims`).
 """
 
 from __future__ import annotations
 
 import dataclasses
 
-from wmjax import claims, supplementary
+from wmjax.analysis import claims, supplementary
 from wmjax.config import ALL_GAMES, ExperimentConfig, PrecisionConfig
-from wmjax.presets import preset
-from wmjax.stages import Figures, FinishedRun, run_experiment
+from wmjax.config.presets import preset
+from wmjax.pipeline.stages import Figures, FinishedRun, run_experiment
 
 REPLICATIONS = {"smoke": 1, "cpu": 2, "paper": 10}
 

@@ -28,7 +28,7 @@ import numpy as np  # noqa: E402
 from cli_helpers import run_cli  # noqa: E402
 
 from wmjax.data import collect  # noqa: E402
-from wmjax.latents import Latents  # noqa: E402
+from wmjax.data.latents import Latents  # noqa: E402
 
 TINY = dict(seed=0, min_len=20, max_len=40, rollouts_per_shard=2, n_envs=2, progress=False)
 

@@ -8,13 +8,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from wmjax.agent_data import collect_agent_latents
 from wmjax.config import A2CConfig, ConfigError
+from wmjax.config.presets import preset
+from wmjax.continual.agent_data import collect_agent_latents
 from wmjax.controller import make_controller_trainer
 from wmjax.models.mdn_rnn import MDNRNN
 from wmjax.models.vae import VAE, init_vae_params
-from wmjax.presets import preset
-from wmjax.train_vae import encode_dataset, make_vae_encoder
+from wmjax.world_model.train_vae import encode_dataset, make_vae_encoder
 
 L, H = 32, 16
 

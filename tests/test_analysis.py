@@ -1,4 +1,4 @@
-"""Supplementary analysis (wmjax.analysis) and its figures (wmjax.plots_supp), checked against
+"""Supplementary analysis (wmjax.analysis.supp_stats) and its figures (wmjax.analysis.plots_supp), checked against
 hand counts, hand-computed rank correlations and scripted loss tables."""
 
 from __future__ import annotations
@@ -9,8 +9,9 @@ import sys
 import numpy as np
 import pytest
 
-from wmjax import analysis, plots_supp
-from wmjax.schedule import Exposure, exposure_spans
+from wmjax.analysis import plots_supp
+from wmjax.analysis import supp_stats as analysis
+from wmjax.continual.schedule import Exposure, exposure_spans
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 

@@ -13,9 +13,10 @@ import textwrap
 
 import pytest
 
-from wmjax import api, figures, plots
+from wmjax import api
+from wmjax.analysis import figures, plots
+from wmjax.analysis.report import write_report
 from wmjax.config import ConfigError, ExperimentConfig, upgrade_recorded
-from wmjax.report import write_report
 
 
 def _python(code: str, **env: str) -> subprocess.CompletedProcess:
@@ -138,9 +139,9 @@ def test_importing_the_plots_keeps_the_backend():
         import matplotlib
         import matplotlib.pyplot as plt
         before = matplotlib.get_backend()
-        import wmjax.plots, wmjax.plots_supp
+        import wmjax.analysis.plots, wmjax.analysis.plots_supp
         diff = {"riverraid": {"paired_diff": {"mean": -0.1, "ci95": [-0.2, 0.0]}}}
-        wmjax.plots.decomposition_plot({"total": diff}, ["riverraid"])
+        wmjax.analysis.plots.decomposition_plot({"total": diff}, ["riverraid"])
         print(before, matplotlib.get_backend(), len(plt.get_fignums()))
         """,
         MPLBACKEND="svg",

@@ -16,7 +16,7 @@ import numpy as np
 import optax
 import pytest
 
-from wmjax.checkpoint import (
+from wmjax.infra.checkpoint import (
     CheckpointCorruptError,
     latest_step,
     restore_checkpoint,
@@ -162,7 +162,7 @@ def test_step_without_manifest_is_incomplete(tmp_path: Path) -> None:
 _SAVER = """
 import sys
 import numpy as np
-from wmjax.checkpoint import save_checkpoint
+from wmjax.infra.checkpoint import save_checkpoint
 state = {"w": np.zeros((1024, 1024), np.float32)}
 for step in range(1, 1000):
     state["w"][:] = step
@@ -228,7 +228,7 @@ def test_a_process_of_several_saves_its_own_steps_and_they_verify(tmp_path, monk
     """In a run of several processes a step is `state.npz` + `metadata.json` under the same
     manifest: it restores bit-identically (typed keys included), resumes retention, and a
     flipped byte is caught like an orbax step's."""
-    from wmjax import distributed
+    from wmjax.infra import distributed
 
     monkeypatch.setattr(distributed, "_STARTED", distributed.Processes(1, 2))
     state = dict(_state(), key=jax.random.key(3))

@@ -3,7 +3,7 @@ import sys
 
 import pytest
 
-from wmjax.cli import parse_experiment
+from wmjax.config.cli import parse_experiment
 
 
 def test_overrides_apply_on_top_of_the_preset():

@@ -2,7 +2,6 @@ import dataclasses
 
 import pytest
 
-from wmjax.cli import parse_experiment
 from wmjax.config import (
     ALL_GAMES,
     PRESETS,
@@ -13,8 +12,9 @@ from wmjax.config import (
     ScheduleConfig,
     atari_games,
 )
-from wmjax.presets import preset
-from wmjax.run import load_experiment
+from wmjax.config.cli import parse_experiment
+from wmjax.config.presets import preset
+from wmjax.pipeline.experiments import load_experiment
 
 
 @pytest.mark.parametrize("name", PRESETS)

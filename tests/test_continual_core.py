@@ -7,6 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from wmjax.config.presets import preset
 from wmjax.continual.core import (
     EarlyStopping,
     build_loop_programs,
@@ -14,8 +15,7 @@ from wmjax.continual.core import (
     initial_state,
     select_members,
 )
-from wmjax.presets import preset
-from wmjax.schedule import Member
+from wmjax.continual.schedule import Member
 
 
 def test_early_stopping_update_on_a_scripted_sequence():

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from wmjax.continual.plan import member_mask, plan_epoch, plan_member
-from wmjax.schedule import Exposure, Member
+from wmjax.continual.schedule import Exposure, Member
 
 SCHEDULE = [Exposure("a", 2), Exposure("b", 1), Exposure("a", 2)]
 WITH, WITHOUT = Member(0, "with_rehearsal"), Member(0, "without_rehearsal")

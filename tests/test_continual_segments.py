@@ -2,8 +2,8 @@
 
 import numpy as np
 
+from wmjax.continual.schedule import Position
 from wmjax.continual.segments import fixed_test_segments, real_epoch_batches
-from wmjax.schedule import Position
 
 
 def test_real_batches_depend_only_on_indices(fake_latents):

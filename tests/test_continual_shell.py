@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 
 import wmjax.continual.shell as shell
-from wmjax import distributed
 from wmjax.config import ConfigError, ScheduleConfig
+from wmjax.config.presets import preset
 from wmjax.continual import build_loop_programs, run_continual
-from wmjax.presets import preset
-from wmjax.schedule import schedules_for
+from wmjax.continual.schedule import schedules_for
+from wmjax.infra import distributed
 
 
 @pytest.fixture(scope="module")

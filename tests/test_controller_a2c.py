@@ -23,7 +23,7 @@ from scipy import special
 
 from wmjax.config import A2CConfig
 from wmjax.controller import A2CBatch, make_controller_optimizer
-from wmjax.losses import a2c_loss, controller_distillation_loss, nstep_returns
+from wmjax.models.losses import a2c_loss, controller_distillation_loss, nstep_returns
 
 # ---- n-step returns -----------------------------------------------------------------------------
 

@@ -15,13 +15,13 @@ from controller_helpers import (
     tiny_world,
 )
 
-from wmjax.checkpoint import restore_checkpoint, save_checkpoint
 from wmjax.controller import EpisodeLog, make_controller_trainer, train_controller
 from wmjax.controller.a2c import env_seeds
 from wmjax.controller.loop import _EpisodeTracker, env_groups
-from wmjax.envs import VectorAtari
+from wmjax.data.envs import VectorAtari
+from wmjax.infra.checkpoint import restore_checkpoint, save_checkpoint
 from wmjax.models.vae import VAE, to_unit_float
-from wmjax.rehearsal import Rollouts
+from wmjax.world_model.rehearsal import Rollouts
 
 
 @pytest.fixture(scope="module")

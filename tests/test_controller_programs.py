@@ -27,7 +27,7 @@ from wmjax.controller import (
     ControllerState,
     make_distill_step,
 )
-from wmjax.losses import controller_distillation_loss
+from wmjax.models.losses import controller_distillation_loss
 from wmjax.models.mdn_rnn import zero_carry
 from wmjax.models.vae import VAE
 

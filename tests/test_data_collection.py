@@ -15,9 +15,9 @@ import pytest
 from conftest import TINY
 
 from wmjax.data.collection import collect
+from wmjax.data.envs import VectorAtari
 from wmjax.data.store import DatasetError, load_split
-from wmjax.envs import VectorAtari
-from wmjax.guards import exclusive
+from wmjax.infra.guards import exclusive
 
 
 def tree_digest(root: Path) -> dict[str, str]:

@@ -1,4 +1,4 @@
-"""Several processes in one run (`wmjax.distributed`): two real processes on localhost, one
+"""Several processes in one run (`wmjax.infra.distributed`): two real processes on localhost, one
 CPU device each, train their own groups of members and checkpoint them; process 0 writes the
 metrics, which equal the single-process run's."""
 
@@ -11,8 +11,8 @@ import socket
 import pytest
 from cli_helpers import before_the_loop, run_cli
 
-from wmjax import distributed
 from wmjax.config import ConfigError
+from wmjax.infra import distributed
 
 
 def free_port() -> int:
@@ -78,7 +78,7 @@ def test_settings_come_from_flags_else_the_environment(monkeypatch):
 
 
 def test_the_entry_point_exposes_one_host_device_per_core_unless_xla_flags_is_set():
-    from wmjax.runtime import HOST_DEVICES_FLAG, expose_host_devices
+    from wmjax.infra.runtime import HOST_DEVICES_FLAG, expose_host_devices
 
     environ: dict = {}
     cores = expose_host_devices(environ)

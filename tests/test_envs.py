@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from wmjax.config import ALL_GAMES, ConfigError
-from wmjax.envs import (
+from wmjax.data.envs import (
     ACTION_MEANINGS,
     VectorAtari,
     clip_reward,

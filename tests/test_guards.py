@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from wmjax.guards import (
+from wmjax.infra.guards import (
     DirectoryLocked,
     StopRequested,
     check_stop,

@@ -11,7 +11,7 @@ import numpy as np
 from jax.test_util import check_grads
 from scipy import special, stats
 
-from wmjax.losses import (
+from wmjax.models.losses import (
     LOG_SIGMA_MAX,
     LOG_SIGMA_MIN,
     bce_with_logits,

@@ -1,4 +1,4 @@
-"""V's losses (wmjax.losses, V section) against numpy recomputations."""
+"""V's losses (wmjax.models.losses, V section) against numpy recomputations."""
 
 from __future__ import annotations
 
@@ -10,7 +10,13 @@ import jax.numpy as jnp
 import numpy as np
 from jax.test_util import check_grads
 
-from wmjax.losses import KL_TOLERANCE, gaussian_kl, make_vae_loss, vae_loss, vae_loss_from_outputs
+from wmjax.models.losses import (
+    KL_TOLERANCE,
+    gaussian_kl,
+    make_vae_loss,
+    vae_loss,
+    vae_loss_from_outputs,
+)
 from wmjax.models.vae import VAE, init_vae_params
 
 B, L = 4, 32

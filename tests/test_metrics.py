@@ -5,9 +5,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from wmjax.controller import EpisodeLog
-from wmjax.io import json_text
-from wmjax.metrics import (
+from wmjax.analysis.metrics import (
     integrate,
     integrated_summary,
     mean_ci95,
@@ -21,7 +19,9 @@ from wmjax.metrics import (
     window,
     window_areas,
 )
-from wmjax.schedule import Exposure
+from wmjax.continual.schedule import Exposure
+from wmjax.controller import EpisodeLog
+from wmjax.infra.io import json_text
 
 
 def test_integral_and_shares_by_hand():

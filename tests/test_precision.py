@@ -14,15 +14,19 @@ import numpy as np
 import optax
 import pytest
 
-from wmjax.batches import MDNBatch
 from wmjax.config import ConfigError, ExperimentConfig, PrecisionConfig, VAEConfig
-from wmjax.losses import a2c_loss, controller_distillation_loss, mdn_loss
 from wmjax.models import precision
 from wmjax.models.controller import Controller
+from wmjax.models.losses import a2c_loss, controller_distillation_loss, mdn_loss
 from wmjax.models.mdn_rnn import MDNRNN
 from wmjax.models.vae import VAE
-from wmjax.train_mdn import init_mdn_state, make_mdn_optimizer, make_mdn_train_step
-from wmjax.train_vae import init_vae_train_state, make_vae_optimizer, make_vae_train_step
+from wmjax.world_model.batches import MDNBatch
+from wmjax.world_model.train_mdn import init_mdn_state, make_mdn_optimizer, make_mdn_train_step
+from wmjax.world_model.train_vae import (
+    init_vae_train_state,
+    make_vae_optimizer,
+    make_vae_train_step,
+)
 
 KEY = jax.random.key(0)
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from wmjax.progress import progress_bar, progress_iter
+from wmjax.infra.progress import progress_bar, progress_iter
 
 
 @pytest.mark.parametrize(

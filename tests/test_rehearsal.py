@@ -10,11 +10,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from wmjax.batches import MDNBatch
-from wmjax.losses import mdn_loss
 from wmjax.models.controller import Controller
+from wmjax.models.losses import mdn_loss
 from wmjax.models.mdn_rnn import MDNRNN, MDNOutputs
-from wmjax.rehearsal import (
+from wmjax.world_model.batches import MDNBatch
+from wmjax.world_model.rehearsal import (
     Rollouts,
     Snapshot,
     make_generator,
@@ -23,7 +23,7 @@ from wmjax.rehearsal import (
     mixture_from_noise,
     write_rollout_gif,
 )
-from wmjax.train_mdn import MDNTrainState, make_mdn_optimizer, make_mdn_train_step
+from wmjax.world_model.train_mdn import MDNTrainState, make_mdn_optimizer, make_mdn_train_step
 
 L, H, G, A = 4, 8, 2, 6
 MODEL = MDNRNN(latent_dim=L, hidden_size=H, n_mixtures=G, n_actions=A)

@@ -125,7 +125,7 @@ def test_a_full_disk_is_one_line(tmp_path):
     experiment = tmp_path / "full_disk.py"
     experiment.write_text(
         "import dataclasses, errno, os\n"
-        "from wmjax.presets import preset\n"
+        "from wmjax.config.presets import preset\n"
         "def config(name):\n"
         "    return dataclasses.replace(preset(name), experiment=__file__)\n"
         "def run(config, **_):\n"

@@ -1,4 +1,4 @@
-"""report.md and metrics.json (wmjax.report): the scorecard first, undefined shares explained,
+"""report.md and metrics.json (wmjax.analysis.report): the scorecard first, undefined shares explained,
 strict JSON whose nulls every reader (report, plots) takes as NaN."""
 
 from __future__ import annotations
@@ -7,10 +7,10 @@ import json
 
 import numpy as np
 
-from wmjax import claims, plots
-from wmjax.io import json_text
-from wmjax.presets import preset
-from wmjax.report import build_metrics, share_notes, write_report
+from wmjax.analysis import claims, plots
+from wmjax.analysis.report import build_metrics, share_notes, write_report
+from wmjax.config.presets import preset
+from wmjax.infra.io import json_text
 
 TASKS = ["riverraid", "tutankham"]
 CONFIG = {"experiment": "main", "preset": "smoke", "seed": 0}

@@ -13,9 +13,9 @@ import pytest
 from cli_helpers import before_the_loop, run_cli
 
 from wmjax.config import ConfigError, FiguresConfig
+from wmjax.config.presets import preset
 from wmjax.data import DatasetError
-from wmjax.presets import preset
-from wmjax.stages import collect_stage, prepare_run_dir
+from wmjax.pipeline.stages import collect_stage, prepare_run_dir
 
 SMOKE = preset("smoke")
 

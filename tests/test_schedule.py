@@ -4,8 +4,8 @@ from collections import Counter
 import pytest
 
 from wmjax.config import ConfigError
-from wmjax.presets import preset
-from wmjax.schedule import (
+from wmjax.config.presets import preset
+from wmjax.continual.schedule import (
     Position,
     default_first,
     exposure_spans,

@@ -1,4 +1,4 @@
-"""The scorecard's verdict rules (wmjax.scorecard), each fed synthetic numbers or synthetic
+"""The scorecard's verdict rules (wmjax.analysis.scorecard), each fed synthetic numbers or synthetic
 metrics built by `report.build_metrics`, so every claim type meets every verdict."""
 
 from __future__ import annotations
@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from wmjax import claims, scorecard
-from wmjax.io import json_text
-from wmjax.presets import preset
-from wmjax.report import build_metrics
-from wmjax.scorecard import INCONCLUSIVE, NOT_REPRODUCED, REPRODUCED
+from wmjax.analysis import claims, scorecard
+from wmjax.analysis.report import build_metrics
+from wmjax.analysis.scorecard import INCONCLUSIVE, NOT_REPRODUCED, REPRODUCED
+from wmjax.config.presets import preset
+from wmjax.infra.io import json_text
 
 SMOKE, PAPER = preset("smoke"), preset("paper")
 NAN = math.nan

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from wmjax.config import ALL_GAMES, SUPP1_GAMES
-from wmjax.run import load_experiment
+from wmjax.pipeline.experiments import load_experiment
 
 
 def run_cli(experiment: str, out: Path, data: Path) -> subprocess.CompletedProcess:

@@ -1,4 +1,4 @@
-"""The metric writers (`wmjax.tracking`) and metrics.csv: the event files of the smoke run read
+"""The metric writers (`wmjax.infra.tracking`) and metrics.csv: the event files of the smoke run read
 back with TensorBoard's own readers (tags, steps, values against metrics.json), no duplicate
 point after a reopen, a torn last record or a SIGKILL of a real run, the W&B mirror with a
 stand-in module, and metrics.csv against metrics.json and log.jsonl."""
@@ -25,8 +25,8 @@ from tensorboard.backend.event_processing.event_file_loader import LegacyEventFi
 
 from wmjax.config import ConfigError
 from wmjax.continual.results import METRICS_CSV_COLUMNS, read_log
-from wmjax.schedule import CONDITIONS
-from wmjax.tracking import (
+from wmjax.continual.schedule import CONDITIONS
+from wmjax.infra.tracking import (
     EVENTS_DIR,
     WANDB_ID_FILE,
     Tracker,
@@ -320,8 +320,8 @@ def test_sigkill_in_the_loop_then_resume_writes_each_point_once(smoke_run, tmp_p
     experiment = tmp_path / "no_figures.py"  # the stages without the figures' 15 s
     experiment.write_text(
         "import dataclasses\n"
-        "from wmjax.presets import preset\n"
-        "from wmjax.stages import run_experiment\n"
+        "from wmjax.config.presets import preset\n"
+        "from wmjax.pipeline.stages import run_experiment\n"
         "def config(name):\n"
         "    return dataclasses.replace(preset(name), experiment=__file__)\n"
         "def run(config, **kwargs):\n"

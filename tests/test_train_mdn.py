@@ -6,10 +6,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from wmjax.batches import MDNBatch, exact_batch
-from wmjax.losses import mdn_loss
+from wmjax.models.losses import mdn_loss
 from wmjax.models.mdn_rnn import MDNRNN
-from wmjax.train_mdn import (
+from wmjax.world_model.batches import MDNBatch, exact_batch
+from wmjax.world_model.train_mdn import (
     init_mdn_state,
     make_mdn_evaluator,
     make_mdn_optimizer,

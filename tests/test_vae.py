@@ -10,10 +10,10 @@ import optax
 import pytest
 
 from wmjax.config import VAEConfig
-from wmjax.losses import KL_TOLERANCE, make_vae_loss
 from wmjax.models import vae as vae_lib
+from wmjax.models.losses import KL_TOLERANCE, make_vae_loss
 from wmjax.models.vae import VAE, init_vae_params
-from wmjax.train_vae import (
+from wmjax.world_model.train_vae import (
     encode_dataset,
     evaluate_vae,
     init_vae_train_state,

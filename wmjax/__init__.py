@@ -1,7 +1,7 @@
 """wmjax: continual learning with world models for pseudo-rehearsal (Ketz et al., 2019), in JAX.
 
 `import wmjax` is light (JAX starts only when something needs it): `wmjax.load_run(path)` reads
-a run directory back (`wmjax.api.Run`), and `wmjax.api`, `wmjax.plots`, `wmjax.plots_supp` are
+a run directory back (`wmjax.api.Run`), and `wmjax.api`, `wmjax.analysis.plots`, `wmjax.analysis.plots_supp` are
 imported on first use.
 """
 
@@ -13,7 +13,11 @@ from typing import Any
 __version__ = "0.1.0"
 
 _LAZY_NAMES = {"load_run": "wmjax.api", "Run": "wmjax.api"}
-_LAZY_MODULES = ("api", "plots", "plots_supp")
+_LAZY_MODULES = {
+    "api": "wmjax.api",
+    "plots": "wmjax.analysis.plots",
+    "plots_supp": "wmjax.analysis.plots_supp",
+}
 __all__ = ["__version__", *_LAZY_NAMES, *_LAZY_MODULES]
 
 
@@ -21,7 +25,7 @@ def __getattr__(name: str) -> Any:
     if name in _LAZY_NAMES:
         return getattr(importlib.import_module(_LAZY_NAMES[name]), name)
     if name in _LAZY_MODULES:
-        return importlib.import_module(f"wmjax.{name}")
+        return importlib.import_module(_LAZY_MODULES[name])
     raise AttributeError(f"module 'wmjax' has no attribute {name!r}")
 
 

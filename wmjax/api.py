@@ -5,7 +5,7 @@
     run.metrics["summary"]["percent_loss"]
     run.vae_params                             # V's parameters
     run.m_params["with_rehearsal"][2]          # M after the third exposure (replication 0)
-    wmjax.plots.loss_curves(run.metrics["replications"][0], run.config.tasks)  # a Figure
+    wmjax.analysis.plots.loss_curves(run.metrics["replications"][0], run.config.tasks)  # a Figure
 
     from wmjax import api
     config = api.experiment_config("main", "smoke", out="runs/nb", data_dir="data/nb")
@@ -15,7 +15,7 @@
     metrics = api.continual(config, vae_params)
     api.figures(wmjax.load_run("runs/nb"), format="pdf")
 
-Every stage is a thin wrapper of `wmjax.stages` on the run directory `config.run_dir`, holding
+Every stage is a thin wrapper of `wmjax.pipeline.stages` on the run directory `config.run_dir`, holding
 its lock while it runs (V's and the loop's curves go to the run's TensorBoard events, as from
 the CLI), and resumes or skips what the directory already holds, exactly as
 `python -m wmjax.run` does: a notebook and the CLI can finish each other's runs. Importing this
@@ -39,8 +39,8 @@ from wmjax.config import ConfigError, ExperimentConfig, FiguresConfig, upgrade_r
 
 if TYPE_CHECKING:  # only for annotations: importing them would start JAX
     from wmjax.continual import LoopPrograms
-    from wmjax.schedule import Exposure
-    from wmjax.train_vae import VAEPrograms
+    from wmjax.continual.schedule import Exposure
+    from wmjax.world_model.train_vae import VAEPrograms
 
 Log = Callable[[str], None]
 Figures = list[tuple[str, str]]
@@ -83,14 +83,14 @@ class Run:
     @property
     def schedule(self) -> list[Exposure]:
         """Replication 0's exposures, in order (what `m_params[condition][e]` follows)."""
-        from wmjax.schedule import schedules_for
+        from wmjax.continual.schedule import schedules_for
 
         return schedules_for(self.config)[0]
 
     @cached_property
     def vae_programs(self) -> VAEPrograms:
         """V's module, optimizer and jitted programs for this config (built on first use)."""
-        from wmjax.train_vae import make_vae_programs
+        from wmjax.world_model.train_vae import make_vae_programs
 
         return make_vae_programs(self.config.vae, self.config.precision.compute_dtype)
 
@@ -109,8 +109,8 @@ class Run:
         check; FileNotFoundError when V has none yet)."""
         import jax
 
-        from wmjax.checkpoint import restore_checkpoint
-        from wmjax.train_vae import CHECKPOINT_SUBDIR, init_vae_train_state
+        from wmjax.infra.checkpoint import restore_checkpoint
+        from wmjax.world_model.train_vae import CHECKPOINT_SUBDIR, init_vae_train_state
 
         vae = self.vae_programs
         state = init_vae_train_state(vae.model, vae.optimizer, jax.random.PRNGKey(0))
@@ -144,8 +144,8 @@ class Run:
         return self._exposures("exposure_controller", template)
 
     def _exposures(self, folder: str, template: Any) -> dict[str, list[Any]]:
-        from wmjax.checkpoint import restore_checkpoint
-        from wmjax.schedule import CONDITIONS
+        from wmjax.continual.schedule import CONDITIONS
+        from wmjax.infra.checkpoint import restore_checkpoint
 
         restored: dict[str, list[Any]] = {}
         for condition in CONDITIONS:
@@ -188,7 +188,7 @@ def experiment_config(
 ) -> ExperimentConfig:
     """The config `python -m wmjax.run --experiment E --preset P` starts from, with top-level
     fields replaced (`out=`, `data_dir=`, `seed=`...; a section with `dataclasses.replace`)."""
-    from wmjax.run import load_experiment
+    from wmjax.pipeline.experiments import load_experiment
 
     return dataclasses.replace(load_experiment(experiment).config(preset), **changes)
 
@@ -201,7 +201,7 @@ def collect(config: ExperimentConfig, *, log: Log = print, progress: bool | None
     """Stage 1: collect the random-policy rollouts of every game V and M need into
     `config.data_dir` (complete games are skipped; each game's folder is locked while it is
     written)."""
-    from wmjax.stages import collect_stage
+    from wmjax.pipeline.stages import collect_stage
 
     collect_stage(config, log, progress=_progress(config, progress))
 
@@ -216,10 +216,10 @@ def train_v(
     """Stage 2: train V on the collected frames in `config.run_dir` (resumes; returns at once
     when trained) and return its best parameters. `vae`: V's programs to reuse
     (`make_vae_programs(config.vae, config.precision.compute_dtype)`, built here by default)."""
-    from wmjax.guards import exclusive
-    from wmjax.stages import prepare_run_dir, vae_stage
-    from wmjax.tracking import open_tracker
-    from wmjax.train_vae import make_vae_programs
+    from wmjax.infra.guards import exclusive
+    from wmjax.infra.tracking import open_tracker
+    from wmjax.pipeline.stages import prepare_run_dir, vae_stage
+    from wmjax.world_model.train_vae import make_vae_programs
 
     vae = make_vae_programs(config.vae, config.precision.compute_dtype) if vae is None else vae
     with exclusive(config.run_dir, what="a run"):
@@ -241,9 +241,9 @@ def encode(
 ) -> None:
     """Stage 3: encode every rollout of `games` (default: the tasks) with V to
     `<run>/latents/` (games already encoded are skipped)."""
-    from wmjax.guards import exclusive
-    from wmjax.stages import encode_stage, prepare_run_dir
-    from wmjax.train_vae import make_vae_programs
+    from wmjax.infra.guards import exclusive
+    from wmjax.pipeline.stages import encode_stage, prepare_run_dir
+    from wmjax.world_model.train_vae import make_vae_programs
 
     vae = make_vae_programs(config.vae, config.precision.compute_dtype) if vae is None else vae
     games = config.tasks if games is None else games
@@ -265,9 +265,9 @@ def continual(
     experiment's analysis entries, which `figures` adds). `programs`: the loop's programs to
     reuse (`build_loop_programs(config)`, built here by default)."""
     from wmjax.continual import build_loop_programs
-    from wmjax.guards import exclusive
-    from wmjax.stages import continual_stage, prepare_run_dir
-    from wmjax.tracking import open_tracker
+    from wmjax.infra.guards import exclusive
+    from wmjax.infra.tracking import open_tracker
+    from wmjax.pipeline.stages import continual_stage, prepare_run_dir
 
     programs = build_loop_programs(config) if programs is None else programs
     with exclusive(config.run_dir, what="a run"):
@@ -289,9 +289,9 @@ def figures(run: Run, *, format: str | None = None, log: Log = print) -> Figures
     written under `<run>/figures/` in `format` (png | pdf; default the run's `figures.format`);
     returns the (caption, path relative to the run directory) of every figure. Reads the
     run's metrics and never writes them (metrics.json and report.md stay as they are)."""
-    from wmjax.guards import exclusive
-    from wmjax.run import load_experiment
-    from wmjax.stages import FinishedRun
+    from wmjax.infra.guards import exclusive
+    from wmjax.pipeline.experiments import load_experiment
+    from wmjax.pipeline.stages import FinishedRun
 
     if run.metrics is None:
         raise FileNotFoundError(f"{run.path} has no metrics.json: run the continual stage first")

@@ -12,10 +12,10 @@ from __future__ import annotations
 import sys
 from dataclasses import dataclass
 
-from wmjax.cli import fail, parse
 from wmjax.config import ConfigError, DataConfig, check_games
+from wmjax.config.cli import fail, parse
 from wmjax.data import DatasetError, collect
-from wmjax.guards import DirectoryLocked
+from wmjax.infra.guards import DirectoryLocked
 
 
 @dataclass(frozen=True)

@@ -12,55 +12,22 @@ already holds, so the same command resumes a killed run.
 from __future__ import annotations
 
 import errno
-import importlib.util
 import os
 import shlex
 import sys
-from pathlib import Path
-from types import ModuleType
 
-from wmjax.runtime import describe_devices, enable_compilation_cache, expose_host_devices
+from wmjax.infra.runtime import describe_devices, enable_compilation_cache, expose_host_devices
 
 expose_host_devices()  # before anything below starts JAX: one XLA host device per core
 
-from wmjax import distributed  # noqa: E402
-from wmjax.analysis import MissingAnalysisDeps  # noqa: E402
-from wmjax.checkpoint import CheckpointCorruptError  # noqa: E402
-from wmjax.cli import fail, parse_experiment, peek, preset_name  # noqa: E402
+from wmjax.analysis.supp_stats import MissingAnalysisDeps  # noqa: E402
 from wmjax.config import ConfigError  # noqa: E402
+from wmjax.config.cli import fail, parse_experiment, peek, preset_name  # noqa: E402
 from wmjax.data import DatasetError  # noqa: E402
-from wmjax.guards import DirectoryLocked, Diverged, StopRequested, install_stop_handlers  # noqa: E402
-
-EXPERIMENTS_DIR = Path(__file__).resolve().parent.parent / "experiments"
-"""The paper's experiment definitions (main, supp1, supp2), beside the package."""
-
-
-def experiment_path(name: str) -> Path:
-    """The file of experiment `name`: `experiments/<name>.py`, or `name` itself if it is a path
-    to a .py file; a ConfigError naming the known experiments otherwise."""
-    if name.endswith(".py"):
-        path = Path(name)
-    else:
-        path = EXPERIMENTS_DIR / f"{name}.py"
-    if not path.is_file():
-        known = sorted(p.stem for p in EXPERIMENTS_DIR.glob("*.py") if not p.stem.startswith("_"))
-        raise ConfigError(
-            f"experiment={name!r} is invalid: allowed {' | '.join(known)} (files in "
-            f"{EXPERIMENTS_DIR}) or a path to an experiment .py file"
-        )
-    return path
-
-
-def load_experiment(name: str) -> ModuleType:
-    """Load the experiment definition `name` (see `experiment_path`) as a module."""
-    path = experiment_path(name)
-    spec = importlib.util.spec_from_file_location(f"wmjax_experiment_{path.stem}", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    for hook in ("config", "run"):
-        if not callable(getattr(module, hook, None)):
-            raise ConfigError(f"experiment={name!r} is invalid: {path} defines no {hook}()")
-    return module
+from wmjax.infra import distributed  # noqa: E402
+from wmjax.infra.checkpoint import CheckpointCorruptError  # noqa: E402
+from wmjax.infra.guards import DirectoryLocked, Diverged, StopRequested, install_stop_handlers  # noqa: E402
+from wmjax.pipeline.experiments import load_experiment  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,10 +1,10 @@
 """One config system for wmjax: frozen dataclasses with validation, and the three presets.
 
 Every number of SPEC.md is a field default of the `paper` preset; every SPEC [decision] is a field.
-Derived sizes are properties, never mutations. `wmjax.presets.preset(name)` returns a complete
+Derived sizes are properties, never mutations. `wmjax.config.presets.preset(name)` returns a complete
 `ExperimentConfig` of the main experiment (smoke | cpu | paper); an experiment definition
 (`experiments/*.py`) starts from it and changes what makes it that experiment; the CLI
-(`wmjax.cli`) overrides any field.
+(`wmjax.config.cli`) overrides any field.
 """
 
 from wmjax.config.checks import (

@@ -437,7 +437,7 @@ class PrecisionConfig:
 
 @dataclass(frozen=True)
 class DistributedConfig:
-    """The run's processes (`wmjax.distributed`); unset, JAX_COORDINATOR_ADDRESS,
+    """The run's processes (`wmjax.infra.distributed`); unset, JAX_COORDINATOR_ADDRESS,
     JAX_NUM_PROCESSES and JAX_PROCESS_ID are read, else the run is one process."""
 
     coordinator: str = ""

@@ -32,29 +32,29 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from wmjax.batches import MDNBatch
 from wmjax.config import ExperimentConfig
 from wmjax.continual.plan import MemberPlan
+from wmjax.continual.schedule import Member
 from wmjax.controller import ControllerTrainer, make_controller_trainer
-from wmjax.guards import finite_per_member
+from wmjax.infra.guards import finite_per_member
+from wmjax.infra.rng import EpochStream, ReplicationStream, epoch_key, replication_seed
 from wmjax.models.mdn_rnn import MDNRNN
-from wmjax.rehearsal import (
+from wmjax.world_model.batches import MDNBatch
+from wmjax.world_model.rehearsal import (
     Rollouts,
     Snapshot,
     make_generate_fn,
     make_generator,
     make_rehearsal_batch,
 )
-from wmjax.rng import EpochStream, ReplicationStream, epoch_key, replication_seed
-from wmjax.schedule import Member
-from wmjax.train_mdn import (
+from wmjax.world_model.train_mdn import (
     MDNTrainState,
     init_mdn_state,
     make_mdn_evaluator,
     make_mdn_optimizer,
     make_mdn_train_step,
 )
-from wmjax.train_vae import VAEPrograms, make_vae_programs
+from wmjax.world_model.train_vae import VAEPrograms, make_vae_programs
 
 
 class EarlyStopping(NamedTuple):

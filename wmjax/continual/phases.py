@@ -1,6 +1,6 @@
 """The host-side phases of an exposure, which step real emulators: C's training at the end of
 every exposure (SPEC §4, §6), and with `rehearsal.data_mode = 'agent'` the real rollouts M*/C*
-play for M after the first exposure (`wmjax.agent_data`).
+play for M after the first exposure (`wmjax.continual.agent_data`).
 
 C's phase, per member whose exposure ends with the epoch: train C on the exposure's task in
 real envs (`wmjax.controller.train_controller`), acting on V's z and the just-trained M's h;
@@ -18,19 +18,19 @@ from typing import Any
 
 import numpy as np
 
-from wmjax.agent_data import collect_agent_latents
+from wmjax.continual.agent_data import collect_agent_latents
 from wmjax.continual.core import GroupState, LoopPrograms, member_slice, pseudo_samples, set_member
 from wmjax.continual.plan import MemberPlan
 from wmjax.continual.results import REWARDS_LOG, read_rewards
+from wmjax.continual.schedule import Member
 from wmjax.controller import train_controller
-from wmjax.guards import Diverged
-from wmjax.io import append_jsonl
-from wmjax.latents import Latents
-from wmjax.metrics import median_reward_windows
-from wmjax.rng import ExposureStream, exposure_seed
-from wmjax.schedule import Member
-from wmjax.tracking import Tracker, controller_episode_scalars, controller_window_scalars
-from wmjax.train_vae import encode_dataset
+from wmjax.controller.reward import median_reward_windows
+from wmjax.data.latents import Latents
+from wmjax.infra.guards import Diverged
+from wmjax.infra.io import append_jsonl
+from wmjax.infra.rng import ExposureStream, exposure_seed
+from wmjax.infra.tracking import Tracker, controller_episode_scalars, controller_window_scalars
+from wmjax.world_model.train_vae import encode_dataset
 
 
 def train_controllers(

@@ -21,7 +21,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from wmjax.schedule import Exposure, Member, Position, position
+from wmjax.continual.schedule import Exposure, Member, Position, position
 
 
 class MemberPlan(NamedTuple):

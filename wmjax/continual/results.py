@@ -12,9 +12,9 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from wmjax.config import ExperimentConfig
-from wmjax.io import read_jsonl
-from wmjax.rng import replication_seed
-from wmjax.schedule import CONDITIONS, Exposure, schedules_for
+from wmjax.continual.schedule import CONDITIONS, Exposure, schedules_for
+from wmjax.infra.io import read_jsonl
+from wmjax.infra.rng import replication_seed
 
 EPOCH_LOG = "log.jsonl"
 REWARDS_LOG = "rewards.jsonl"

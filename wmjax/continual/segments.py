@@ -1,14 +1,14 @@
 """The host-side data of the continual loop: each epoch's real training segments and each
-task's fixed test segments, assembled with numpy from the encoded dataset (`wmjax.latents`)."""
+task's fixed test segments, assembled with numpy from the encoded dataset (`wmjax.data.latents`)."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from wmjax.batches import MDNBatch, exact_batch
+from wmjax.continual.schedule import Position
+from wmjax.data.latents import Latents
 from wmjax.data.sampling import all_segment_starts
-from wmjax.latents import Latents
-from wmjax.schedule import Position
+from wmjax.world_model.batches import MDNBatch, exact_batch
 
 
 def fixed_test_segments(latents: Latents, n_segments: int, seq_len: int, seed: int) -> MDNBatch:

@@ -4,7 +4,7 @@ the figures read, and C's phase in real envs. The maths is in `wmjax.continual.c
 each epoch does is `wmjax.continual.plan`.
 
 A *member* is one (replication, condition) pair; members train in lockstep over the run's
-global epochs in groups (`wmjax.schedule.member_groups`). Per global epoch and group:
+global epochs in groups (`wmjax.continual.schedule.member_groups`). Per global epoch and group:
 
 1. `begin_epoch`: freeze M*, C* for members starting an exposure after the first (their
    parameters are saved as the previous exposure's, replication 0 only), restart early
@@ -16,7 +16,7 @@ global epochs in groups (`wmjax.schedule.member_groups`). Per global epoch and g
 4. with the controller enabled, C's phase for members whose exposure ends
    (`wmjax.continual.phases`);
 5. flush the tracker, then checkpoint the group (M and C states, M*/C* snapshots, early
-   stopping, epoch index): every checkpointed epoch's points are on disk (`wmjax.tracking`).
+   stopping, epoch index): every checkpointed epoch's points are on disk (`wmjax.infra.tracking`).
 
 Every random draw derives from (seed, replication, exposure, epoch, step, stream), so a resumed
 run repeats exactly what the killed one would have done; a kill during C's phase resumes from
@@ -36,9 +36,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from wmjax import distributed
-from wmjax.batches import MDNBatch
-from wmjax.checkpoint import restore_latest_verified, save_checkpoint
 from wmjax.config import ConfigError, ExperimentConfig
 from wmjax.continual.core import (
     GroupState,
@@ -55,13 +52,16 @@ from wmjax.continual.phases import RealData, train_controllers
 from wmjax.continual.placement import Placement, placement_for
 from wmjax.continual.plan import MemberPlan, member_mask, plan_epoch
 from wmjax.continual.results import EPOCH_LOG, REWARDS_LOG, collect_results
+from wmjax.continual.schedule import Exposure, Member, member_groups, schedules_for
 from wmjax.continual.segments import fixed_test_segments, real_epoch_batches
-from wmjax.guards import Diverged, check_stop
-from wmjax.io import append_jsonl, repair_jsonl, write_json_atomic
-from wmjax.latents import Latents
-from wmjax.progress import progress_bar
-from wmjax.schedule import Exposure, Member, member_groups, schedules_for
-from wmjax.tracking import Tracker, mdn_epoch_scalars
+from wmjax.data.latents import Latents
+from wmjax.infra import distributed
+from wmjax.infra.checkpoint import restore_latest_verified, save_checkpoint
+from wmjax.infra.guards import Diverged, check_stop
+from wmjax.infra.io import append_jsonl, repair_jsonl, write_json_atomic
+from wmjax.infra.progress import progress_bar
+from wmjax.infra.tracking import Tracker, mdn_epoch_scalars
+from wmjax.world_model.batches import MDNBatch
 
 
 @dataclass(frozen=True, eq=False)
@@ -77,7 +77,7 @@ class Loop:
     log: Callable[[str], None]
     progress: bool
     placement: Placement  # the devices of every group (`wmjax.continual.placement`)
-    tracker: Tracker | None = None  # TensorBoard / W&B (`wmjax.tracking`)
+    tracker: Tracker | None = None  # TensorBoard / W&B (`wmjax.infra.tracking`)
 
     @property
     def config(self) -> ExperimentConfig:
@@ -104,7 +104,7 @@ def run_continual(
     (`wmjax.continual.results.collect_results`). `vae_params` (V's trained parameters) are
     needed when the controller is enabled: C acts on V's encoding of the real frames. A
     `tracker` gets M's losses of every epoch and C's rewards of every exposure. In a run of
-    several processes (`wmjax.distributed`) each trains its own groups; process 0 returns
+    several processes (`wmjax.infra.distributed`) each trains its own groups; process 0 returns
     the results once all have finished, the others None."""
     config = programs.config
     if config.a2c.enabled and vae_params is None:

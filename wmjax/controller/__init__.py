@@ -2,13 +2,13 @@
 
 By level, each importing only those above it in this list:
 - `wmjax.controller.a2c`: the containers, the builders of C, its optimizer and initial state,
-  pure helpers (the losses are in `wmjax.losses`).
+  pure helpers (the losses are in `wmjax.models.losses`).
 - `wmjax.controller.programs`: the jitted factories and `ControllerTrainer`, which holds every
   compiled program of a run (built once by `make_controller_trainer`).
 - `wmjax.controller.loop`: the host env loop (`train_controller`, one exposure) and the
   random-policy baseline.
 
-SPEC §4's reward metric, `median_reward_windows`, is in `wmjax.metrics`.
+SPEC §4's reward metric, `median_reward_windows`, is in `wmjax.controller.reward`.
 """
 
 from wmjax.controller.a2c import (

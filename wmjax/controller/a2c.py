@@ -1,6 +1,6 @@
 """C's training, the pure level (SPEC §4): the containers that cross the jit boundary, the
 builders of C's module, optimizer and initial state, and pure host helpers. The losses
-(`nstep_returns`, `a2c_loss`, `controller_distillation_loss`) are in `wmjax.losses`.
+(`nstep_returns`, `a2c_loss`, `controller_distillation_loss`) are in `wmjax.models.losses`.
 
 Optimizer [decision] (SPEC §4, DeepRL's Atari A2C): `optax.chain(clip_by_global_norm(5),
 rmsprop(1e-4, decay=0.99, eps=1e-5, eps_in_sqrt=False))`. PyTorch's RMSprop, which DeepRL uses,
@@ -160,7 +160,7 @@ def init_controller_state(
 
 
 def distill_pool(pseudo_samples: Any) -> DistillBatch:
-    """The distillation inputs of pseudo-samples (`wmjax.rehearsal.Rollouts` from M*/C*: z, h,
+    """The distillation inputs of pseudo-samples (`wmjax.world_model.rehearsal.Rollouts` from M*/C*: z, h,
     policy_logits, mask, each (P, S, ...)), as float32 device arrays."""
     return DistillBatch(
         *(

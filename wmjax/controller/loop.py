@@ -1,7 +1,7 @@
 """C's host env loop (SPEC §4): one exposure of A2C (with distillation from C*) in real envs,
 driving a `ControllerTrainer`'s compiled programs, and the random-policy baseline.
 
-Real env semantics (`wmjax.envs.VectorAtari`, next-step autoreset): the step after an episode
+Real env semantics (`wmjax.data.envs.VectorAtari`, next-step autoreset): the step after an episode
 end only resets that env (its action is ignored). Such steps are stored with mask 0 and are in
 no loss; the frame they return starts the new episode, so the LSTM carry is zeroed before it.
 An episode ends at game over (SPEC §1) or at `max_episode_steps`; both cut the returns (no
@@ -63,10 +63,10 @@ from wmjax.controller.a2c import (
     env_seeds,
 )
 from wmjax.controller.programs import ControllerTrainer
-from wmjax.envs import StepResult, VectorAtari, clip_reward, random_policy_actions
-from wmjax.guards import Diverged, all_finite, check_stop
+from wmjax.data.envs import StepResult, VectorAtari, clip_reward, random_policy_actions
+from wmjax.infra.guards import Diverged, all_finite, check_stop
+from wmjax.infra.progress import progress_bar
 from wmjax.models.mdn_rnn import zero_carry
-from wmjax.progress import progress_bar
 
 _PROGRESS_EVERY = 25  # rollouts between progress-bar refreshes
 

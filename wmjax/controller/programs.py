@@ -52,9 +52,9 @@ from wmjax.controller.a2c import (
     make_controller,
     make_controller_optimizer,
 )
-from wmjax.envs import xla_env_step
-from wmjax.losses import a2c_loss, controller_distillation_loss, nstep_returns
+from wmjax.data.envs import xla_env_step
 from wmjax.models.controller import Controller
+from wmjax.models.losses import a2c_loss, controller_distillation_loss, nstep_returns
 from wmjax.models.mdn_rnn import MDNRNN, Carry, zero_carry
 from wmjax.models.vae import VAE, to_unit_float
 

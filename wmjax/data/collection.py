@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from wmjax.config import EnvConfig, check_game
+from wmjax.data.envs import VectorAtari, random_policy_actions
 from wmjax.data.store import (
     FORMAT_VERSION,
     MANIFEST,
@@ -33,9 +34,8 @@ from wmjax.data.store import (
     _write_manifest,
     _write_shard,
 )
-from wmjax.envs import VectorAtari, random_policy_actions
-from wmjax.guards import check_stop, exclusive
-from wmjax.progress import progress_bar
+from wmjax.infra.guards import check_stop, exclusive
+from wmjax.infra.progress import progress_bar
 
 
 @dataclass(frozen=True)

@@ -27,7 +27,7 @@ from typing import Literal
 
 import numpy as np
 
-from wmjax.io import fsync_dir, write_text_atomic, write_text_fsynced
+from wmjax.infra.io import fsync_dir, write_text_atomic, write_text_fsynced
 
 FORMAT_VERSION = 1
 ARRAY_FILES = ("frames", "actions", "rewards", "dones", "offsets", "scores")

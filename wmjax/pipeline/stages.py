@@ -17,19 +17,19 @@ from typing import Any
 
 import numpy as np
 
-from wmjax import distributed
+from wmjax.analysis.report import build_metrics, summary_table, write_report
 from wmjax.config import ConfigError, ExperimentConfig, upgrade_recorded
 from wmjax.continual import LoopPrograms, build_loop_programs, run_continual
 from wmjax.continual.results import METRICS_CSV, metrics_csv_text, metrics_rows
 from wmjax.data import DatasetError, FrameIndex, OtherSettings, collect, is_complete, load_split
-from wmjax.guards import check_stop, exclusive
-from wmjax.io import write_json_atomic, write_text_atomic
-from wmjax.latents import Latents, from_rollouts, has_latents, load_latents, save_latents
-from wmjax.progress import progress_iter
-from wmjax.report import build_metrics, summary_table, write_report
-from wmjax.rng import RunStream, run_rng
-from wmjax.tracking import Tracker, open_tracker, summary_scalars
-from wmjax.train_vae import VAEPrograms, encode_dataset, make_vae_programs, train_vae
+from wmjax.data.latents import Latents, from_rollouts, has_latents, load_latents, save_latents
+from wmjax.infra import distributed
+from wmjax.infra.guards import check_stop, exclusive
+from wmjax.infra.io import write_json_atomic, write_text_atomic
+from wmjax.infra.progress import progress_iter
+from wmjax.infra.rng import RunStream, run_rng
+from wmjax.infra.tracking import Tracker, open_tracker, summary_scalars
+from wmjax.world_model.train_vae import VAEPrograms, encode_dataset, make_vae_programs, train_vae
 
 Log = Callable[[str], None]
 Figures = list[tuple[str, str]]
@@ -284,7 +284,7 @@ class FinishedRun:
     programs: LoopPrograms
     log: Log
     timings: dict[str, float]
-    tracker: Tracker | None = None  # the run's TensorBoard / W&B writer (`wmjax.tracking`)
+    tracker: Tracker | None = None  # the run's TensorBoard / W&B writer (`wmjax.infra.tracking`)
 
     def timed(self, name: str, fn: Callable[[], Any]) -> Any:
         """`fn()`, its wall time recorded as stage `name` in timings.json; the end of a stage
@@ -318,7 +318,7 @@ def run_experiment(
 
 
 def _run_member_process(config: ExperimentConfig, *, log: Log, progress: bool) -> dict:
-    """A process other than 0 of a run of several (`wmjax.distributed`): wait until process 0
+    """A process other than 0 of a run of several (`wmjax.infra.distributed`): wait until process 0
     has prepared the run (data, V, latents), train this process's groups of members (their
     TensorBoard events in `tensorboard/process<k>/`), wait for every group, return {}:
     process 0 writes the metrics, figures and report."""

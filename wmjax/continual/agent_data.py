@@ -21,8 +21,8 @@ import numpy as np
 
 from wmjax.controller import ActorCarry, env_seeds
 from wmjax.data import DatasetError, Rollout
-from wmjax.envs import VectorAtari
-from wmjax.latents import Latents, from_rollouts
+from wmjax.data.envs import VectorAtari
+from wmjax.data.latents import Latents, from_rollouts
 from wmjax.models.mdn_rnn import zero_carry
 
 
@@ -42,7 +42,7 @@ def collect_agent_latents(
 ) -> Latents:
     """`n_rollouts` rollouts of `task` played by C (`controller_params`) on V's z and M's h
     (`trainer` from `make_controller_trainer`, its jitted `act`), encoded by `encode` (frames
-    (T, 64, 64, 3) uint8 -> (μ, log σ²), e.g. a partial of `wmjax.train_vae.encode_dataset`).
+    (T, 64, 64, 3) uint8 -> (μ, log σ²), e.g. a partial of `wmjax.world_model.train_vae.encode_dataset`).
     Rollouts are kept in the order they end."""
     carry = ActorCarry(zero_carry((n_envs,), trainer.mdn_model.hidden_size), jax.random.key(seed))
     kept: list[Rollout] = []

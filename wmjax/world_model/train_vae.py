@@ -22,12 +22,12 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from wmjax.checkpoint import restore_latest_verified, save_checkpoint
-from wmjax.guards import Diverged, all_finite, check_stop
-from wmjax.losses import make_vae_loss
+from wmjax.infra.checkpoint import restore_latest_verified, save_checkpoint
+from wmjax.infra.guards import Diverged, all_finite, check_stop
+from wmjax.infra.progress import progress_bar, progress_write
+from wmjax.infra.tracking import Tracker, vae_epoch_scalars
+from wmjax.models.losses import make_vae_loss
 from wmjax.models.vae import IMAGE_SHAPE, VAE, init_vae_params, to_unit_float
-from wmjax.progress import progress_bar, progress_write
-from wmjax.tracking import Tracker, vae_epoch_scalars
 
 CHECKPOINT_SUBDIR = "vae"
 _PROGRESS_EVERY = 20  # steps between progress-bar updates (each one waits for the device)
@@ -266,7 +266,7 @@ def train_vae(
     the last one (an already finished run returns at once). Batch indices depend only on
     (seed, epoch), so a resumed run sees the batches an uninterrupted run would. `programs`
     (default: built here) come from `make_vae_programs(cfg)`. A `tracker` gets each epoch's
-    losses (`wmjax.tracking`), flushed before the epoch's checkpoint.
+    losses (`wmjax.infra.tracking`), flushed before the epoch's checkpoint.
     """
     programs = make_vae_programs(cfg) if programs is None else programs
     model, optimizer = programs.model, programs.optimizer

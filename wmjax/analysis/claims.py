@@ -1,4 +1,4 @@
-"""The paper's claims (SPEC §9), each stated with a verdict rule of `wmjax.scorecard`: one
+"""The paper's claims (SPEC §9), each stated with a verdict rule of `wmjax.analysis.scorecard`: one
 function per experiment of the paper, called by that experiment's analysis hook
 (`experiments/*.py`), returning the scorecard's rows."""
 
@@ -8,10 +8,8 @@ import math
 
 import numpy as np
 
-from wmjax.config import ExperimentConfig
-from wmjax.metrics import mean_ci95, reward_curve
-from wmjax.presets import preset
-from wmjax.scorecard import (
+from wmjax.analysis.metrics import mean_ci95, reward_curve
+from wmjax.analysis.scorecard import (
     INCONCLUSIVE,
     NO_REWARD_SCORE,
     PRESENCE_SHARE,
@@ -31,6 +29,8 @@ from wmjax.scorecard import (
     presence,
     wilson_ci95,
 )
+from wmjax.config import ExperimentConfig
+from wmjax.config.presets import preset
 
 PAPER_REPLICATIONS = {"main": 10, "supp1": 1, "supp2": 10}
 """Replications of each of the paper's experiments."""

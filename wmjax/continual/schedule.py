@@ -20,7 +20,7 @@ from typing import NamedTuple
 import numpy as np
 
 from wmjax.config import ConfigError, ExperimentConfig
-from wmjax.rng import replication_seed
+from wmjax.infra.rng import replication_seed
 
 CONDITIONS = ("with_rehearsal", "without_rehearsal")
 """The paired conditions of every replication."""

@@ -1,6 +1,6 @@
 """Metric writers: TensorBoard event files for every run (`<run>/tensorboard/`, written with
 tensorboardX, no TensorFlow), and with `track` a Weights & Biases run mirroring them. I/O at the
-edges only: `open_tracker` is called by `wmjax.stages.run_experiment`, which passes the tracker
+edges only: `open_tracker` is called by `wmjax.pipeline.stages.run_experiment`, which passes the tracker
 down to V's training, the continual loop and C's phase; nothing here computes a number of the
 run, it only writes what the run already logs.
 
@@ -45,7 +45,7 @@ from tensorboardX.record_writer import masked_crc32c
 from tensorboardX.summary import text as text_summary
 
 from wmjax.config import ConfigError
-from wmjax.io import write_text_atomic
+from wmjax.infra.io import write_text_atomic
 
 EVENTS_DIR = "tensorboard"
 """The run directory's folder of TensorBoard event files (`tensorboard --logdir runs/`)."""

@@ -22,7 +22,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 
-from wmjax.schedule import Exposure, exposure_spans
+from wmjax.continual.schedule import Exposure, exposure_spans
 
 TASK_COLOURS = (
     "#1f77b4",

@@ -16,15 +16,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from wmjax import plots
-from wmjax.checkpoint import restore_or_move_aside
+from wmjax.analysis import plots
 from wmjax.config import ExperimentConfig
 from wmjax.continual import LoopPrograms, controller_template, param_template, pseudo_samples
+from wmjax.continual.schedule import CONDITIONS, schedules_for
 from wmjax.data import load_split
-from wmjax.latents import load_latents
+from wmjax.data.latents import load_latents
+from wmjax.infra.checkpoint import restore_or_move_aside
 from wmjax.models.vae import VAE
-from wmjax.rehearsal import make_rollout_decoder, rollout_gif_name, write_rollout_gif
-from wmjax.schedule import CONDITIONS, schedules_for
+from wmjax.world_model.rehearsal import make_rollout_decoder, rollout_gif_name, write_rollout_gif
 
 Figures = list[tuple[str, str]]
 

@@ -32,13 +32,14 @@ from typing import Any
 
 import numpy as np
 
-from wmjax import analysis, plots, plots_supp
-from wmjax.checkpoint import restore_checkpoint
+from wmjax.analysis import plots, plots_supp
+from wmjax.analysis import supp_stats as analysis
 from wmjax.config import ExperimentConfig
 from wmjax.continual import LoopPrograms, param_template, pseudo_samples
-from wmjax.latents import Latents, load_latents
-from wmjax.rng import SUPP1_TEST_LATENTS_OFFSET, RunStream, run_rng
-from wmjax.schedule import Exposure, exposure_spans, schedules_for
+from wmjax.continual.schedule import Exposure, exposure_spans, schedules_for
+from wmjax.data.latents import Latents, load_latents
+from wmjax.infra.checkpoint import restore_checkpoint
+from wmjax.infra.rng import SUPP1_TEST_LATENTS_OFFSET, RunStream, run_rng
 
 PAPER_SPEARMAN = {"r": -0.58, "p": 0.02}
 """Supplement 1's loss-increase correlation as the paper reports it."""

@@ -36,8 +36,8 @@ import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 
-from wmjax import distributed
-from wmjax.io import write_text_atomic
+from wmjax.infra import distributed
+from wmjax.infra.io import write_text_atomic
 
 MANIFEST_SUFFIX = ".integrity.json"
 FORMAT_VERSION = 1
@@ -154,7 +154,7 @@ def _match_template(template: Any, restored: Any) -> Any:
 
 
 def _manager(directory: Path, **options: Any) -> ocp.CheckpointManager:
-    """Orbax's manager of `directory`; in a run of several processes (`wmjax.distributed`)
+    """Orbax's manager of `directory`; in a run of several processes (`wmjax.infra.distributed`)
     one that only this process uses (orbax would otherwise wait for every process)."""
     processes = distributed.current()
     if processes.count > 1:
@@ -168,7 +168,7 @@ def _manager(directory: Path, **options: Any) -> ocp.CheckpointManager:
 
 # Orbax saves a checkpoint as one collective act of all of a run's processes (numpy arrays are
 # written by process 0 only, process-local arrays are refused). In a run of several processes
-# (`wmjax.distributed`) each saves its own members at its own pace, so there a process writes
+# (`wmjax.infra.distributed`) each saves its own members at its own pace, so there a process writes
 # its steps as `state.npz` + `metadata.json`, under the same manifest of SHA-256 digests.
 LOCAL_STATE, LOCAL_METADATA = "state.npz", "metadata.json"
 

@@ -1,6 +1,6 @@
 """Training and evaluation of M (SPEC §3): jitted entry points built by `make_*` factories.
 
-One batch container serves real and simulated segments: `wmjax.batches.MDNBatch`. The train step draws z = μ + exp(½ log σ²)·ε afresh inside the step (SPEC §2);
+One batch container serves real and simulated segments: `wmjax.world_model.batches.MDNBatch`. The train step draws z = μ + exp(½ log σ²)·ε afresh inside the step (SPEC §2);
 segments whose z is given exactly (simulated rollouts, or a fixed evaluation draw) carry
 mu = z and logvar = −inf (σ = 0), built by `exact_batch`. So one compiled step takes real-only
 batches (B = 16) and rehearsal batches (16 real + 16 simulated, B = 32) alike, one compile per
@@ -19,8 +19,8 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from wmjax.batches import MDNBatch
-from wmjax.losses import MDN_TERMS, mdn_loss, mdn_loss_sums
+from wmjax.models.losses import MDN_TERMS, mdn_loss, mdn_loss_sums
+from wmjax.world_model.batches import MDNBatch
 
 
 class MDNTrainState(NamedTuple):

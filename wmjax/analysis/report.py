@@ -1,7 +1,7 @@
 """`metrics.json` and `report.md` of a run: the numbers, then every figure, readable without Python.
 
 `report.md` opens with the reproduction scorecard (`metrics["scorecard"]`, rows made by
-`wmjax.scorecard` in the experiment's analysis hook) when the metrics have one. Values read
+`wmjax.analysis.scorecard` in the experiment's analysis hook) when the metrics have one. Values read
 from metrics.json may be null where a number is undefined: every reader here treats None as NaN.
 """
 
@@ -12,8 +12,7 @@ import os
 from collections.abc import Sequence
 from pathlib import Path
 
-from wmjax.io import write_text_atomic
-from wmjax.metrics import (
+from wmjax.analysis.metrics import (
     WINDOWS,
     integrated_summary,
     percent_reward_summary,
@@ -21,7 +20,8 @@ from wmjax.metrics import (
     reward_areas,
     share_undefined_reason,
 )
-from wmjax.schedule import CONDITIONS
+from wmjax.continual.schedule import CONDITIONS
+from wmjax.infra.io import write_text_atomic
 
 DECOMPOSITIONS = WINDOWS[1:]
 
@@ -171,7 +171,7 @@ def _with_notes(table: str, notes: list[str]) -> list[str]:
 
 
 def scorecard_table(rows: Sequence[dict]) -> str:
-    """A markdown table of the scorecard's rows (`wmjax.scorecard`)."""
+    """A markdown table of the scorecard's rows (`wmjax.analysis.scorecard`)."""
     lines = [
         "| claim | paper | this run (95% CI) | verdict |",
         "|---|---|---|---|",
@@ -270,7 +270,7 @@ def write_report(
             "",
             scorecard_table(metrics["scorecard"]),
             "",
-            "Verdicts are computed from the numbers by `wmjax/scorecard.py` (rules in its "
+            "Verdicts are computed from the numbers by `wmjax/analysis/scorecard.py` (rules in its "
             "docstring); *inconclusive at this scale* names the scale that falls short of the "
             "paper's.",
             "",

@@ -16,7 +16,7 @@ from typing import TypeVar
 import tyro
 
 from wmjax.config import PRESETS, ConfigError, ExperimentConfig
-from wmjax.presets import preset
+from wmjax.config.presets import preset
 
 T = TypeVar("T")
 

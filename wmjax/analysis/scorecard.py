@@ -2,10 +2,10 @@
 paper's figure or number, this run's number with its 95% CI, and a verdict computed from the
 numbers alone, never written by hand.
 
-This module holds the verdict rules and the rows; `wmjax.claims` states the paper's claims
+This module holds the verdict rules and the rows; `wmjax.analysis.claims` states the paper's claims
 with them. Each experiment's analysis hook calls its claims function (`claims.main_claims`,
 `supp1_claims`, `supp2_claims`: the library never branches on an experiment's name) and stores
-the rows as `metrics["scorecard"]`; `wmjax.report` renders them first. A row is {claim, paper, this_run, verdict, scale, estimate, ci95, n}.
+the rows as `metrics["scorecard"]`; `wmjax.analysis.report` renders them first. A row is {claim, paper, this_run, verdict, scale, estimate, ci95, n}.
 
 Verdicts: `reproduced`, `not reproduced`, or `inconclusive at this scale`; an inconclusive row
 names the scale that falls short of the paper's (replications, frames, data: this run's value
@@ -46,7 +46,7 @@ scale a claim depends on reaches the paper's (`paper_scale_shortfall` is empty).
 
 M's loss differences use the paired difference of percent integrated loss (pp, the paper's
 figure) where every replication has a defined share, else the integrated loss in its own units
-(defined for any sign: see `wmjax.metrics`). Supplement 1's loss-rise claim pools the
+(defined for any sign: see `wmjax.analysis.metrics`). Supplement 1's loss-rise claim pools the
 (iteration, earlier game) points of its one replication (the paper's design): a Student-t CI
 over points of one run, which are not independent.
 """
@@ -58,7 +58,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from wmjax.metrics import share_undefined_reason
+from wmjax.analysis.metrics import share_undefined_reason
 
 REPRODUCED = "reproduced"
 NOT_REPRODUCED = "not reproduced"

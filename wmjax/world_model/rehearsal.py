@@ -16,7 +16,7 @@ training semantics (h_t = LSTM(z_t, h_{t−1}); the head on [h_t, a_t] predicts 
 
 Sampling at temperature τ (as Ha & Schmidhuber's world models): per latent dim pick a mixture g
 from softmax(Π/τ), then z = μ_g + σ_g·sqrt(τ)·ε, σ = exp(clamp(log σ)) with the clamp of
-`wmjax.losses.gmm_nll`. τ = 1 samples the model's own mixture. τ must be > 0. Categorical draws
+`wmjax.models.losses.gmm_nll`. τ = 1 samples the model's own mixture. τ must be > 0. Categorical draws
 (mixtures, C*'s actions) invert the CDF at one uniform each, and all of a rollout's step noise is
 drawn before its scan (`StepNoise`): on the CPU this is about a quarter faster than splitting keys
 and drawing Gumbel noise at every step, for the same distributions.
@@ -47,9 +47,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from wmjax.batches import EXACT_LOGVAR, MDNBatch
-from wmjax.losses import clamp_log_sigma
+from wmjax.models.losses import clamp_log_sigma
 from wmjax.models.mdn_rnn import MDNRNN, MDNOutputs, zero_carry
+from wmjax.world_model.batches import EXACT_LOGVAR, MDNBatch
 
 
 @flax.struct.dataclass

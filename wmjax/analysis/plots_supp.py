@@ -2,10 +2,10 @@
 label proportions per iteration, the UMAP of V's latent space with each iteration's
 pseudo-samples, the share-vs-loss-increase scatter with its Spearman correlation, the loss after
 each task as percent change from the task's minimum (Exp 1), and the per-task loss panels of
-Exp 2. Every function takes numpy arrays or the dicts of `wmjax.analysis` and an optional path,
+Exp 2. Every function takes numpy arrays or the dicts of `wmjax.analysis.supp_stats` and an optional path,
 and returns the matplotlib `Figure`, saved at the path (format from its extension) when given
-one, made outside pyplot as in `wmjax.plots`; nothing here trains or evaluates. Shapes as in
-`wmjax.analysis`.
+one, made outside pyplot as in `wmjax.analysis.plots`; nothing here trains or evaluates. Shapes as in
+`wmjax.analysis.supp_stats`.
 """
 
 from __future__ import annotations
@@ -18,8 +18,8 @@ import numpy as np
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 
-from wmjax.analysis import percent_from_min
-from wmjax.plots import PathLike, _finish, new_figure, subplots, task_colours
+from wmjax.analysis.plots import PathLike, _finish, new_figure, subplots, task_colours
+from wmjax.analysis.supp_stats import percent_from_min
 
 GREY = "0.82"
 

@@ -1,0 +1,1 @@
+"""Analysis and reporting: metrics, claims, scorecard, report, plots, figures, the supplements' analyses."""

@@ -1,0 +1,1 @@
+"""Infrastructure: files, guards, checkpoints, tracking, progress, RNG streams, the JAX runtime, processes."""

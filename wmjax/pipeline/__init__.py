@@ -1,0 +1,1 @@
+"""The stages of a run (collect, V, encode, continual, figures, report) and experiment loading."""

@@ -1,0 +1,1 @@
+"""V and M: their training, batches, encoding and the rehearsal generator of M*/C*."""
