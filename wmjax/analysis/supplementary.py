@@ -39,7 +39,7 @@ from wmjax.continual import LoopPrograms, param_template, pseudo_samples
 from wmjax.continual.schedule import Exposure, exposure_spans, schedules_for
 from wmjax.data.latents import Latents, load_latents
 from wmjax.infra.checkpoint import restore_checkpoint
-from wmjax.infra.rng import SUPP1_TEST_LATENTS_OFFSET, RunStream, run_rng
+from wmjax.infra.rng import Domain, Supp1Stream, named_entropy, named_rng
 
 PAPER_SPEARMAN = {"r": -0.58, "p": 0.02}
 """Supplement 1's loss-increase correlation as the paper reports it."""
@@ -47,7 +47,7 @@ PAPER_SPEARMAN = {"r": -0.58, "p": 0.02}
 Figures = list[tuple[str, str]]
 
 KNN_HOLDOUT_FRACTION = 0.25
-"""Share of the sampled test latents held out to score the KNN labeller (`RunStream.SUPP1_KNN_HOLDOUT`)."""
+"""Share of the sampled test latents held out to score the KNN labeller (`Supp1Stream.KNN_HOLDOUT`)."""
 
 
 def check_dependencies() -> None:
@@ -57,7 +57,7 @@ def check_dependencies() -> None:
 
 
 def _sample_test_latents(
-    latents: dict[str, Latents], tasks: list[str], per_task: int, seed: int
+    latents: dict[str, Latents], tasks: list[str], per_task: int, seed: list[int]
 ) -> tuple[np.ndarray, np.ndarray]:
     """Up to `per_task` test-frame μ's of every task (a fixed draw) and their task indices."""
     rng = np.random.default_rng(seed)
@@ -91,7 +91,10 @@ def supp1_analysis(
     replication = metrics["replications"][0]
     test = {t: load_latents(out / "latents", t, "test") for t in tasks}
     x_test, y_test = _sample_test_latents(
-        test, tasks, settings.samples_per_task, config.seed + SUPP1_TEST_LATENTS_OFFSET
+        test,
+        tasks,
+        settings.samples_per_task,
+        named_entropy(config.seed, Domain.SUPP1, Supp1Stream.TEST_LATENTS),
     )
     classifier = analysis.fit_knn(x_test, y_test, settings.knn_neighbors)
     accuracy = analysis.knn_holdout_accuracy(
@@ -99,7 +102,7 @@ def supp1_analysis(
         y_test,
         n_neighbors=settings.knn_neighbors,
         holdout_fraction=KNN_HOLDOUT_FRACTION,
-        seed=[config.seed, RunStream.SUPP1_KNN_HOLDOUT],
+        seed=named_entropy(config.seed, Domain.SUPP1, Supp1Stream.KNN_HOLDOUT),
     )
     log(
         f"[supp1] KNN labeller: held-out accuracy {accuracy['accuracy']:.3f} on "
@@ -107,7 +110,7 @@ def supp1_analysis(
     )
 
     template = param_template(programs)
-    rng = run_rng(config.seed, RunStream.SUPP1_PSEUDO_SAMPLES)
+    rng = named_rng(config.seed, Domain.SUPP1, Supp1Stream.PSEUDO_SAMPLES)
     labels: list[np.ndarray | None] = [None]
     pseudo: list[np.ndarray] = []
     for exposure in range(1, len(schedule)):

@@ -23,6 +23,7 @@ from wmjax.controller import ActorCarry, env_seeds
 from wmjax.data import DatasetError, Rollout
 from wmjax.data.envs import VectorAtari
 from wmjax.data.latents import Latents, from_rollouts
+from wmjax.infra.rng import AGENT_ENV_WORD
 from wmjax.models.mdn_rnn import zero_carry
 
 
@@ -54,7 +55,7 @@ def collect_agent_latents(
     scores = np.zeros(n_envs)
     rejected = 0
     with VectorAtari(task, n_envs, env_config=trainer.env_config, max_steps=max_len) as env:
-        obs = env.reset(env_seeds([seed, 7], n_envs))  # not C's training seeds
+        obs = env.reset(env_seeds([seed, AGENT_ENV_WORD], n_envs))  # not C's training seeds
         episode_start = np.ones(n_envs, bool)
         while len(kept) < n_rollouts:
             outputs, carry = trainer.act(

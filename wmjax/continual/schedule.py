@@ -12,7 +12,6 @@ falls in a schedule.
 
 from __future__ import annotations
 
-import zlib
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import NamedTuple
@@ -20,7 +19,7 @@ from typing import NamedTuple
 import numpy as np
 
 from wmjax.config import ConfigError, ExperimentConfig
-from wmjax.infra.rng import replication_seed
+from wmjax.infra.rng import first_exposure_entropy, replication_seed
 
 CONDITIONS = ("with_rehearsal", "without_rehearsal")
 """The paired conditions of every replication."""
@@ -74,8 +73,9 @@ def default_first(
     """The fixed first exposure when none is given: the first task, for a duration drawn from a
     stream that depends on the tasks and schedule sizes only (never on a replication's seed)."""
     _check(tasks, epochs_per_task, exposures_per_task, min_epochs)
-    key = zlib.crc32(",".join(tasks).encode())
-    rng = np.random.default_rng([key, epochs_per_task, exposures_per_task, min_epochs])
+    rng = np.random.default_rng(
+        first_exposure_entropy(tasks, epochs_per_task, exposures_per_task, min_epochs)
+    )
     return Exposure(tasks[0], _durations(rng, epochs_per_task, exposures_per_task, min_epochs)[0])
 
 

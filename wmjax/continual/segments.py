@@ -8,6 +8,7 @@ import numpy as np
 from wmjax.continual.schedule import Position
 from wmjax.data.latents import Latents
 from wmjax.data.sampling import all_segment_starts
+from wmjax.infra.rng import real_batch_entropy
 from wmjax.world_model.batches import MDNBatch, exact_batch
 
 
@@ -50,7 +51,9 @@ def real_epoch_batches(
     batches = []
     for step in range(n_steps):
         rng = np.random.default_rng(
-            [seed, replication, position.exposure, position.epoch_in_exposure, step]
+            real_batch_entropy(
+                seed, replication, position.exposure, position.epoch_in_exposure, step
+            )
         )
         batches.append(latents.sample(rng, batch_size, seq_len))
     stacked = {k: np.stack([b[k] for b in batches]) for k in batches[0]}

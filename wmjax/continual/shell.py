@@ -60,6 +60,7 @@ from wmjax.infra.checkpoint import restore_latest_verified, save_checkpoint
 from wmjax.infra.guards import Diverged, check_stop
 from wmjax.infra.io import append_jsonl, repair_jsonl, write_json_atomic
 from wmjax.infra.progress import progress_bar
+from wmjax.infra.rng import test_segments_seed
 from wmjax.infra.tracking import Tracker, mdn_epoch_scalars
 from wmjax.world_model.batches import MDNBatch
 
@@ -120,7 +121,12 @@ def run_continual(
     mdn = config.mdn
     test_segments = stack_members(
         [
-            fixed_test_segments(test_latents[t], mdn.eval_segments, mdn.seq_len, mdn.eval_seed + j)
+            fixed_test_segments(
+                test_latents[t],
+                mdn.eval_segments,
+                mdn.seq_len,
+                test_segments_seed(mdn.eval_seed, j),
+            )
             for j, t in enumerate(config.tasks)
         ]
     )

@@ -14,7 +14,6 @@ import json
 import os
 import shutil
 import time
-import zlib
 from collections.abc import Mapping
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -36,6 +35,7 @@ from wmjax.data.store import (
 )
 from wmjax.infra.guards import check_stop, exclusive
 from wmjax.infra.progress import progress_bar
+from wmjax.infra.rng import collection_entropy
 
 
 @dataclass(frozen=True)
@@ -102,7 +102,7 @@ class OtherSettings(DatasetError):
 def attempt_actions(settings: CollectSettings, attempt: int) -> np.ndarray:
     """The random data policy's actions for rollout attempt `attempt` of a game: (max_len,) int32,
     a function of (seed, game, attempt) alone (crc32 of the name: Python salts str hashes)."""
-    seed = np.random.SeedSequence([settings.seed, zlib.crc32(settings.game.encode()), attempt])
+    seed = np.random.SeedSequence(collection_entropy(settings.seed, settings.game, attempt))
     rng = np.random.default_rng(seed)
     actions = np.empty(settings.max_len, dtype=np.int32)
     previous = np.full(1, -1, dtype=np.int32)

@@ -27,7 +27,7 @@ from wmjax.infra import distributed
 from wmjax.infra.guards import check_stop, exclusive
 from wmjax.infra.io import write_json_atomic, write_text_atomic
 from wmjax.infra.progress import progress_iter
-from wmjax.infra.rng import RunStream, run_rng
+from wmjax.infra.rng import Domain, VaeStream, named_rng
 from wmjax.infra.tracking import Tracker, open_tracker, summary_scalars
 from wmjax.world_model.train_vae import VAEPrograms, encode_dataset, make_vae_programs, train_vae
 
@@ -149,7 +149,7 @@ def vae_stage(
     when already trained), its losses of every epoch to `tracker`. Returns V's best parameters."""
     train_index = FrameIndex([load_split(config.data_dir, g, "train") for g in config.vae_games])
     test_index = FrameIndex([load_split(config.data_dir, g, "test") for g in config.vae_games])
-    rng = run_rng(config.seed, RunStream.VAE_TEST_FRAMES)
+    rng = named_rng(config.seed, Domain.VAE, VaeStream.TEST_FRAMES)
     n_test = min(test_index.n_frames, config.vae.test_samples)
     test_frames = test_index.get(np.sort(rng.choice(test_index.n_frames, n_test, replace=False)))
     log(

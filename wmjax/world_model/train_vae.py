@@ -25,6 +25,7 @@ import optax
 from wmjax.infra.checkpoint import restore_latest_verified, save_checkpoint
 from wmjax.infra.guards import Diverged, all_finite, check_stop
 from wmjax.infra.progress import progress_bar, progress_write
+from wmjax.infra.rng import Domain, VaeStream, named_key, named_rng
 from wmjax.infra.tracking import Tracker, vae_epoch_scalars
 from wmjax.models.losses import make_vae_loss
 from wmjax.models.vae import IMAGE_SHAPE, VAE, init_vae_params, to_unit_float
@@ -191,7 +192,7 @@ def _epoch_indices(
 ) -> np.ndarray:
     """(steps, B) uniform random frame indices of one epoch, fixed by (seed, epoch); each row
     sorted (friendlier to memmaps; a batch is a set)."""
-    rng = np.random.default_rng((seed, epoch))
+    rng = named_rng(seed, Domain.VAE, VaeStream.EPOCH_BATCHES, epoch)
     return np.sort(rng.integers(0, num_frames, size=(steps, batch_size)), axis=1)
 
 
@@ -199,7 +200,7 @@ def _fixed_test_subset(test_frames: np.ndarray, test_samples: int | None, seed: 
     """At most `test_samples` test frames, a fixed (seeded) subset in the original order."""
     if test_samples is None or len(test_frames) <= test_samples:
         return np.asarray(test_frames)
-    rng = np.random.default_rng((seed, 1))
+    rng = named_rng(seed, Domain.VAE, VaeStream.TEST_SUBSET)
     return np.asarray(
         test_frames[np.sort(rng.choice(len(test_frames), test_samples, replace=False))]
     )
@@ -277,9 +278,9 @@ def train_vae(
         raise ValueError("train_vae needs at least one test frame")
     num_frames = len(frames_source)
     steps_per_epoch = cfg.epoch_samples // cfg.batch_size
-    test_key = jax.random.fold_in(jax.random.PRNGKey(seed), 1)
+    test_key = named_key(seed, Domain.VAE, VaeStream.TEST_NOISE)
 
-    state = init_vae_train_state(model, optimizer, jax.random.PRNGKey(seed))
+    state = init_vae_train_state(model, optimizer, named_key(seed, Domain.VAE, VaeStream.INIT))
     best_params = _host_copy(state.params)
     record = {
         "epoch": 0,
