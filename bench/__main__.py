@@ -25,6 +25,7 @@ from wmjax.infra.runtime import expose_host_devices
 expose_host_devices()  # before any section starts JAX, as the run's entry point does
 
 import bench  # noqa: E402
+from wmjax.infra.hardware import cpu_info, resolve_compute_dtype  # noqa: E402
 
 
 def available_sections() -> list[str]:
@@ -47,6 +48,14 @@ def main(argv: list[str] | None = None) -> int:
             print(f"error: --section {name!r} is not one of {sections}", file=sys.stderr)
             return 2
 
+    cpu = cpu_info()
+    auto, why = resolve_compute_dtype("auto", "cpu", cpu)
+    machine = {"cpu": cpu.to_dict(), "auto_compute_dtype": auto}
+    print(
+        f"bench on {cpu.describe()}; dtype: float32 unless a metric names bf16 "
+        f"(the presets' auto would compute in {auto}: {why.removeprefix('auto: ')})",
+        flush=True,
+    )
     results: dict[str, dict] = {}
     out_path = Path(args.out)
     if out_path.exists():  # keep other sections' earlier numbers when running one section
@@ -64,6 +73,7 @@ def main(argv: list[str] | None = None) -> int:
             results[key] = {"value": float(value), "unit": unit, "time": time.time()}
 
         module.run(report)
+        results["machine"] = machine  # the CPU of the last section run
         tmp = out_path.with_suffix(".json.tmp")
         tmp.write_text(json.dumps(results, indent=2, sort_keys=True))
         tmp.replace(out_path)

@@ -1,4 +1,4 @@
-"""Section `collect`: frames/s of the project's collector (64x64 RGB, every SPEC §1 setting,
+"""Section `collect`: frames/s of the project's collector (64x64 RGB, every design §1 setting,
 written to disk with hashes) against a plain gymnasium loop over one env that resizes each frame,
 both on riverraid with the random data policy, in the same run.
 

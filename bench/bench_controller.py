@@ -11,8 +11,8 @@ Metrics:
   env stepping on the host, acting (V + M + C, one jitted call per step) and the A2C updates;
   measured over the learning run below, after a short warm-up that compiles everything.
 - `learned_median_score`: median raw score of the episodes that ended in the last quarter of
-  C's LEARN_FRAMES frames of training (SPEC §4's metric over that window).
-- `random_median_score`: median raw score of every episode of SPEC §1's random data policy
+  C's LEARN_FRAMES frames of training (design §4's metric over that window).
+- `random_median_score`: median raw score of every episode of design §1's random data policy
   (repeat probability 0.5) on the same 16 envs (same reset seeds) for the same number of frames.
 - `learned_vs_random`: their ratio (target >= 1.2).
 - `env_only_frames_per_s`: the same 16 riverraid envs (one lockstep `VectorAtari`, its default

@@ -1,10 +1,10 @@
-"""The paper's main experiment (Ketz et al. 2019, Fig. cmb_loss and cmb_reward; SPEC §6, §7).
+"""The paper's main experiment (Ketz et al. 2019, Fig. cmb_loss and cmb_reward; design §6, §7).
 
 V on the three main games; M and C learn riverraid, tutankham and crazy_climber in 9 shuffled
 exposures (the first fixed), with and without pseudo-rehearsal from M*/C*, paired, over the
-preset's replications. Analysis: every figure of SPEC §7 (loss curves, percent-loss bars and
+preset's replications. Analysis: every figure of design §7 (loss curves, percent-loss bars and
 paired CIs, decompositions, C's reward curves and bars, reconstruction grids, GIFs), and the
-scorecard of SPEC §9's claims (`wmjax.analysis.claims.main_claims`).
+scorecard of design §9's claims (`wmjax.analysis.claims.main_claims`).
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ def config(preset_name: str) -> ExperimentConfig:
 
 
 def analyze(run: FinishedRun) -> Figures:
-    """SPEC §7's figures of the finished run, and the scorecard (`metrics["scorecard"]`)."""
+    """design §7's figures of the finished run, and the scorecard (`metrics["scorecard"]`)."""
     run.metrics["scorecard"] = claims.main_claims(run.metrics, run.config)
 
     def make() -> Figures:

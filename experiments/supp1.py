@@ -1,8 +1,8 @@
-"""Supplementary experiment 1 (SPEC §8): do the pseudo-samples cover every game learned so far,
+"""Supplementary experiment 1 (design §8): do the pseudo-samples cover every game learned so far,
 without task labels?
 
 V on the 13 games; M only (no C: pseudo-samples act with the random data policy) learns the six
-games of SPEC §8 in sequence, each once for 30 epochs with early stopping (patience 5), one
+games of design §8 in sequence, each once for 30 epochs with early stopping (patience 5), one
 replication. Analysis: a KNN classifier on V's test latents labels each iteration's
 pseudo-samples by game (heatmap), a UMAP of the latents with the pseudo-samples projected in,
 the Spearman correlation of a game's share of the pseudo-samples with its loss increase (paper:
@@ -22,7 +22,7 @@ from wmjax.pipeline.stages import Figures, FinishedRun, run_experiment
 ANALYSIS_SIZES = {
     "smoke": dict(samples_per_task=60, pseudo_samples=100, umap_points=50),
     "cpu": dict(samples_per_task=2_000, pseudo_samples=5_000, umap_points=500),
-    "paper": {},  # SPEC §8's 10,000 latents per game and 10,000 pseudo-samples
+    "paper": {},  # design §8's 10,000 latents per game and 10,000 pseudo-samples
 }
 
 
@@ -39,7 +39,7 @@ def config(preset_name: str) -> ExperimentConfig:
         vae_games=ALL_GAMES,
         replications=1,
         # On a CPU the supplements compute in float32: V on 13 games is their larger cost, and
-        # XLA:CPU's bf16 convolutions are slower than float32's (`vae.bf16_vs_f32` 0.85x).
+        # XLA:CPU runs bf16 convolutions slower than float32 ones (docs/timings.md).
         precision=base.precision if preset_name == "paper" else PrecisionConfig(),
         a2c=dataclasses.replace(base.a2c, enabled=False),
         schedule=dataclasses.replace(

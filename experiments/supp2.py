@@ -1,4 +1,4 @@
-"""Supplementary experiment 2 (SPEC §7, §8): transfer, preservation and reconsolidation.
+"""Supplementary experiment 2 (design §7, §8): transfer, preservation and reconsolidation.
 
 V on the 13 games; M only (no C) learns all 13 in a random order, two exposures per game (30
 epochs per game in total) with early stopping (patience 5), over 10 replications at paper scale
@@ -36,7 +36,7 @@ def config(preset_name: str) -> ExperimentConfig:
         vae_games=ALL_GAMES,
         replications=REPLICATIONS[preset_name],
         # On a CPU the supplements compute in float32: V on 13 games is their larger cost, and
-        # XLA:CPU's bf16 convolutions are slower than float32's (`vae.bf16_vs_f32` 0.85x).
+        # XLA:CPU runs bf16 convolutions slower than float32 ones (docs/timings.md).
         precision=base.precision if preset_name == "paper" else PrecisionConfig(),
         a2c=dataclasses.replace(base.a2c, enabled=False),
         schedule=dataclasses.replace(schedule, early_stopping=1 if small else 5),

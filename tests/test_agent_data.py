@@ -14,7 +14,7 @@ from wmjax.continual.agent_data import collect_agent_latents
 from wmjax.controller import make_controller_trainer
 from wmjax.models.mdn_rnn import MDNRNN
 from wmjax.models.vae import VAE, init_vae_params
-from wmjax.world_model.train_vae import encode_dataset, make_vae_encoder
+from wmjax.world_model.encode import encode_dataset, make_vae_encoder
 
 L, H = 32, 16
 

@@ -61,17 +61,17 @@ def test_cpu_preset_keeps_the_paper_m_schedule():
     assert (c.schedule.epochs_per_task, c.schedule.exposures_per_task) == (30, 3)
     assert (c.mdn.batches_per_epoch, c.rehearsal.real_per_batch) == (100, 16)
     assert c.replications == 6
-    assert c.precision.compute_dtype == "bfloat16" and c.vae.formulation == "fast"
+    assert c.precision.compute_dtype == "auto" and c.vae.formulation == "fast"
 
 
 def test_precision_per_preset():
-    # smoke stays float32 (CI's digests); the paper preset is for GPUs, all with bf16 cores.
+    # smoke stays float32 (CI's digests); cpu and paper take bf16 where it is native (`auto`).
     assert preset("smoke").precision.compute_dtype == "float32"
-    assert preset("paper").precision.compute_dtype == "bfloat16"
+    assert preset("paper").precision.compute_dtype == "auto"
     for experiment in ("supp1", "supp2"):  # V on 13 games: float32 on a CPU, bf16 on the GPU
         definition = load_experiment(experiment)
         assert definition.config("cpu").precision.compute_dtype == "float32"
-        assert definition.config("paper").precision.compute_dtype == "bfloat16"
+        assert definition.config("paper").precision.compute_dtype == "auto"
 
 
 def test_configs_are_frozen():

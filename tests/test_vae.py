@@ -13,11 +13,10 @@ from wmjax.config import VAEConfig
 from wmjax.models import vae as vae_lib
 from wmjax.models.losses import KL_TOLERANCE, make_vae_loss
 from wmjax.models.vae import VAE, init_vae_params
+from wmjax.world_model.encode import encode_dataset, make_vae_encoder
 from wmjax.world_model.train_vae import (
-    encode_dataset,
     evaluate_vae,
     init_vae_train_state,
-    make_vae_encoder,
     make_vae_eval_step,
     make_vae_train_step,
     mean_over_chunks,

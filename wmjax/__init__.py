@@ -1,8 +1,11 @@
 """wmjax: continual learning with world models for pseudo-rehearsal (Ketz et al., 2019), in JAX.
+The design (every number, every choice the paper leaves open) is docs/design.md, which the
+docstrings cite as "design §n".
 
 `import wmjax` is light (JAX starts only when something needs it): `wmjax.load_run(path)` reads
-a run directory back (`wmjax.api.Run`), and `wmjax.api`, `wmjax.analysis.plots`, `wmjax.analysis.plots_supp` are
-imported on first use.
+a run directory back (`wmjax.api.Run`), and `wmjax.api`, `wmjax.plots` (`wmjax.analysis.plots`)
+and `wmjax.plots_supp` (`wmjax.analysis.plots_supp`) are imported on first use. The package's
+levels, top to bottom, are listed in `wmjax.levels` (docs/layout.md).
 """
 
 from __future__ import annotations

@@ -29,7 +29,6 @@ import copy
 import dataclasses
 import json
 import os
-from collections.abc import Callable
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
@@ -38,12 +37,11 @@ from typing import TYPE_CHECKING, Any
 from wmjax.config import ConfigError, ExperimentConfig, FiguresConfig, upgrade_recorded
 
 if TYPE_CHECKING:  # only for annotations: importing them would start JAX
+    from wmjax.analysis.report import Figures
     from wmjax.continual import LoopPrograms
     from wmjax.continual.schedule import Exposure
+    from wmjax.infra.progress import Log
     from wmjax.world_model.train_vae import VAEPrograms
-
-Log = Callable[[str], None]
-Figures = list[tuple[str, str]]
 
 
 # ---- the config of a run directory ----------------------------------------------------------

@@ -1,4 +1,4 @@
-"""Collect random-policy rollouts for one or more games (SPEC §1).
+"""Collect random-policy rollouts for one or more games (design §1).
 
     python -m wmjax.collect --games riverraid,tutankham,crazy_climber --rollouts 1000 \\
         --out DIR --seed 0 [--min-len 100] [--max-len 1000]

@@ -1,10 +1,11 @@
-"""The paper's claims (SPEC §9), each stated with a verdict rule of `wmjax.analysis.scorecard`: one
+"""The paper's claims (design §9), each stated with a verdict rule of `wmjax.analysis.scorecard`: one
 function per experiment of the paper, called by that experiment's analysis hook
 (`experiments/*.py`), returning the scorecard's rows."""
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import numpy as np
 
@@ -29,38 +30,80 @@ from wmjax.analysis.scorecard import (
     presence,
     wilson_ci95,
 )
-from wmjax.config import ExperimentConfig
+from wmjax.config import MAIN_GAMES, ExperimentConfig
 from wmjax.config.presets import preset
+from wmjax.continual.schedule import CONDITIONS
 
 PAPER_REPLICATIONS = {"main": 10, "supp1": 1, "supp2": 10}
 """Replications of each of the paper's experiments."""
-PAPER_SPEARMAN_R = -0.58
-MAIN_TASKS = ("riverraid", "tutankham", "crazy_climber")
+PAPER_SPEARMAN = {"r": -0.58, "p": 0.02}
+"""Supplement 1's loss-increase correlation as the paper reports it."""
 
 
 def _paper_config() -> ExperimentConfig:
     return preset("paper")
 
 
+def _rollouts_scale(config: ExperimentConfig, paper: ExperimentConfig) -> tuple[str, int, int]:
+    """The data scale every claim depends on: rollouts per game, this run's and the paper's."""
+    return ("data (rollouts per game)", config.data.rollouts_per_game, paper.data.rollouts_per_game)
+
+
 def main_claims(metrics: dict, config: ExperimentConfig) -> list[dict]:
-    """The main experiment's claims (SPEC §9): M's percent integrated loss lower with rehearsal
+    """The main experiment's claims (design §9): M's percent integrated loss lower with rehearsal
     for each main task; C's riverraid reward higher with rehearsal, tutankham ~no reward,
     crazy_climber no significant difference."""
     paper = _paper_config()
     replications = len(metrics["replications"])
-    shortfall_m = paper_scale_shortfall(
+    rows = _loss_rows(metrics, config, paper)
+    frames = config.a2c.frames_per_exposure if config.a2c.enabled else 0
+    shortfall = paper_scale_shortfall(
         [
             ("replications", replications, PAPER_REPLICATIONS["main"]),
-            (
-                "data (rollouts per game)",
-                config.data.rollouts_per_game,
-                paper.data.rollouts_per_game,
-            ),
+            ("frames per exposure", frames, paper.a2c.frames_per_exposure),
+        ]
+    )
+    reward = metrics["summary"].get("percent_reward")
+    tasks = metrics["tasks"]
+    if "riverraid" in tasks:
+        rows.append(
+            _reward_share_row(
+                reward,
+                "riverraid",
+                "C: riverraid's percent integrated reward is higher with rehearsal",
+                "higher with rehearsal (Fig. cmb_reward)",
+                lambda ci: directional(ci, 1, shortfall),
+                shortfall,
+                replications,
+            )
+        )
+    if "tutankham" in tasks:
+        rows.append(_no_reward_row(metrics, reward is not None, "tutankham", shortfall))
+    if "crazy_climber" in tasks:
+        rows.append(
+            _reward_share_row(
+                reward,
+                "crazy_climber",
+                "C: crazy_climber's reward shows no significant difference with rehearsal",
+                "no significant difference (Fig. cmb_reward)",
+                lambda ci: no_difference(ci, shortfall),
+                shortfall,
+                replications,
+            )
+        )
+    return rows
+
+
+def _loss_rows(metrics: dict, config: ExperimentConfig, paper: ExperimentConfig) -> list[dict]:
+    """One row per main task in the run: M's integrated test loss lower with rehearsal."""
+    shortfall = paper_scale_shortfall(
+        [
+            ("replications", len(metrics["replications"]), PAPER_REPLICATIONS["main"]),
+            _rollouts_scale(config, paper),
         ]
     )
     rows = []
-    tasks = [t for t in MAIN_TASKS if t in metrics["tasks"]]
-    for task in tasks:
+    for task in (t for t in MAIN_GAMES if t in metrics["tasks"]):
         d = loss_difference(metrics, task)
         rows.append(
             make_row(
@@ -68,88 +111,80 @@ def main_claims(metrics: dict, config: ExperimentConfig) -> list[dict]:
                 "(paired 95% CI excludes 0)",
                 "lower with rehearsal for every task, CI excludes 0 (Fig. cmb_loss, 10 replications)",
                 d["text"],
-                directional(d["ci95"], -1, shortfall_m),
+                directional(d["ci95"], -1, shortfall),
                 estimate=d["mean"],
                 ci95=d["ci95"],
                 n=d["n"],
             )
         )
-    summary = metrics["summary"]
-    frames = config.a2c.frames_per_exposure if config.a2c.enabled else 0
-    shortfall_c = paper_scale_shortfall(
-        [
-            ("replications", replications, PAPER_REPLICATIONS["main"]),
-            ("frames per exposure", frames, paper.a2c.frames_per_exposure),
-        ]
-    )
-    reward = summary.get("percent_reward")
-
-    def share_row(task: str, claim: str, paper_text: str, rule) -> None:
-        if task not in metrics["tasks"]:
-            return
-        if reward is None:
-            rows.append(make_row(claim, paper_text, "C not trained", (INCONCLUSIVE, shortfall_c)))
-            return
-        d = reward[task]["paired_diff"]
-        mean = 100 * as_number(d["mean"])
-        lo, hi = (100 * v for v in ci_bounds(d["ci95"]))
-        rows.append(
-            make_row(
-                claim,
-                paper_text,
-                f"{fmt_signed(mean)} pp [{fmt_signed(lo)}, {fmt_signed(hi)}] of percent integrated "
-                f"median reward, n = {replications}",
-                rule((lo, hi)),
-                estimate=mean,
-                ci95=[lo, hi],
-                n=replications,
-            )
-        )
-
-    share_row(
-        "riverraid",
-        "C: riverraid's percent integrated reward is higher with rehearsal",
-        "higher with rehearsal (Fig. cmb_reward)",
-        lambda ci: directional(ci, 1, shortfall_c),
-    )
-    if "tutankham" in metrics["tasks"]:
-        claim = "C: tutankham yields ~no reward"
-        paper_text = "~no reward in either condition (Fig. cmb_reward)"
-        if reward is None:
-            rows.append(make_row(claim, paper_text, "C not trained", (INCONCLUSIVE, shortfall_c)))
-        else:
-            per_replication = [
-                max(
-                    float(np.mean(curve)) if len(curve) else math.nan
-                    for curve in (
-                        reward_curve(rep["reward"][c], "tutankham")
-                        for c in ("with_rehearsal", "without_rehearsal")
-                    )
-                )
-                for rep in metrics["replications"]
-            ]
-            m = mean_ci95(per_replication)
-            lo, hi = m["ci95"]
-            rows.append(
-                make_row(
-                    claim,
-                    paper_text,
-                    f"{fmt_unsigned(m['mean'])} [{fmt_unsigned(lo)}, {fmt_unsigned(hi)}] points: median "
-                    f"episode score per window, larger condition, n = {m['n']} "
-                    f"(threshold {NO_REWARD_SCORE:g})",
-                    below_threshold([lo, hi], NO_REWARD_SCORE, shortfall_c),
-                    estimate=m["mean"],
-                    ci95=[lo, hi],
-                    n=m["n"],
-                )
-            )
-    share_row(
-        "crazy_climber",
-        "C: crazy_climber's reward shows no significant difference with rehearsal",
-        "no significant difference (Fig. cmb_reward)",
-        lambda ci: no_difference(ci, shortfall_c),
-    )
     return rows
+
+
+def _untrained_row(claim: str, paper_text: str, shortfall: str) -> dict:
+    """A claim on C's reward in a run where C did not train: inconclusive."""
+    return make_row(claim, paper_text, "C not trained", (INCONCLUSIVE, shortfall))
+
+
+def _reward_share_row(
+    reward: dict | None,
+    task: str,
+    claim: str,
+    paper_text: str,
+    rule: Callable[[tuple[float, float]], tuple],
+    shortfall: str,
+    replications: int,
+) -> dict:
+    """A claim on the paired difference of `task`'s percent integrated median reward (in pp),
+    its verdict `rule` of the difference's 95% CI."""
+    if reward is None:
+        return _untrained_row(claim, paper_text, shortfall)
+    d = reward[task]["paired_diff"]
+    mean = 100 * as_number(d["mean"])
+    lo, hi = (100 * v for v in ci_bounds(d["ci95"]))
+    return make_row(
+        claim,
+        paper_text,
+        f"{fmt_signed(mean)} pp [{fmt_signed(lo)}, {fmt_signed(hi)}] of percent integrated "
+        f"median reward, n = {replications}",
+        rule((lo, hi)),
+        estimate=mean,
+        ci95=[lo, hi],
+        n=replications,
+    )
+
+
+def _no_reward_row(metrics: dict, trained: bool, task: str, shortfall: str) -> dict:
+    """The claim that `task` yields ~no reward: the larger condition's mean median episode
+    score, per replication, below `NO_REWARD_SCORE`."""
+    claim = f"C: {task} yields ~no reward"
+    paper_text = "~no reward in either condition (Fig. cmb_reward)"
+    if not trained:
+        return _untrained_row(claim, paper_text, shortfall)
+    m = mean_ci95(_larger_mean_scores(metrics, task))
+    lo, hi = m["ci95"]
+    return make_row(
+        claim,
+        paper_text,
+        f"{fmt_unsigned(m['mean'])} [{fmt_unsigned(lo)}, {fmt_unsigned(hi)}] points: median "
+        f"episode score per window, larger condition, n = {m['n']} "
+        f"(threshold {NO_REWARD_SCORE:g})",
+        below_threshold([lo, hi], NO_REWARD_SCORE, shortfall),
+        estimate=m["mean"],
+        ci95=[lo, hi],
+        n=m["n"],
+    )
+
+
+def _larger_mean_scores(metrics: dict, task: str) -> list[float]:
+    """Per replication, the larger of the conditions' mean median episode score of `task`
+    (NaN for a condition without windows)."""
+    return [
+        max(
+            float(np.mean(curve)) if len(curve) else math.nan
+            for curve in (reward_curve(rep["reward"][c], task) for c in CONDITIONS)
+        )
+        for rep in metrics["replications"]
+    ]
 
 
 def supp1_claims(metrics: dict, config: ExperimentConfig) -> list[dict]:
@@ -158,12 +193,7 @@ def supp1_claims(metrics: dict, config: ExperimentConfig) -> list[dict]:
     r = -0.58, p = 0.02 between a game's share and its (normalised) loss increase."""
     paper = _paper_config()
     entry = metrics["supp1"]
-    games, iterations = entry["games"], entry["iterations"]
-    data_scale = (
-        "data (rollouts per game)",
-        config.data.rollouts_per_game,
-        paper.data.rollouts_per_game,
-    )
+    data_scale = _rollouts_scale(config, paper)
     knn = entry.get("knn", {})
     labelled = knn.get(
         "pseudo_samples_labelled",
@@ -187,85 +217,97 @@ def supp1_claims(metrics: dict, config: ExperimentConfig) -> list[dict]:
         else f"data: the KNN labeller's held-out accuracy {accuracy:.2f} is below "
         f"{TRUSTED_LABELLER_ACCURACY:g}"
     )
-    rows = []
+    rows = [_presence_row(entry, labelled, accuracy, untrusted, labels_shortfall)]
+    rise = entry.get("rise_after_training")
+    if rise is not None:
+        rows.append(_rise_row(rise, paper_scale_shortfall([data_scale])))
+    rows.append(_spearman_row(entry, untrusted, labels_shortfall))
+    return rows
 
-    # presence of every learned game in every iteration's labels
-    cells, cell_counts, cell_names = [], [], []
+
+def _learned_game_cells(entry: dict, labelled: list) -> tuple[list, list[int], list[str]]:
+    """Every (iteration, game learned so far) cell of the label proportions: its share, the
+    number of pseudo-samples labelled in that iteration, and its name."""
+    games, iterations = entry["games"], entry["iterations"]
+    cells, counts, names = [], [], []
     for k, row in enumerate(entry["label_proportions"]):
         for game in dict.fromkeys(iterations[: k + 1]):
             cells.append(row[games.index(game)])
-            cell_counts.append(int(labelled[k]))
-            cell_names.append(f"{game} in iteration {k + 2}")
-    verdict = presence(cells, cell_counts, labels_shortfall)
+            counts.append(int(labelled[k]))
+            names.append(f"{game} in iteration {k + 2}")
+    return cells, counts, names
+
+
+def _presence_row(
+    entry: dict, labelled: list, accuracy: float, untrusted: str, shortfall: str
+) -> dict:
+    """The claim that each iteration's pseudo-samples are labelled with every game learned so
+    far, stated by its smallest share with a Wilson CI (inconclusive with an untrusted
+    labeller)."""
+    cells, counts, names = _learned_game_cells(entry, labelled)
+    verdict = presence(cells, counts, shortfall)
     worst = verdict[2]
     if cells:
         share = as_number(cells[worst])
         lo, hi = (
-            wilson_ci95(round(share * cell_counts[worst]), cell_counts[worst])
+            wilson_ci95(round(share * counts[worst]), counts[worst])
             if math.isfinite(share)
             else (math.nan, math.nan)
         )
         text = (
-            f"smallest share of a learned game {100 * share:.1f}% ({cell_names[worst]}; Wilson CI "
-            f"[{100 * lo:.1f}, {100 * hi:.1f}]% of {cell_counts[worst]}); labeller accuracy "
+            f"smallest share of a learned game {100 * share:.1f}% ({names[worst]}; Wilson CI "
+            f"[{100 * lo:.1f}, {100 * hi:.1f}]% of {counts[worst]}); labeller accuracy "
             f"{accuracy:.2f}"
         )
     else:
         share, lo, hi, text = math.nan, math.nan, math.nan, "no iteration with rehearsal"
-    rows.append(
-        make_row(
-            "supp1: each iteration's pseudo-samples are labelled with every game learned so far "
-            f"(share >= {100 * PRESENCE_SHARE:g}%)",
-            "every learned game present in every iteration (Supp. Fig. 1 heatmap)",
-            text,
-            (INCONCLUSIVE, untrusted) if untrusted else verdict[:2],
-            estimate=share,
-            ci95=[lo, hi],
-            n=cell_counts[worst] if cells else 0,
-        )
+    return make_row(
+        "supp1: each iteration's pseudo-samples are labelled with every game learned so far "
+        f"(share >= {100 * PRESENCE_SHARE:g}%)",
+        "every learned game present in every iteration (Supp. Fig. 1 heatmap)",
+        text,
+        (INCONCLUSIVE, untrusted) if untrusted else verdict[:2],
+        estimate=share,
+        ci95=[lo, hi],
+        n=counts[worst] if cells else 0,
     )
 
-    # the loss after each later game rises less with rehearsal
-    rise = entry.get("rise_after_training")
-    if rise is not None:
-        d = np.asarray([as_number(v) for v in rise["with_rehearsal"]]) - np.asarray(
-            [as_number(v) for v in rise["without_rehearsal"]]
-        )
-        m = mean_ci95(d)
-        lo, hi = m["ci95"]
-        rows.append(
-            make_row(
-                "supp1: the loss after each later game rises less with rehearsal",
-                "lower % rise from the game's minimum with rehearsal (Supp. Fig. loss after each task)",
-                f"{fmt_signed(m['mean'], 1)} pp [{fmt_signed(lo, 1)}, {fmt_signed(hi, 1)}] (with - without, "
-                f"% of the game's loss after its own training), n = {m['n']} points of 1 replication",
-                directional([lo, hi], -1, paper_scale_shortfall([data_scale])),
-                estimate=m["mean"],
-                ci95=[lo, hi],
-                n=m["n"],
-            )
-        )
 
-    # Spearman r between a game's share and its loss increase, normalised by its minimum
+def _rise_row(rise: dict, shortfall: str) -> dict:
+    """The claim that the loss after each later game rises less with rehearsal: the mean
+    paired difference of the rises above each game's minimum."""
+    with_rise, without_rise = (np.asarray([as_number(v) for v in rise[c]]) for c in CONDITIONS)
+    m = mean_ci95(with_rise - without_rise)
+    lo, hi = m["ci95"]
+    return make_row(
+        "supp1: the loss after each later game rises less with rehearsal",
+        "lower % rise from the game's minimum with rehearsal (Supp. Fig. loss after each task)",
+        f"{fmt_signed(m['mean'], 1)} pp [{fmt_signed(lo, 1)}, {fmt_signed(hi, 1)}] (with - without, "
+        f"% of the game's loss after its own training), n = {m['n']} points of 1 replication",
+        directional([lo, hi], -1, shortfall),
+        estimate=m["mean"],
+        ci95=[lo, hi],
+        n=m["n"],
+    )
+
+
+def _spearman_row(entry: dict, untrusted: str, shortfall: str) -> dict:
+    """The claim that Spearman's r between a game's share and its loss increase, normalised by
+    its minimum, matches the paper's (inconclusive with an untrusted labeller)."""
     rho = entry["spearman"]
-    paper_r = as_number(entry.get("paper_spearman", {}).get("r", PAPER_SPEARMAN_R))
+    paper_r = as_number(entry.get("paper_spearman", {}).get("r", PAPER_SPEARMAN["r"]))
     r, ci = as_number(rho["r"]), rho.get("ci95", [None, None])
     lo, hi = ci_bounds(ci)
-    rows.append(
-        make_row(
-            "supp1: Spearman r(share of pseudo-samples, loss increase normalised by the game's minimum)",
-            f"r = {paper_r}, p = 0.02 (Supp. 1)",
-            f"r = {fmt_signed(r)} [{fmt_signed(lo)}, {fmt_signed(hi)}], p = {as_number(rho['p']):.3g}, "
-            f"n = {rho['n']}",
-            (INCONCLUSIVE, untrusted)
-            if untrusted
-            else matches_value([lo, hi], paper_r, labels_shortfall),
-            estimate=r,
-            ci95=[lo, hi],
-            n=rho["n"],
-        )
+    return make_row(
+        "supp1: Spearman r(share of pseudo-samples, loss increase normalised by the game's minimum)",
+        f"r = {paper_r}, p = {PAPER_SPEARMAN['p']} (Supp. 1)",
+        f"r = {fmt_signed(r)} [{fmt_signed(lo)}, {fmt_signed(hi)}], p = {as_number(rho['p']):.3g}, "
+        f"n = {rho['n']}",
+        (INCONCLUSIVE, untrusted) if untrusted else matches_value([lo, hi], paper_r, shortfall),
+        estimate=r,
+        ci95=[lo, hi],
+        n=rho["n"],
     )
-    return rows
 
 
 def supp2_claims(metrics: dict, config: ExperimentConfig) -> list[dict]:
@@ -275,11 +317,7 @@ def supp2_claims(metrics: dict, config: ExperimentConfig) -> list[dict]:
     shortfall = paper_scale_shortfall(
         [
             ("replications", len(metrics["replications"]), PAPER_REPLICATIONS["supp2"]),
-            (
-                "data (rollouts per game)",
-                config.data.rollouts_per_game,
-                paper.data.rollouts_per_game,
-            ),
+            _rollouts_scale(config, paper),
         ]
     )
     tasks = metrics["tasks"]

@@ -1,4 +1,4 @@
-"""The figures of SPEC §7 for an experiment with both conditions and every task in each
+"""The figures of design §7 for an experiment with both conditions and every task in each
 replication, read from the run directory (metrics, M's and C's parameters after each exposure)
 and the loop's programs: loss curves, percent-loss bars, decompositions, reward curves and
 bars, reconstruction grids and the GIFs of simulated rollouts. Every figure is written in
@@ -9,6 +9,7 @@ report links."""
 from __future__ import annotations
 
 from collections.abc import Callable
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -17,16 +18,16 @@ import jax.numpy as jnp
 import numpy as np
 
 from wmjax.analysis import plots
+from wmjax.analysis.report import Figures
 from wmjax.config import ExperimentConfig
 from wmjax.continual import LoopPrograms, controller_template, param_template, pseudo_samples
 from wmjax.continual.schedule import CONDITIONS, schedules_for
 from wmjax.data import load_split
 from wmjax.data.latents import load_latents
 from wmjax.infra.checkpoint import restore_or_move_aside
+from wmjax.infra.progress import Log
 from wmjax.models.vae import VAE
 from wmjax.world_model.rehearsal import make_rollout_decoder, rollout_gif_name, write_rollout_gif
-
-Figures = list[tuple[str, str]]
 
 
 def _mixture_mean(outputs) -> jax.Array:
@@ -82,7 +83,7 @@ def summary_figures(config: ExperimentConfig, out: Path, metrics: dict) -> Figur
 
 
 def exposure_params(
-    out: Path, programs: LoopPrograms, n_exposures: int, warn: Callable[[str], None] = print
+    out: Path, programs: LoopPrograms, n_exposures: int, warn: Log = print
 ) -> dict | None:
     """Replication 0's M parameters after each exposure, per condition (None if one is missing
     or damaged: a damaged one is named in a warning and moved aside)."""
@@ -104,15 +105,11 @@ def model_figures(
     out: Path,
     programs: LoopPrograms,
     vae_params: Any,
-    log: Callable[[str], None] = print,
+    log: Log = print,
 ) -> Figures:
     """Reconstruction grids (M's one-step predictions decoded by V after each exposure) and the
     GIFs of the simulated rollouts M*/C* rehearsed with, from replication 0."""
-    figures_dir = out / "figures"
-    tasks = list(config.tasks)
     made: Figures = []
-    add = _adder(out, made)
-    save = plots.run_figure_recorder(out, config.figures.format, made)
     schedule = schedules_for(config)[0]
     params = exposure_params(out, programs, len(schedule), log)
     if params is None:
@@ -120,58 +117,102 @@ def model_figures(
         return made
     vae_model = programs.vae_model
     decoder = make_rollout_decoder(lambda p, z: vae_model.apply(p, z, method=VAE.decode))
-    steps = min(8, config.mdn.seq_len)
-    predict = jax.jit(lambda p, z, a: _mixture_mean(programs.model.apply(p, z, a)[0]))
-    for task in tasks:
-        latents = load_latents(out / "latents", task, "test")
-        take = min(steps + 1, int(latents.lengths[0]))
-        z = latents.mu[:take].astype(np.float32)[None]
-        actions = latents.actions[:take][None]
-        grids = {}
-        for condition in ("without_rehearsal", "with_rehearsal"):
-            predicted = np.stack(
-                [np.asarray(predict(p, z, actions))[0, : take - 1] for p in params[condition]]
-            )
-            grids[condition] = np.asarray(decoder(vae_params, jnp.asarray(predicted)))
-        real_frames = np.asarray(load_split(config.data_dir, task, "test")[0].frames[1:take])
-        save(
-            f"{task}: M's one-step predictions decoded by V after each exposure (left: without rehearsal, middle: with, right: real)",
-            f"reconstruction_{task}",
-            plots.reconstruction_grid(
-                grids["without_rehearsal"],
-                grids["with_rehearsal"],
-                real_frames,
-                title=f"{task}: one-step predictions of M after each exposure",
-            ),
-        )
+    decode = partial(decoder, vae_params)  # latents -> V's frames
+    save = plots.run_figure_recorder(out, config.figures.format, made)
+    _reconstruction_figures(config, out, programs, params, decode, save)
     c_template = controller_template(programs)
+    add = _adder(out, made)
     for exposure in range(1, len(schedule)):
-        c_params = None
-        if c_template is not None:  # the GIFs show what M*/C* rehearsed
-            restored = restore_or_move_aside(
-                out / "exposure_controller" / "with_rehearsal", c_template, exposure - 1, warn=log
-            )
-            if restored is None:
-                log(f"[figures] C*'s parameters of iteration {exposure + 1} missing: GIF skipped")
-                continue
-            c_params = restored[1]
-        pool = pseudo_samples(
-            programs, params["with_rehearsal"][exposure - 1], 0, exposure, 0, c_params
-        )
-        frames = np.asarray(decoder(vae_params, pool.z[:16]))
-        path = write_rollout_gif(
-            figures_dir / "gifs",
-            exposure + 1,
-            schedule[exposure].task,
-            frames,
-            np.asarray(pool.mask[:16]),
-        )
-        if exposure == 1:
+        m_params = params[CONDITIONS[0]][exposure - 1]  # M* of the with-rehearsal member
+        path = _rollout_gif(out, programs, decode, m_params, c_template, schedule, exposure, log)
+        if exposure == 1 and path is not None:
             add(
                 f"Simulated rollouts used for rehearsal (iteration {exposure + 1}, task {schedule[exposure].task}); every iteration is in figures/gifs/ as m.X.Y.gif",
                 path,
             )
     log(
-        f"[figures] reconstruction grids and {len(schedule) - 1} GIFs ({rollout_gif_name(2, schedule[1].task)} ...) in {figures_dir}"
+        f"[figures] reconstruction grids and {len(schedule) - 1} GIFs ({rollout_gif_name(2, schedule[1].task)} ...) in {out / 'figures'}"
     )
     return made
+
+
+def _reconstruction_figures(
+    config: ExperimentConfig,
+    out: Path,
+    programs: LoopPrograms,
+    params: dict,
+    decode: Callable,
+    save: Callable,
+) -> None:
+    """Each task's reconstruction grid: M's one-step predictions along the start of a test
+    rollout after each exposure, without and with rehearsal, decoded by V beside the real
+    frames."""
+    steps = min(8, config.mdn.seq_len)
+    predict = jax.jit(lambda p, z, a: _mixture_mean(programs.model.apply(p, z, a)[0]))
+    for task in config.tasks:
+        latents = load_latents(out / "latents", task, "test")
+        take = min(steps + 1, int(latents.lengths[0]))
+        z = latents.mu[:take].astype(np.float32)[None]
+        actions = latents.actions[:take][None]
+        without, with_ = (
+            _decoded_predictions(predict, decode, params[c], z, actions)
+            for c in reversed(CONDITIONS)
+        )
+        real_frames = np.asarray(load_split(config.data_dir, task, "test")[0].frames[1:take])
+        save(
+            f"{task}: M's one-step predictions decoded by V after each exposure (left: without rehearsal, middle: with, right: real)",
+            f"reconstruction_{task}",
+            plots.reconstruction_grid(
+                without,
+                with_,
+                real_frames,
+                title=f"{task}: one-step predictions of M after each exposure",
+            ),
+        )
+
+
+def _decoded_predictions(
+    predict: Callable,
+    decode: Callable,
+    m_params: list,
+    z: np.ndarray,
+    actions: np.ndarray,
+) -> np.ndarray:
+    """The frames V decodes from M's one-step predictions along (z, actions), one row per
+    exposure's parameters: (E, T - 1, 64, 64, 3) uint8."""
+    steps = z.shape[1] - 1
+    predicted = np.stack([np.asarray(predict(p, z, actions))[0, :steps] for p in m_params])
+    return np.asarray(decode(jnp.asarray(predicted)))
+
+
+def _rollout_gif(
+    out: Path,
+    programs: LoopPrograms,
+    decode: Callable,
+    m_params: Any,
+    c_template: Any,
+    schedule: list,
+    exposure: int,
+    log: Log,
+) -> Path | None:
+    """The GIF of the simulated rollouts rehearsed on in iteration `exposure` + 1, generated
+    again from the saved M* (and C*, where C trains); None, with a warning, where C*'s
+    parameters are missing."""
+    c_params = None
+    if c_template is not None:  # the GIFs show what M*/C* rehearsed
+        restored = restore_or_move_aside(
+            out / "exposure_controller" / CONDITIONS[0], c_template, exposure - 1, warn=log
+        )
+        if restored is None:
+            log(f"[figures] C*'s parameters of iteration {exposure + 1} missing: GIF skipped")
+            return None
+        c_params = restored[1]
+    pool = pseudo_samples(programs, m_params, 0, exposure, 0, c_params)
+    frames = np.asarray(decode(pool.z[:16]))
+    return write_rollout_gif(
+        out / "figures" / "gifs",
+        exposure + 1,
+        schedule[exposure].task,
+        frames,
+        np.asarray(pool.mask[:16]),
+    )

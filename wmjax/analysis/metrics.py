@@ -1,4 +1,4 @@
-"""Metrics of the continual experiment (SPEC §7): percent integrated loss (or reward) with and
+"""Metrics of the continual experiment (design §7): percent integrated loss (or reward) with and
 without rehearsal, mean and SEM over replications, the paired difference with a Student-t 95%
 CI, and the Supplement-2 decompositions (transfer, preservation, reconsolidation).
 
@@ -22,10 +22,11 @@ from collections.abc import Sequence
 import numpy as np
 from scipy import stats
 
-from wmjax.continual.schedule import Exposure, exposure_spans
+from wmjax.continual.schedule import CONDITIONS, Exposure, exposure_spans
 from wmjax.controller.reward import RewardWindows, median_reward_windows  # noqa: F401 (re-exported)
 
 WINDOWS = ("total", "transfer", "preservation", "reconsolidation")
+WITH, WITHOUT = CONDITIONS
 
 
 def integrate(curve: Sequence[float], start: int = 0, stop: int | None = None) -> float:
@@ -78,7 +79,7 @@ def percent_shares(
 
 
 def window(schedule: Sequence[Exposure], task: str, name: str) -> tuple[int, int | None]:
-    """Epoch range [start, stop) of a decomposition window for `task` (SPEC §7):
+    """Epoch range [start, stop) of a decomposition window for `task` (design §7):
     total = all epochs; transfer = before the task's first exposure; preservation = from its
     first exposure to the end; reconsolidation = from its last exposure to the end."""
     starts = [start for t, start, _ in exposure_spans(schedule) if t == task]
@@ -132,8 +133,8 @@ def summarize_shares(shares: Sequence[tuple[float, float]]) -> dict:
     with_values = [s[0] for s in shares]
     without_values = [s[1] for s in shares]
     return {
-        "with_rehearsal": mean_sem(with_values),
-        "without_rehearsal": mean_sem(without_values),
+        WITH: mean_sem(with_values),
+        WITHOUT: mean_sem(without_values),
         "paired_diff": paired_difference(with_values, without_values),
     }
 
@@ -143,8 +144,8 @@ def _window_curves(
 ) -> tuple[list[float], list[float], int, int | None]:
     schedule = [Exposure(e["task"], e["epochs"]) for e in rep["schedule"]]
     start, stop = window(schedule, task, window_name)
-    curve_with = [row[j] for row in rep[key]["with_rehearsal"]]
-    curve_without = [row[j] for row in rep[key]["without_rehearsal"]]
+    curve_with = [row[j] for row in rep[key][WITH]]
+    curve_without = [row[j] for row in rep[key][WITHOUT]]
     return curve_with, curve_without, start, stop
 
 
@@ -207,16 +208,16 @@ def integrated_summary(
         with_areas = [a[0] for a in areas]
         without_areas = [a[1] for a in areas]
         summary[task] = {
-            "with_rehearsal": mean_sem(with_areas),
-            "without_rehearsal": mean_sem(without_areas),
+            WITH: mean_sem(with_areas),
+            WITHOUT: mean_sem(without_areas),
             "paired_diff": paired_difference(with_areas, without_areas),
             "n": int(sum(math.isfinite(w) and math.isfinite(o) for w, o in areas)),
-            "per_replication": {"with_rehearsal": with_areas, "without_rehearsal": without_areas},
+            "per_replication": {WITH: with_areas, WITHOUT: without_areas},
         }
     return summary
 
 
-# ---- C's reward (SPEC §4, §7) ------------------------------------------------------------------
+# ---- C's reward (design §4, §7) ------------------------------------------------------------------
 
 REWARD_FIELDS = ("median_raw_score", "median_clipped_return")
 
@@ -245,8 +246,8 @@ def reward_areas(
     return {
         task: [
             (
-                integrate(reward_curve(rep["reward"]["with_rehearsal"], task, field)),
-                integrate(reward_curve(rep["reward"]["without_rehearsal"], task, field)),
+                integrate(reward_curve(rep["reward"][WITH], task, field)),
+                integrate(reward_curve(rep["reward"][WITHOUT], task, field)),
             )
             for rep in replications
         ]
@@ -264,8 +265,8 @@ def percent_reward_summary(
     for task in tasks:
         shares = [
             percent_shares(
-                reward_curve(rep["reward"]["with_rehearsal"], task, field),
-                reward_curve(rep["reward"]["without_rehearsal"], task, field),
+                reward_curve(rep["reward"][WITH], task, field),
+                reward_curve(rep["reward"][WITHOUT], task, field),
                 allow_zero=True,
             )
             for rep in replications

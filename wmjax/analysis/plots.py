@@ -1,4 +1,4 @@
-"""Figures of the continual experiment (SPEC §7): test-loss curves, percent-loss bars with SEM,
+"""Figures of the continual experiment (design §7): test-loss curves, percent-loss bars with SEM,
 paired-difference CIs, reconstruction grids and reward curves. Every function takes plain data
 (the dicts of `metrics.json`, numpy frames) and an optional path, and returns the matplotlib
 `Figure`; given a path it also saves it there, in the format of the path's extension (`.png`
@@ -22,7 +22,8 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 
-from wmjax.continual.schedule import Exposure, exposure_spans
+from wmjax.analysis.scorecard import as_number
+from wmjax.continual.schedule import CONDITIONS, Exposure, exposure_spans
 
 TASK_COLOURS = (
     "#1f77b4",
@@ -47,14 +48,21 @@ _REPRODUCIBLE = {"pdf": {"CreationDate": None}, "svg": {"Date": None}}
 
 PathLike = str | os.PathLike
 
-
-def _num(x: float | None) -> float:
-    """A number of metrics.json: null (None, an undefined value) is NaN."""
-    return np.nan if x is None else float(x)
+LINE_STYLES = dict(zip(CONDITIONS, ("-", "--"), strict=True))
+"""Each condition's line style: solid with rehearsal, dashed without."""
 
 
 def _nums(values) -> np.ndarray:
-    return np.array([_num(v) for v in values], dtype=float)
+    return np.array([as_number(v) for v in values], dtype=float)
+
+
+def condition_handles() -> list[Line2D]:
+    """Legend entries for the conditions' line styles, in black."""
+    labels = ("with rehearsal", "without rehearsal")
+    return [
+        Line2D([], [], color="k", linestyle=LINE_STYLES[c], label=label)
+        for c, label in zip(CONDITIONS, labels, strict=True)
+    ]
 
 
 def task_colours(tasks: Sequence[str]) -> dict[str, str]:
@@ -137,17 +145,14 @@ def loss_curves(
     schedule = [Exposure(e["task"], e["epochs"]) for e in replication["schedule"]]
     spans = exposure_spans(schedule)
     colours = task_colours(tasks)
-    curves = {
-        c: np.asarray(replication[key][c], dtype=float)
-        for c in ("with_rehearsal", "without_rehearsal")
-    }
+    curves = {c: np.asarray(replication[key][c], dtype=float) for c in CONDITIONS}
     fig, axes = subplots(len(tasks), 1, figsize=(7.5, 2.2 * len(tasks)), sharex=True, squeeze=False)
-    epochs = np.arange(1, curves["with_rehearsal"].shape[0] + 1)
+    epochs = np.arange(1, curves[CONDITIONS[0]].shape[0] + 1)
     for j, (task, ax) in enumerate(zip(tasks, axes[:, 0], strict=True)):
         for trained, start, stop in spans:
             if trained == task:
                 ax.axvspan(start + 0.5, stop + 0.5, color="0.88", zorder=0)
-        for condition, style in (("with_rehearsal", "-"), ("without_rehearsal", "--")):
+        for condition, style in LINE_STYLES.items():
             y = curves[condition][:, j]
             for trained, start, stop in spans:
                 lo = max(start - 1, 0)  # join each exposure's segment to the previous epoch
@@ -157,10 +162,7 @@ def loss_curves(
         ax.grid(alpha=0.3)
     axes[-1, 0].set_xlabel("epoch")
     handles = [Line2D([], [], color=colours[t], label=f"training {t}") for t in tasks]
-    handles += [
-        Line2D([], [], color="k", linestyle="-", label="with rehearsal"),
-        Line2D([], [], color="k", linestyle="--", label="without rehearsal"),
-    ]
+    handles += condition_handles()
     fig.legend(
         handles=handles,
         loc="upper center",
@@ -182,12 +184,11 @@ def percent_bars(
     fig, (left, right) = subplots(1, 2, figsize=(9, 3.2))
     x = np.arange(len(tasks))
     width = 0.38
-    for offset, condition, shade in (
-        (-width / 2, "with_rehearsal", False),
-        (width / 2, "without_rehearsal", True),
+    for offset, condition, shade in zip(
+        (-width / 2, width / 2), CONDITIONS, (False, True), strict=True
     ):
-        means = [_num(summary[t][condition]["mean"]) * 100 for t in tasks]
-        sems = [_num(summary[t][condition]["sem"]) * 100 for t in tasks]
+        means = [as_number(summary[t][condition]["mean"]) * 100 for t in tasks]
+        sems = [as_number(summary[t][condition]["sem"]) * 100 for t in tasks]
         face = [_desaturate(colours[t]) if shade else colours[t] for t in tasks]
         left.bar(
             x + offset,
@@ -203,7 +204,7 @@ def percent_bars(
     left.set_xticks(x, tasks, rotation=20)
     left.set_ylabel(f"% of total integrated {what}")
     left.set_title("with (saturated) vs without (pale)", fontsize=9)
-    diffs = [_num(summary[t]["paired_diff"]["mean"]) * 100 for t in tasks]
+    diffs = [as_number(summary[t]["paired_diff"]["mean"]) * 100 for t in tasks]
     ci = np.array([_nums(summary[t]["paired_diff"]["ci95"]) for t in tasks]).reshape(-1, 2) * 100
     lower = np.nan_to_num(np.array(diffs) - ci[:, 0])
     upper = np.nan_to_num(ci[:, 1] - np.array(diffs))
@@ -230,7 +231,7 @@ def decomposition_plot(
     for ax, name in zip(axes[0], names, strict=True):
         for i, t in enumerate(tasks):
             d = decompositions[name][t]["paired_diff"]
-            mean = _num(d["mean"]) * 100
+            mean = as_number(d["mean"]) * 100
             lo, hi = (_nums(d["ci95"]) * 100).tolist()
             if np.isfinite(mean):
                 ax.errorbar(
@@ -314,39 +315,67 @@ def reward_curves(
     n_exposures = len(replication["schedule"])
     fig, axes = subplots(len(tasks), 1, figsize=(7.5, 2.2 * len(tasks)), sharex=True, squeeze=False)
     for task, ax in zip(tasks, axes[:, 0], strict=True):
-        for exposure, entry in enumerate(replication["schedule"]):
-            if entry["task"] == task:
-                ax.axvspan(
-                    exposure * frames_per_exposure,
-                    (exposure + 1) * frames_per_exposure,
-                    color="0.88",
-                    zorder=0,
-                )
-        for condition, style, face in (
-            ("with_rehearsal", "-", colours[task]),
-            ("without_rehearsal", "--", "white"),
-        ):
-            for exposure, entry in enumerate(replication["reward"][condition]):
-                if entry["task"] != task:
-                    continue
-                x = exposure * frames_per_exposure + np.asarray(entry["end_frame"], float)
-                y = np.asarray(entry[field], float)
-                ax.plot(
-                    x,
-                    y,
-                    style,
-                    marker="o",
-                    markersize=5,
-                    markerfacecolor=face,
-                    color=colours[task],
-                    linewidth=1.6,
-                )
+        _shade_task_exposures(ax, replication["schedule"], task, frames_per_exposure)
+        _plot_task_rewards(
+            ax, replication["reward"], task, colours[task], frames_per_exposure, field
+        )
         ax.set_title(task, loc="left", fontsize=10)
         ax.set_ylabel(ylabel, fontsize=8)
         ax.grid(alpha=0.3)
     axes[-1, 0].set_xlabel(f"C frames over the run ({n_exposures} exposures)")
     axes[-1, 0].ticklabel_format(axis="x", style="sci", scilimits=(0, 3))
-    handles = [
+    fig.legend(
+        handles=_reward_handles(),
+        loc="upper center",
+        ncol=2,
+        fontsize=8,
+        bbox_to_anchor=(0.5, 1.02),
+    )
+    fig.tight_layout(rect=(0, 0, 1, 0.96))
+    return _finish(fig, path)
+
+
+def _shade_task_exposures(
+    ax, schedule: Sequence[dict], task: str, frames_per_exposure: int
+) -> None:
+    """Grey boxes over the C frames of `task`'s exposures."""
+    for exposure, entry in enumerate(schedule):
+        if entry["task"] == task:
+            ax.axvspan(
+                exposure * frames_per_exposure,
+                (exposure + 1) * frames_per_exposure,
+                color="0.88",
+                zorder=0,
+            )
+
+
+def _plot_task_rewards(
+    ax, reward: dict, task: str, colour: str, frames_per_exposure: int, field: str
+) -> None:
+    """`task`'s windowed reward in each condition, at each window's end in the run's C frames:
+    filled markers with rehearsal, open ones without."""
+    faces = dict(zip(CONDITIONS, (colour, "white"), strict=True))
+    for condition, style in LINE_STYLES.items():
+        for exposure, entry in enumerate(reward[condition]):
+            if entry["task"] != task:
+                continue
+            x = exposure * frames_per_exposure + np.asarray(entry["end_frame"], float)
+            y = np.asarray(entry[field], float)
+            ax.plot(
+                x,
+                y,
+                style,
+                marker="o",
+                markersize=5,
+                markerfacecolor=faces[condition],
+                color=colour,
+                linewidth=1.6,
+            )
+
+
+def _reward_handles() -> list[Line2D]:
+    """Legend entries of `reward_curves`: filled markers with rehearsal, open ones without."""
+    return [
         Line2D([], [], color="k", linestyle="-", marker="o", label="with rehearsal (distillation)"),
         Line2D(
             [],
@@ -358,6 +387,3 @@ def reward_curves(
             label="without rehearsal",
         ),
     ]
-    fig.legend(handles=handles, loc="upper center", ncol=2, fontsize=8, bbox_to_anchor=(0.5, 1.02))
-    fig.tight_layout(rect=(0, 0, 1, 0.96))
-    return _finish(fig, path)

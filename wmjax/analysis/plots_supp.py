@@ -1,4 +1,4 @@
-"""Figures of the supplementary experiments (SPEC §8): the heatmap of pseudo-sample
+"""Figures of the supplementary experiments (design §8): the heatmap of pseudo-sample
 label proportions per iteration, the UMAP of V's latent space with each iteration's
 pseudo-samples, the share-vs-loss-increase scatter with its Spearman correlation, the loss after
 each task as percent change from the task's minimum (Exp 1), and the per-task loss panels of
@@ -18,7 +18,14 @@ import numpy as np
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 
-from wmjax.analysis.plots import PathLike, _finish, new_figure, subplots, task_colours
+from wmjax.analysis.plots import (
+    PathLike,
+    _finish,
+    condition_handles,
+    new_figure,
+    subplots,
+    task_colours,
+)
 from wmjax.analysis.supp_stats import percent_from_min
 
 GREY = "0.82"
@@ -204,10 +211,7 @@ def loss_after_each_task(
     ax.set_xlabel("after training task")
     ax.set_ylabel("% change from the task's minimum loss")
     handles = [Line2D([], [], color=colours[j], label=games[j]) for j in dict.fromkeys(order)]
-    handles += [
-        Line2D([], [], color="k", linestyle="-", label="with rehearsal"),
-        Line2D([], [], color="k", linestyle="--", label="without rehearsal"),
-    ]
+    handles += condition_handles()
     ax.legend(handles=handles, fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     ax.grid(alpha=0.3, which="both")
     fig.tight_layout()
@@ -233,30 +237,14 @@ def task_panels(
     colours = _game_colours(games)
     curves = {"-": np.asarray(curves_with, float), "--": np.asarray(curves_without, float)}
     spans = [(t if isinstance(t, str) else games[int(t)], a, b) for t, a, b in spans]
-    index = {g: j for j, g in enumerate(games)}
+    colour_of = dict(zip(games, colours, strict=True))
     rows = math.ceil(len(games) / columns)
     fig, axes = subplots(
         rows, columns, figsize=(3.2 * columns, 2.3 * rows), sharex=True, squeeze=False
     )
-    epochs = np.arange(1, curves["-"].shape[0] + 1)
     for j, game in enumerate(games):
         ax = axes[j // columns, j % columns]
-        for trained, start, stop in spans:
-            if trained == game:
-                ax.axvspan(start + 0.5, stop + 0.5, color="0.88", zorder=0)
-        for style, curve in curves.items():
-            for trained, start, stop in spans:
-                lo = max(start - 1, 0)  # join each exposure's segment to the previous epoch
-                ax.plot(
-                    epochs[lo:stop],
-                    curve[lo:stop, j],
-                    style,
-                    color=colours[index[trained]],
-                    linewidth=1.3,
-                )
-        ax.set_title(game, fontsize=9, loc="left")
-        ax.tick_params(labelsize=7)
-        ax.grid(alpha=0.3)
+        _game_panel(ax, curves, j, game, spans, colour_of)
         if j + columns >= len(games):  # nothing below: this panel carries the epoch axis
             ax.set_xlabel("epoch", fontsize=8)
             ax.xaxis.set_tick_params(labelbottom=True)
@@ -267,12 +255,42 @@ def task_panels(
     handles = [
         Line2D([], [], color=c, label=f"training {g}") for g, c in zip(games, colours, strict=True)
     ]
-    handles += [
-        Line2D([], [], color="k", linestyle="-", label="with rehearsal"),
-        Line2D([], [], color="k", linestyle="--", label="without rehearsal"),
-    ]
+    _legend_above(fig, handles + condition_handles())
+    return _finish(fig, path)
+
+
+def _game_panel(
+    ax,
+    curves: dict[str, np.ndarray],
+    j: int,
+    game: str,
+    spans: Sequence[tuple[str, int, int]],
+    colour_of: dict[str, str],
+) -> None:
+    """Game `j`'s panel of `task_panels`: its loss curve per line style, each exposure's segment
+    coloured by the game in training, grey boxes where the game itself trains."""
+    epochs = np.arange(1, curves["-"].shape[0] + 1)
+    for trained, start, stop in spans:
+        if trained == game:
+            ax.axvspan(start + 0.5, stop + 0.5, color="0.88", zorder=0)
+    for style, curve in curves.items():
+        for trained, start, stop in spans:
+            lo = max(start - 1, 0)  # join each exposure's segment to the previous epoch
+            ax.plot(
+                epochs[lo:stop],
+                curve[lo:stop, j],
+                style,
+                color=colour_of[trained],
+                linewidth=1.3,
+            )
+    ax.set_title(game, fontsize=9, loc="left")
+    ax.tick_params(labelsize=7)
+    ax.grid(alpha=0.3)
+
+
+def _legend_above(fig: Figure, handles: list[Line2D]) -> None:
+    """A legend of up to 5 columns above the panels, and the layout leaving room for it."""
     legend_columns = min(5, len(handles))
     fig.legend(handles=handles, loc="upper center", ncol=legend_columns, fontsize=7)
     legend_inches = 0.2 + 0.17 * math.ceil(len(handles) / legend_columns)
     fig.tight_layout(rect=(0, 0, 1, 1 - legend_inches / fig.get_figheight()))
-    return _finish(fig, path)

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 import os
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 from wmjax.analysis.metrics import (
@@ -20,16 +20,21 @@ from wmjax.analysis.metrics import (
     reward_areas,
     share_undefined_reason,
 )
+from wmjax.analysis.scorecard import as_number
 from wmjax.continual.schedule import CONDITIONS
 from wmjax.infra.io import write_text_atomic
 
 DECOMPOSITIONS = WINDOWS[1:]
 
+Figures = list[tuple[str, str]]
+"""The (caption, path relative to the run directory) of each figure a run wrote, in the order
+report.md shows them."""
+
 
 def build_metrics(
     tasks: Sequence[str], replications: list[dict], *, extra: dict | None = None
 ) -> dict:
-    """The run's metrics: per-replication curves, the percent-loss summaries (SPEC §7) and the
+    """The run's metrics: per-replication curves, the percent-loss summaries (design §7) and the
     integrated loss in its own units (`summary.integrated_loss`, and per decomposition window
     `summary.integrated_loss_decompositions`), defined whatever the loss's sign."""
     metrics = {
@@ -59,11 +64,6 @@ def build_metrics(
     return metrics
 
 
-def _num(x: float | None) -> float:
-    """A number read from metrics.json: None (null, an undefined value) is NaN."""
-    return math.nan if x is None else float(x)
-
-
 def _fmt(x: float | None, scale: float = 100.0, digits: int = 1) -> str:
     return "n/a" if x is None or not math.isfinite(x) else f"{x * scale:.{digits}f}"
 
@@ -74,8 +74,15 @@ def _fmt_g(x: float | None) -> str:
 
 
 def _excludes_zero(ci: Sequence[float | None]) -> str:
-    lo, hi = (_num(v) for v in ci)
+    lo, hi = (as_number(v) for v in ci)
     return "yes" if (math.isfinite(lo) and math.isfinite(hi) and (hi < 0 or lo > 0)) else "no"
+
+
+def _condition_cells(task_summary: dict, fmt: Callable[[float | None], str]) -> str:
+    """The 'mean ± SEM' cells of a task's row, one per condition."""
+    return " | ".join(
+        f"{fmt(task_summary[c]['mean'])} ± {fmt(task_summary[c]['sem'])}" for c in CONDITIONS
+    )
 
 
 def summary_table(summary: dict, tasks: Sequence[str], what: str = "loss") -> str:
@@ -86,12 +93,10 @@ def summary_table(summary: dict, tasks: Sequence[str], what: str = "loss") -> st
     ]
     for task in tasks:
         s = summary[task]
-        lo, hi = (_num(v) for v in s["paired_diff"]["ci95"])
+        lo, hi = (as_number(v) for v in s["paired_diff"]["ci95"])
         lines.append(
-            f"| {task} | {_fmt(s['with_rehearsal']['mean'])} ± {_fmt(s['with_rehearsal']['sem'])} "
-            f"| {_fmt(s['without_rehearsal']['mean'])} ± {_fmt(s['without_rehearsal']['sem'])} "
-            f"| {_fmt(s['paired_diff']['mean'])} | [{_fmt(lo)}, {_fmt(hi)}] "
-            f"| {_excludes_zero([lo, hi])} |"
+            f"| {task} | {_condition_cells(s, _fmt)} | {_fmt(s['paired_diff']['mean'])} "
+            f"| [{_fmt(lo)}, {_fmt(hi)}] | {_excludes_zero([lo, hi])} |"
         )
     return "\n".join(lines)
 
@@ -107,10 +112,8 @@ def integrated_table(summary: dict, tasks: Sequence[str]) -> str:
         s = summary[task]
         lo, hi = s["paired_diff"]["ci95"]
         lines.append(
-            f"| {task} | {_fmt_g(s['with_rehearsal']['mean'])} ± {_fmt_g(s['with_rehearsal']['sem'])} "
-            f"| {_fmt_g(s['without_rehearsal']['mean'])} ± {_fmt_g(s['without_rehearsal']['sem'])} "
-            f"| {_fmt_g(s['paired_diff']['mean'])} | [{_fmt_g(lo)}, {_fmt_g(hi)}] "
-            f"| {_excludes_zero([lo, hi])} | {s['n']} |"
+            f"| {task} | {_condition_cells(s, _fmt_g)} | {_fmt_g(s['paired_diff']['mean'])} "
+            f"| [{_fmt_g(lo)}, {_fmt_g(hi)}] | {_excludes_zero([lo, hi])} | {s['n']} |"
         )
     return "\n".join(lines)
 
@@ -129,7 +132,7 @@ def share_notes(
         reasons = {}
         for r, (area_with, area_without) in enumerate(areas[task]):
             reason = share_undefined_reason(
-                _num(area_with), _num(area_without), allow_zero=allow_zero
+                as_number(area_with), as_number(area_without), allow_zero=allow_zero
             )
             if reason is not None:
                 reasons.setdefault(reason, []).append(r)
@@ -155,13 +158,7 @@ def share_notes(
 def _areas_of(summary: dict, tasks: Sequence[str]) -> dict[str, list[tuple]]:
     """The per-replication (with, without) areas of an `integrated_summary`."""
     return {
-        task: list(
-            zip(
-                summary[task]["per_replication"]["with_rehearsal"],
-                summary[task]["per_replication"]["without_rehearsal"],
-                strict=True,
-            )
-        )
+        task: list(zip(*(summary[task]["per_replication"][c] for c in CONDITIONS), strict=True))
         for task in tasks
     }
 
@@ -253,38 +250,63 @@ def write_report(
 ) -> Path:
     """`report.md` in `out_dir`: the setup, the summary tables, then each (caption, relative
     path) figure."""
-    out = Path(out_dir)
     tasks = metrics["tasks"]
     summary = metrics["summary"]
-    replications = metrics["replications"]
     parts = [
+        *_header(config, metrics),
+        *_scorecard_section(metrics.get("scorecard")),
+        *[f"> {note}" for note in notes],
+        "",
+        *_loss_sections(summary, tasks),
+        *_decomposition_sections(summary, tasks),
+        *_reward_sections(summary, metrics["replications"], tasks),
+        *(supp1_section(metrics["supp1"]) if "supp1" in metrics else []),
+        *_figure_section(figures),
+    ]
+    path = Path(out_dir) / "report.md"
+    write_text_atomic(path, "\n".join(parts))
+    return path
+
+
+def _header(config: dict, metrics: dict) -> list[str]:
+    """The title and the run's setup: experiment, preset, seed, replications, tasks."""
+    return [
         "# wmjax run report",
         "",
         f"Experiment `{config['experiment']}`, preset `{config['preset']}`, seed {config['seed']}, "
-        f"{len(replications)} replications, tasks: {', '.join(tasks)}.",
+        f"{len(metrics['replications'])} replications, tasks: {', '.join(metrics['tasks'])}.",
         "",
     ]
-    if metrics.get("scorecard"):
-        parts += [
-            "## Reproduction scorecard",
-            "",
-            scorecard_table(metrics["scorecard"]),
-            "",
-            "Verdicts are computed from the numbers by `wmjax/analysis/scorecard.py` (rules in its "
-            "docstring); *inconclusive at this scale* names the scale that falls short of the "
-            "paper's.",
-            "",
-        ]
-    parts += [
-        *[f"> {note}" for note in notes],
+
+
+def _scorecard_section(rows: Sequence[dict] | None) -> list[str]:
+    """The reproduction scorecard, first, when the experiment's analysis made one."""
+    if not rows:
+        return []
+    return [
+        "## Reproduction scorecard",
         "",
-        "## Percent integrated test loss of M (lower share = less loss)",
+        scorecard_table(rows),
+        "",
+        "Verdicts are computed from the numbers by `wmjax/analysis/scorecard.py` (rules in its "
+        "docstring); *inconclusive at this scale* names the scale that falls short of the "
+        "paper's.",
         "",
     ]
+
+
+def _loss_share_notes(integrated: dict | None, tasks: Sequence[str]) -> list[str]:
+    """The notes on undefined percent shares of M's loss, from its integrated summary (none
+    without one)."""
+    return share_notes(_areas_of(integrated, tasks), tasks) if integrated else []
+
+
+def _loss_sections(summary: dict, tasks: Sequence[str]) -> list[str]:
+    """M's percent integrated test loss, then the integrated loss in its own units."""
     integrated = summary.get("integrated_loss")
+    parts = ["## Percent integrated test loss of M (lower share = less loss)", ""]
     parts += _with_notes(
-        summary_table(summary["percent_loss"], tasks),
-        share_notes(_areas_of(integrated, tasks), tasks) if integrated else [],
+        summary_table(summary["percent_loss"], tasks), _loss_share_notes(integrated, tasks)
     )
     if integrated:
         parts += [
@@ -293,45 +315,53 @@ def write_report(
             integrated_table(integrated, tasks),
             "",
         ]
-    parts += ["## Supplement-2 decompositions (paired difference, with - without, pp)", ""]
+    return parts
+
+
+def _decomposition_sections(summary: dict, tasks: Sequence[str]) -> list[str]:
+    """Supplement 2's windows: the paired percent-loss difference of each, then each window's
+    integrated loss in its own units."""
+    parts = ["## Supplement-2 decompositions (paired difference, with - without, pp)", ""]
     integrated_windows = summary.get("integrated_loss_decompositions", {})
     for name, window_summary in summary["decompositions"].items():
-        window_integrated = integrated_windows.get(name)
         parts += [f"### {name}", ""]
         parts += _with_notes(
             summary_table(window_summary, tasks),
-            share_notes(_areas_of(window_integrated, tasks), tasks) if window_integrated else [],
+            _loss_share_notes(integrated_windows.get(name), tasks),
         )
     if integrated_windows:
         parts += ["## Integrated test loss per decomposition window (the loss's own units)", ""]
         for name, window_integrated in integrated_windows.items():
             parts += [f"### {name}", "", integrated_table(window_integrated, tasks), ""]
-    if "percent_reward" in summary:
-        parts += [
-            "## Percent integrated median reward of C (higher share = more reward)",
-            "",
-            "Raw game score (median per window of episodes):",
-            "",
-        ]
-        for key, field, caption in (
-            ("percent_reward", "median_raw_score", None),
-            (
-                "percent_reward_clipped",
-                "median_clipped_return",
-                "Clipped return (what C optimises):",
-            ),
-        ):
-            if caption:
-                parts += [caption, ""]
-            parts += _with_notes(
-                summary_table(summary[key], tasks, "reward"),
-                share_notes(reward_areas(replications, tasks, field=field), tasks, allow_zero=True),
-            )
-    if "supp1" in metrics:
-        parts += supp1_section(metrics["supp1"])
-    parts += ["## Figures", ""]
+    return parts
+
+
+def _reward_sections(summary: dict, replications: list[dict], tasks: Sequence[str]) -> list[str]:
+    """C's percent integrated median reward, raw score then clipped return, when C trained."""
+    if "percent_reward" not in summary:
+        return []
+    parts = [
+        "## Percent integrated median reward of C (higher share = more reward)",
+        "",
+        "Raw game score (median per window of episodes):",
+        "",
+    ]
+    for key, field, caption in (
+        ("percent_reward", "median_raw_score", None),
+        ("percent_reward_clipped", "median_clipped_return", "Clipped return (what C optimises):"),
+    ):
+        if caption:
+            parts += [caption, ""]
+        parts += _with_notes(
+            summary_table(summary[key], tasks, "reward"),
+            share_notes(reward_areas(replications, tasks, field=field), tasks, allow_zero=True),
+        )
+    return parts
+
+
+def _figure_section(figures: Sequence[tuple[str, str]]) -> list[str]:
+    """Every figure with its caption, linked by its path relative to the run directory."""
+    parts = ["## Figures", ""]
     for caption, relative in figures:
         parts += [f"**{caption}**", "", f"![{caption}]({relative})", ""]
-    path = out / "report.md"
-    write_text_atomic(path, "\n".join(parts))
-    return path
+    return parts

@@ -1,4 +1,4 @@
-"""The reproduction scorecard (SPEC §9, issue 14): one row per claim of the paper, with the
+"""The reproduction scorecard (design §9): one row per claim of the paper, with the
 paper's figure or number, this run's number with its 95% CI, and a verdict computed from the
 numbers alone, never written by hand.
 

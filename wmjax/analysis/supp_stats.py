@@ -1,4 +1,4 @@
-"""Analyses of the supplementary experiments (SPEC §8): KNN task labels for pseudo-samples and
+"""Analyses of the supplementary experiments (design §8): KNN task labels for pseudo-samples and
 the labeller's held-out accuracy, their label proportions per iteration, the share-vs-forgetting
 Spearman correlation with its 95% CI, the "percent change from the task's own minimum" of the
 loss-after-each-task figure, and the 2-D UMAP of V's latent space. Pure functions over numpy arrays and plain dicts; nothing here trains
@@ -205,8 +205,32 @@ def loss_increase_table(
     """
     losses = _check_2d("task_losses_after_iteration", task_losses_after_iteration).astype(float)
     proportions = _check_2d("proportions", proportions).astype(float)
-    n_iterations, n_tasks = losses.shape
     order = [int(t) for t in trained_order]
+    classes = _check_increase_inputs(losses, proportions, order, label_of_task)
+    iteration, task = _learned_pairs(order, include_trained=False)
+    increase = losses[iteration, task] - losses[iteration - 1, task]
+    minimum = task_minimum_losses(losses, order)[task]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        percent = np.where(minimum != 0, 100.0 * increase / np.abs(minimum), np.nan)
+    return {
+        "iteration": iteration,
+        "task": task,
+        "share": proportions[iteration, np.asarray(classes, np.int64)[task]],
+        "loss_increase": increase,
+        "task_minimum": minimum,
+        "percent_increase": percent,
+    }
+
+
+def _check_increase_inputs(
+    losses: np.ndarray,
+    proportions: np.ndarray,
+    order: list[int],
+    label_of_task: Sequence[int] | None,
+) -> list[int]:
+    """The class of each task for `loss_increase_table`, after checking that the loss table,
+    proportions and trained order describe the same iterations and tasks (ValueError if not)."""
+    n_iterations, n_tasks = losses.shape
     if proportions.shape[0] != n_iterations:
         raise ValueError(
             f"proportions needs one row per iteration ({n_iterations}, row 0 unused), got "
@@ -221,27 +245,20 @@ def loss_increase_table(
         raise ValueError(
             f"label_of_task needs {n_tasks} classes in [0, {proportions.shape[1]}), got {classes}"
         )
+    return classes
 
+
+def _learned_pairs(order: list[int], *, include_trained: bool) -> tuple[np.ndarray, np.ndarray]:
+    """(iteration, task) index arrays of every task learned before each iteration k >= 1, in
+    iteration-then-first-training order; `include_trained=False` leaves out the task iteration
+    k trains (it learns from its own data there, not from pseudo-samples)."""
     iterations, tasks = [], []
-    for k in range(1, n_iterations):
+    for k in range(1, len(order)):
         for j in dict.fromkeys(order[:k]):
-            if j != order[k]:
+            if include_trained or j != order[k]:
                 iterations.append(k)
                 tasks.append(j)
-    iteration = np.asarray(iterations, np.int64)
-    task = np.asarray(tasks, np.int64)
-    increase = losses[iteration, task] - losses[iteration - 1, task]
-    minimum = task_minimum_losses(losses, order)[task]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        percent = np.where(minimum != 0, 100.0 * increase / np.abs(minimum), np.nan)
-    return {
-        "iteration": iteration,
-        "task": task,
-        "share": proportions[iteration, np.asarray(classes, np.int64)[task]],
-        "loss_increase": increase,
-        "task_minimum": minimum,
-        "percent_increase": percent,
-    }
+    return np.asarray(iterations, np.int64), np.asarray(tasks, np.int64)
 
 
 def task_minimum_losses(
@@ -269,13 +286,7 @@ def rise_after_training(
     if len(order) != losses.shape[0]:
         raise ValueError(f"trained_order needs {losses.shape[0]} entries, got {len(order)}")
     minimum = task_minimum_losses(losses, order)
-    iterations, tasks = [], []
-    for k in range(1, len(order)):
-        for j in dict.fromkeys(order[:k]):
-            iterations.append(k)
-            tasks.append(j)
-    iteration = np.asarray(iterations, np.int64)
-    task = np.asarray(tasks, np.int64)
+    iteration, task = _learned_pairs(order, include_trained=True)
     reference = minimum[task]
     with np.errstate(divide="ignore", invalid="ignore"):
         rise = np.where(
@@ -374,7 +385,7 @@ def umap_embed(
     """A 2-D UMAP of V latents with a fixed random_state (single-threaded, reproducible: the
     same latents and seed give the same embedding). latents: (N, L), N >= 3; n_neighbors is
     clipped to N - 1. Returns (reducer, (N, 2) float embedding); the reducer projects new
-    latents with `umap_project`. The first call in a process spends ~10 s compiling numba code."""
+    latents with `umap_project`."""
     latents = _check_2d("latents", latents).astype(np.float32)
     n = latents.shape[0]
     if n < 3:
@@ -390,7 +401,7 @@ def umap_embed(
     if n <= 10:  # too few points for a spectral initialisation
         kwargs["init"] = "random"
     if "compatibility_layout" in umap.UMAP().get_params():
-        kwargs["compatibility_layout"] = True  # umap-learn >= 0.6: keep the 0.5 pipeline
+        kwargs["compatibility_layout"] = True  # one layout pipeline whatever umap-learn's version
     reducer = umap.UMAP(**kwargs)
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message=".*n_jobs.*")

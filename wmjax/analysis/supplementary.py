@@ -1,4 +1,4 @@
-"""The supplementary experiments' analysis and figures (SPEC §8), after the continual M loop.
+"""The supplementary experiments' analysis and figures (design §8), after the continual M loop.
 
 Both supplements run the main experiment's stages with their own config (`experiments/supp1.py`,
 `experiments/supp2.py`: V on 13 games, M only, early stopping within exposures). What differs
@@ -28,23 +28,21 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
 from wmjax.analysis import plots, plots_supp
 from wmjax.analysis import supp_stats as analysis
+from wmjax.analysis.claims import PAPER_SPEARMAN
+from wmjax.analysis.report import Figures
 from wmjax.config import ExperimentConfig
 from wmjax.continual import LoopPrograms, param_template, pseudo_samples
-from wmjax.continual.schedule import Exposure, exposure_spans, schedules_for
+from wmjax.continual.schedule import CONDITIONS, Exposure, exposure_spans, schedules_for
 from wmjax.data.latents import Latents, load_latents
 from wmjax.infra.checkpoint import restore_checkpoint
+from wmjax.infra.progress import Log
 from wmjax.infra.rng import Domain, Supp1Stream, named_entropy, named_rng
-
-PAPER_SPEARMAN = {"r": -0.58, "p": 0.02}
-"""Supplement 1's loss-increase correlation as the paper reports it."""
-
-Figures = list[tuple[str, str]]
 
 KNN_HOLDOUT_FRACTION = 0.25
 """Share of the sampled test latents held out to score the KNN labeller (`Supp1Stream.KNN_HOLDOUT`)."""
@@ -76,19 +74,64 @@ def _pseudo_z(pool: Any, n: int, rng: np.random.Generator) -> np.ndarray:
     return z[np.sort(rng.choice(len(z), min(n, len(z)), replace=False))]
 
 
+class _Labeller(NamedTuple):
+    """Supplement 1's KNN labeller of the game in V's latent space."""
+
+    x: np.ndarray
+    """The sampled test latents it is fitted on, (N, L)."""
+    y: np.ndarray
+    """Their games' indices, (N,)."""
+    classifier: Any
+    accuracy: dict
+    """`supp_stats.knn_holdout_accuracy` on the same sample."""
+
+
+class _LossIncrease(NamedTuple):
+    """Supplement 1's losses after each iteration and what is computed from them."""
+
+    after: dict[str, np.ndarray]
+    """Per condition, (I, K): each task's test loss at the end of each iteration."""
+    order: list[int]
+    """The task index trained at each iteration."""
+    table: dict
+    """`supp_stats.loss_increase_table` with rehearsal."""
+    spearman: dict
+    """Share against the increase normalised by the task's minimum (the paper's)."""
+    spearman_raw: dict
+    """Share against the raw increase."""
+    rise: dict
+    """Per condition, `supp_stats.rise_after_training`."""
+
+
 def supp1_analysis(
     config: ExperimentConfig,
     out: Path,
     programs: LoopPrograms,
     metrics: dict,
-    log: Callable[[str], None] = print,
+    log: Log = print,
 ) -> tuple[dict, Figures]:
     """Supplement 1's labelling, loss-increase analysis and figures; returns the `supp1` entry
     of metrics.json and the (caption, relative path) figures."""
     tasks = list(config.tasks)
-    settings = config.analysis
     schedule = schedules_for(config)[0]
-    replication = metrics["replications"][0]
+    labeller = _fit_labeller(config, out, tasks, log)
+    pseudo, labels = _label_pseudo_samples(
+        config, out, programs, len(schedule), labeller.classifier
+    )
+    proportions = analysis.proportion_table(labels, len(tasks))
+    losses = _loss_increase(metrics["replications"][0], schedule, tasks, proportions, log)
+    made: Figures = []
+    add = plots.run_figure_recorder(out, config.figures.format, made)
+    _label_figures(add, config, schedule, labeller, pseudo, labels, proportions)
+    _loss_figures(add, tasks, losses)
+    return _supp1_entry(config, schedule, labeller, pseudo, proportions, losses), made
+
+
+def _fit_labeller(config: ExperimentConfig, out: Path, tasks: list[str], log: Log) -> _Labeller:
+    """A KNN classifier of the game, fitted on a fixed sample of V's test latents of every
+    game, and its accuracy on held-out latents of that sample (logged): how far its labels of
+    the pseudo-samples can be trusted."""
+    settings = config.analysis
     test = {t: load_latents(out / "latents", t, "test") for t in tasks}
     x_test, y_test = _sample_test_latents(
         test,
@@ -108,30 +151,49 @@ def supp1_analysis(
         f"[supp1] KNN labeller: held-out accuracy {accuracy['accuracy']:.3f} on "
         f"{accuracy['n_scored']} test latents (chance {accuracy['chance']:.3f})"
     )
+    return _Labeller(x_test, y_test, classifier, accuracy)
 
+
+def _label_pseudo_samples(
+    config: ExperimentConfig, out: Path, programs: LoopPrograms, n_iterations: int, classifier
+) -> tuple[list[np.ndarray], list[np.ndarray | None]]:
+    """Each iteration's pseudo-samples after the first, drawn from the pool the with-rehearsal
+    member rehearsed on (regenerated from M*'s saved parameters), and their KNN labels;
+    iteration 0 has no rehearsal, so its labels are None."""
     template = param_template(programs)
     rng = named_rng(config.seed, Domain.SUPP1, Supp1Stream.PSEUDO_SAMPLES)
     labels: list[np.ndarray | None] = [None]
     pseudo: list[np.ndarray] = []
-    for exposure in range(1, len(schedule)):
+    for exposure in range(1, n_iterations):
         restored = restore_checkpoint(
-            out / "exposure_params" / "with_rehearsal", template, step=exposure - 1
+            out / "exposure_params" / CONDITIONS[0], template, step=exposure - 1
         )
         if restored is None:
             raise RuntimeError(f"M*'s parameters of iteration {exposure} are missing in {out}")
         pool = pseudo_samples(programs, restored[1], 0, exposure)
-        z = _pseudo_z(pool, settings.pseudo_samples, rng)
+        z = _pseudo_z(pool, config.analysis.pseudo_samples, rng)
         pseudo.append(z)
         labels.append(analysis.knn_label(classifier, z))
-    proportions = analysis.proportion_table(labels, len(tasks))
+    return pseudo, labels
 
+
+def _loss_increase(
+    replication: dict,
+    schedule: list[Exposure],
+    tasks: list[str],
+    proportions: np.ndarray,
+    log: Log,
+) -> _LossIncrease:
+    """Each task's loss at the end of each iteration, a task's share of the pseudo-samples
+    against its loss increase in that iteration (Spearman r, normalised and raw, logged) and
+    each task's rise above its loss after its own training."""
     ends = [stop - 1 for _, _, stop in exposure_spans(schedule)]
     after = {
         c: analysis.losses_after_each_task(np.asarray(replication["test_loss"][c], float), ends)
-        for c in ("with_rehearsal", "without_rehearsal")
+        for c in CONDITIONS
     }
     order = [tasks.index(e.task) for e in schedule]
-    table = analysis.loss_increase_table(after["with_rehearsal"], proportions, order)
+    table = analysis.loss_increase_table(after[CONDITIONS[0]], proportions, order)
     correlation = analysis.spearman_with_ci(
         table["share"], table["percent_increase"], PAPER_SPEARMAN["r"]
     )
@@ -143,23 +205,32 @@ def supp1_analysis(
         log(
             f"[supp1] Spearman r(share of pseudo-samples, {name} loss increase) = "
             f"{result['r']:.2f} [{lo:.2f}, {hi:.2f}], p = {result['p']:.3f}, n = {result['n']} "
-            f"(paper: r = -0.58, p = 0.02)"
+            f"(paper: r = {PAPER_SPEARMAN['r']}, p = {PAPER_SPEARMAN['p']})"
         )
     rise = {c: analysis.rise_after_training(a, order) for c, a in after.items()}
+    return _LossIncrease(after, order, table, correlation, correlation_raw, rise)
 
+
+def _label_figures(
+    add: Callable,
+    config: ExperimentConfig,
+    schedule: list[Exposure],
+    labeller: _Labeller,
+    pseudo: list[np.ndarray],
+    labels: list[np.ndarray | None],
+    proportions: np.ndarray,
+) -> None:
+    """Where the pseudo-samples fall: the heatmap of their label proportions per iteration and
+    the UMAP of V's test latents with each iteration's pseudo-samples projected into it."""
+    tasks = list(config.tasks)
+    settings = config.analysis
     reducer, embedding = analysis.umap_embed(
-        x_test,
+        labeller.x,
         seed=config.seed,
         n_neighbors=settings.umap_neighbors,
         min_dist=settings.umap_min_dist,
     )
-    shown = [z[: settings.umap_points] for z in pseudo]
-    projected = [analysis.umap_project(reducer, z) for z in shown]
-
-    iterations = [f"iter {k + 1}: {schedule[k].task}" for k in range(1, len(schedule))]
-    made: Figures = []
-    add = plots.run_figure_recorder(out, config.figures.format, made)
-
+    projected = [analysis.umap_project(reducer, z[: settings.umap_points]) for z in pseudo]
     add(
         "Supplement 1: KNN labels of the pseudo-samples per iteration (share of each game; cells below 0.004 white)",
         "supp1_label_heatmap",
@@ -175,19 +246,23 @@ def supp1_analysis(
         "supp1_umap",
         plots_supp.umap_figure(
             embedding,
-            y_test,
+            labeller.y,
             tasks,
             projected,
             pseudo_labels=[lab[: settings.umap_points] for lab in labels[1:]],
-            titles=iterations,
+            titles=[f"iter {k + 1}: {schedule[k].task}" for k in range(1, len(schedule))],
         ),
     )
+
+
+def _loss_figures(add: Callable, tasks: list[str], losses: _LossIncrease) -> None:
+    """The share-vs-loss-increase scatter and the loss after each task in both conditions."""
     add(
         "Supplement 1: a task's share of an iteration's pseudo-samples against its test-loss increase in that iteration, in % of the task's minimum (its loss after its own training)",
         "supp1_loss_increase",
         plots_supp.loss_increase_scatter(
-            table,
-            correlation,
+            losses.table,
+            losses.spearman,
             tasks,
             key="percent_increase",
         ),
@@ -196,35 +271,46 @@ def supp1_analysis(
         "Supplement 1: test loss after each task, % change from the task's own minimum (solid: with rehearsal, dashed: without)",
         "supp1_loss_after_each_task",
         plots_supp.loss_after_each_task(
-            after["with_rehearsal"],
-            after["without_rehearsal"],
+            *(losses.after[c] for c in CONDITIONS),
             tasks,
-            order,
+            losses.order,
         ),
     )
-    entry = {
-        "games": tasks,
+
+
+def _supp1_entry(
+    config: ExperimentConfig,
+    schedule: list[Exposure],
+    labeller: _Labeller,
+    pseudo: list[np.ndarray],
+    proportions: np.ndarray,
+    losses: _LossIncrease,
+) -> dict:
+    """The `supp1` entry of metrics.json: label proportions, the loss-increase table and its
+    correlations, the losses after each iteration, and how the labeller was fitted and scored."""
+    rise = losses.rise
+    return {
+        "games": list(config.tasks),
         "iterations": [e.task for e in schedule],
         "label_proportions": proportions[1:].tolist(),
-        "loss_increase": {k: np.asarray(v).tolist() for k, v in table.items()},
-        "spearman": correlation,
-        "spearman_raw": correlation_raw,
+        "loss_increase": {k: np.asarray(v).tolist() for k, v in losses.table.items()},
+        "spearman": losses.spearman,
+        "spearman_raw": losses.spearman_raw,
         "spearman_ci_method": "Fisher z with Fieller's variance 1.06 / (n - 3)",
         "paper_spearman": PAPER_SPEARMAN,
-        "loss_after_each_iteration": {c: a.tolist() for c, a in after.items()},
+        "loss_after_each_iteration": {c: a.tolist() for c, a in losses.after.items()},
         "rise_after_training": {
-            "iteration": rise["with_rehearsal"]["iteration"].tolist(),
-            "task": rise["with_rehearsal"]["task"].tolist(),
+            "iteration": rise[CONDITIONS[0]]["iteration"].tolist(),
+            "task": rise[CONDITIONS[0]]["task"].tolist(),
             **{c: r["percent_rise"].tolist() for c, r in rise.items()},
         },
         "knn": {
-            "train_points": len(y_test),
-            "pseudo_samples_per_iteration": settings.pseudo_samples,
+            "train_points": len(labeller.y),
+            "pseudo_samples_per_iteration": config.analysis.pseudo_samples,
             "pseudo_samples_labelled": [len(z) for z in pseudo],
-            "heldout": {**accuracy, "holdout_fraction": KNN_HOLDOUT_FRACTION},
+            "heldout": {**labeller.accuracy, "holdout_fraction": KNN_HOLDOUT_FRACTION},
         },
     }
-    return entry, made
 
 
 def supp_figures(config: ExperimentConfig, out: Path, metrics: dict) -> Figures:
@@ -240,8 +326,7 @@ def supp_figures(config: ExperimentConfig, out: Path, metrics: dict) -> Figures:
             f"Test loss of M per game, replication {r} (solid: with rehearsal, dashed: without; shaded: the game trains)",
             f"task_panels_rep{r}",
             plots_supp.task_panels(
-                np.asarray(replication["test_loss"]["with_rehearsal"], float),
-                np.asarray(replication["test_loss"]["without_rehearsal"], float),
+                *(np.asarray(replication["test_loss"][c], float) for c in CONDITIONS),
                 tasks,
                 exposure_spans(schedule),
             ),

@@ -1,6 +1,6 @@
 """One config system for wmjax: frozen dataclasses with validation, and the three presets.
 
-Every number of SPEC.md is a field default of the `paper` preset; every SPEC [decision] is a field.
+Every number of docs/design.md is a field default of the `paper` preset; every choice it marks is a field.
 Derived sizes are properties, never mutations. `wmjax.config.presets.preset(name)` returns a complete
 `ExperimentConfig` of the main experiment (smoke | cpu | paper); an experiment definition
 (`experiments/*.py`) starts from it and changes what makes it that experiment; the CLI

@@ -1,4 +1,4 @@
-"""The config's error type, its field checks, and the games it accepts (SPEC §1's sets and any
+"""The config's error type, its field checks, and the games it accepts (design §1's sets and any
 game ale-py ships)."""
 
 from __future__ import annotations
@@ -6,7 +6,7 @@ from __future__ import annotations
 import difflib
 import string
 
-# SPEC §1: the main tasks, Supplement 1's six, and the 13 games the supplements' V sees (the
+# design §1: the main tasks, Supplement 1's six, and the 13 games the supplements' V sees (the
 # paper's sets; any game of `atari_games()` may be a task).
 MAIN_GAMES: tuple[str, ...] = ("riverraid", "tutankham", "crazy_climber")
 SUPP1_GAMES: tuple[str, ...] = MAIN_GAMES + ("road_runner", "up_n_down", "jamesbond")

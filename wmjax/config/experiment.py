@@ -62,8 +62,9 @@ class ExperimentConfig:
     """Devices per process that a group's members are sharded over (0: every local device;
     on a CPU the entry point exposes one XLA host device per core)."""
     grouping: Literal["condition", "replication"] = "condition"
-    """What fills a group: replications of one condition (`condition`, the faster here), or
-    both conditions of a replication side by side (`replication`)."""
+    """What fills a group: replications of one condition (`condition`: members of one
+    condition do the same work, so none waits), or both conditions of a replication side by
+    side (`replication`)."""
     distributed: DistributedConfig = field(default_factory=DistributedConfig)
     precision: PrecisionConfig = field(default_factory=PrecisionConfig)
     env: EnvConfig = field(default_factory=EnvConfig)

@@ -12,12 +12,12 @@ from wmjax.config.checks import _check, _check_positive_ints
 
 @dataclass(frozen=True)
 class EnvConfig:
-    """Atari through gymnasium + ale-py (SPEC §1)."""
+    """Atari through gymnasium + ale-py (design §1)."""
 
     frameskip: int = 4
     """Emulator frames per agent step."""
     repeat_action_probability: float = 0.0
-    """Sticky-action probability; 0 makes the games non-stochastic (SPEC §1)."""
+    """Sticky-action probability; 0 makes the games non-stochastic (design §1)."""
     obs_size: int = 64
     """Side of the square RGB observation, stored as uint8."""
     n_actions: int = 6
@@ -32,12 +32,12 @@ class EnvConfig:
             self.repeat_action_probability,
         )
         _check(self.obs_size == 64, "env.obs_size", "64 (the VAE's input size)", self.obs_size)
-        _check(self.n_actions == 6, "env.n_actions", "6 (SPEC §1)", self.n_actions)
+        _check(self.n_actions == 6, "env.n_actions", "6 (design §1)", self.n_actions)
 
 
 @dataclass(frozen=True)
 class DataConfig:
-    """The random-policy rollout dataset (SPEC §1)."""
+    """The random-policy rollout dataset (design §1)."""
 
     rollouts_per_game: int = 1000
     """Rollouts collected per game (N)."""
@@ -100,14 +100,14 @@ class DataConfig:
 
 @dataclass(frozen=True)
 class VAEConfig:
-    """V: the convolutional VAE and its training (SPEC §2)."""
+    """V: the convolutional VAE and its training (design §2)."""
 
     latent_dim: int = 32
     """L: size of the latent z."""
     batch_size: int = 32
     """Frames per V training batch."""
     learning_rate: float = 1e-4
-    """Adam learning rate [decision]."""
+    """Adam learning rate (choice)."""
     epoch_samples: int = 100_000
     """Samples per V epoch."""
     patience: int = 30
@@ -117,7 +117,7 @@ class VAEConfig:
     max_epochs: int = 1000
     """Hard cap on V epochs."""
     kl_tolerance: bool = True
-    """Ha's KL tolerance: floor the KL at kl_tolerance_per_dim * latent_dim [decision]."""
+    """Ha's KL tolerance: floor the KL at kl_tolerance_per_dim * latent_dim (choice)."""
     kl_tolerance_per_dim: float = 0.5
     """KL floor per latent dim when kl_tolerance is on."""
     formulation: Literal["fast", "plain"] = "fast"
@@ -156,28 +156,28 @@ class VAEConfig:
 
 @dataclass(frozen=True)
 class MDNConfig:
-    """M: the LSTM mixture-density network and its training (SPEC §3)."""
+    """M: the LSTM mixture-density network and its training (design §3)."""
 
     hidden_size: int = 256
-    """H: LSTM units [decision]."""
+    """H: LSTM units (choice)."""
     n_mixtures: int = 5
-    """G: Gaussian mixtures per latent dim [decision]."""
+    """G: Gaussian mixtures per latent dim (choice)."""
     seq_len: int = 32
     """Steps per training segment (h = 0 at its start); a batch holds
     `rehearsal.real_per_batch` real segments (and `rehearsal.sim_per_batch` simulated ones)."""
     batches_per_epoch: int = 100
     """M training batches per epoch."""
     learning_rate: float = 1e-3
-    """Adam learning rate [decision]."""
+    """Adam learning rate (choice)."""
     grad_clip: float = 1.0
-    """Global-norm gradient clip [decision]."""
+    """Global-norm gradient clip (choice)."""
     eval_segments: int = 1024
-    """Fixed test segments per task scored after every epoch (up to this many) [decision]."""
+    """Fixed test segments per task scored after every epoch (up to this many) (choice)."""
     eval_seed: int = 1234
-    """Seed of the fixed test segments and of their one fixed z draw [decision]."""
+    """Seed of the fixed test segments and of their one fixed z draw (choice)."""
     divergence_loss: float = 1e6
     """M has diverged when a train or test loss exceeds this in absolute value (or is not
-    finite) [decision]: a loss per output unit near 1 at init never legitimately gets there."""
+    finite) (choice): a loss per output unit near 1 at init never legitimately gets there."""
 
     def __post_init__(self) -> None:
         _check_positive_ints(self, "mdn", ("hidden_size", "n_mixtures"))
@@ -196,30 +196,30 @@ ACTING = ("host", "xla")
 
 @dataclass(frozen=True)
 class A2CConfig:
-    """C: the A2C controller on [z, h] and its distillation from C* (SPEC §4)."""
+    """C: the A2C controller on [z, h] and its distillation from C* (design §4)."""
 
     enabled: bool = True
     """Train C after M in every exposure; off gives the M-only experiment."""
     hidden_size: int = 512
     """Units of C's one hidden layer."""
     n_envs: int = 16
-    """Parallel environments [decision]."""
+    """Parallel environments (choice)."""
     n_steps: int = 5
-    """Steps per A2C rollout [decision]."""
+    """Steps per A2C rollout (choice)."""
     gamma: float = 0.99
-    """Discount [decision]."""
+    """Discount (choice)."""
     entropy_weight: float = 0.01
-    """Entropy bonus weight [decision]."""
+    """Entropy bonus weight (choice)."""
     value_weight: float = 0.5
-    """Value-loss weight [decision]."""
+    """Value-loss weight (choice)."""
     learning_rate: float = 1e-4
-    """RMSprop learning rate [decision]."""
+    """RMSprop learning rate (choice)."""
     rms_decay: float = 0.99
-    """RMSprop alpha [decision]."""
+    """RMSprop alpha (choice)."""
     rms_eps: float = 1e-5
-    """RMSprop epsilon [decision]."""
+    """RMSprop epsilon (choice)."""
     grad_clip: float = 5.0
-    """Global-norm gradient clip [decision]."""
+    """Global-norm gradient clip (choice)."""
     frames_per_exposure: int = 1_000_000
     """Real frames (agent steps) of the current task per exposure."""
     distill_every: int = 30_000
@@ -231,19 +231,19 @@ class A2CConfig:
     reward_window: int = 30_000
     """Frames per window of the median-episode-reward metric."""
     max_episode_steps: int = 27_000
-    """Episode cap of C's envs in agent steps [decision]: ALE v5's 108,000 emulator frames at
-    frameskip 4 (SPEC's Tmax = 1000 is for the stored data rollouts). A capped episode counts
+    """Episode cap of C's envs in agent steps (choice): ALE v5's 108,000 emulator frames at
+    frameskip 4 (design §1's Tmax = 1000 is for the stored data rollouts). A capped episode counts
     as ended (its score enters the reward metric; no bootstrap past it)."""
     distill_batch_rollouts: int = 16
-    """Simulated rollouts per distillation minibatch [decision] (16 x 32 steps = 512 frames)."""
+    """Simulated rollouts per distillation minibatch (choice) (16 x 32 steps = 512 frames)."""
     head_init_scale: float = 1e-3
-    """Scale of C's actor and critic kernels at init [decision] (DeepRL's layer_init(..., 1e-3))."""
+    """Scale of C's actor and critic kernels at init (choice) (DeepRL's layer_init(..., 1e-3))."""
     env_groups: int = 1
-    """Groups the n_envs envs are stepped in [decision]: with 2, one group's emulators step in
+    """Groups the n_envs envs are stepped in (choice): with 2, one group's emulators step in
     their threads while C acts on the other (double-buffered acting). 1: all envs in lockstep.
     The A2C update is the same either way (`wmjax.controller.loop`). Host acting only."""
     acting: str = "host"
-    """Where C's envs are stepped [decision]: "host" (from Python, one jitted act per step) or
+    """Where C's envs are stepped (choice): "host" (from Python, one jitted act per step) or
     "xla" (a whole rollout and its update in one jitted program, the env step an XLA call into
     ale-py's C++ vector env)."""
 
@@ -287,22 +287,22 @@ class A2CConfig:
 
 @dataclass(frozen=True)
 class RehearsalConfig:
-    """Pseudo-rehearsal from the frozen M*/C* (SPEC §5)."""
+    """Pseudo-rehearsal from the frozen M*/C* (design §5)."""
 
     n_rollouts: int = 1000
     """Simulated rollouts generated at the start of each exposure."""
     length: int = 32
-    """Steps per simulated rollout [decision]."""
+    """Steps per simulated rollout (choice)."""
     temperature: float = 1.0
-    """Sampling temperature of M*'s mixture [decision]."""
+    """Sampling temperature of M*'s mixture (choice)."""
     real_per_batch: int = 16
-    """Real segments per rehearsal batch [decision]."""
+    """Real segments per rehearsal batch (choice)."""
     sim_per_batch: int = 16
-    """Simulated rollouts per rehearsal batch [decision]."""
+    """Simulated rollouts per rehearsal batch (choice)."""
     generation: Literal["stored", "on_demand"] = "stored"
     """`stored`: n_rollouts generated once per exposure and kept; `on_demand`: afresh every epoch."""
     data_mode: Literal["random", "agent"] = "random"
-    """Real M data: the stored random rollouts, or new ones collected by M*/C* acting [decision]."""
+    """Real M data: the stored random rollouts, or new ones collected by M*/C* acting (choice)."""
     agent_rollouts: int = 900
     """With data_mode 'agent': rollouts M*/C* collect for each exposure after the first (the
     stored training rollouts per game at paper scale)."""
@@ -329,7 +329,7 @@ class RehearsalConfig:
 
 @dataclass(frozen=True)
 class ScheduleConfig:
-    """The task-exposure schedule (SPEC §6)."""
+    """The task-exposure schedule (design §6)."""
 
     epochs_per_task: int = 30
     """M epochs per task over all its exposures."""
@@ -338,10 +338,10 @@ class ScheduleConfig:
     min_epochs: int = 3
     """Shortest exposure, in epochs."""
     order: Literal["shuffled", "given"] = "shuffled"
-    """`shuffled`: exposures in a random order per replication (first fixed, SPEC §6); `given`:
+    """`shuffled`: exposures in a random order per replication (first fixed, design §6); `given`:
     the tasks in config order, that sequence repeated once per exposure (Supplement 1)."""
     early_stopping: int = 0
-    """Patience of early stopping within an exposure (SPEC §8): the exposure ends once the
+    """Patience of early stopping within an exposure (design §8): the exposure ends once the
     current task's test loss has not decreased for this many epochs in a row; 0 = off. The
     exposure's remaining epochs then train nothing and record the stopped model's test loss,
     so every curve keeps one value per scheduled epoch."""
@@ -372,18 +372,18 @@ class ScheduleConfig:
 
 @dataclass(frozen=True)
 class AnalysisConfig:
-    """Supplement 1's labelling of pseudo-samples (SPEC §8)."""
+    """Supplement 1's labelling of pseudo-samples (design §8)."""
 
     samples_per_task: int = 10_000
     """V latents (μ) of test frames per task that the KNN classifier and the UMAP are fitted on."""
     pseudo_samples: int = 10_000
     """Simulated z's labelled per iteration (drawn from the iteration's rehearsal rollouts)."""
     knn_neighbors: int = 5
-    """k of the KNN classifier [decision]."""
+    """k of the KNN classifier (choice)."""
     umap_neighbors: int = 15
-    """UMAP n_neighbors [decision] (umap-learn's default)."""
+    """UMAP n_neighbors (choice) (umap-learn's default)."""
     umap_min_dist: float = 0.1
-    """UMAP min_dist [decision] (umap-learn's default)."""
+    """UMAP min_dist (choice) (umap-learn's default)."""
     umap_points: int = 2_000
     """Pseudo-samples per iteration drawn in the UMAP figure (all of them are labelled)."""
 
@@ -421,12 +421,14 @@ class PrecisionConfig:
     """The dtype V, M and C compute their matmuls and convolutions in (`wmjax.models.precision`)."""
 
     compute_dtype: str = "float32"
-    """float32 | bfloat16: the inputs of every matmul and convolution of V, M, C and the
+    """auto | float32 | bfloat16: the inputs of every matmul and convolution of V, M, C and the
     rehearsal generator; they accumulate in float32, and parameters, optimizer states, losses
-    and the MDN's log-density stay float32."""
+    and the MDN's log-density stay float32. `auto` is bfloat16 where the device computes it
+    natively (a GPU; a CPU with AMX-BF16 or AVX512-BF16), float32 elsewhere
+    (`wmjax.infra.hardware`); a run records the dtype it resolved to and resumes with it."""
 
     def __post_init__(self) -> None:
-        allowed = ("float32", "bfloat16")
+        allowed = ("auto", "float32", "bfloat16")
         _check(
             self.compute_dtype in allowed,
             "precision.compute_dtype",

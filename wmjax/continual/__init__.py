@@ -1,4 +1,4 @@
-"""The continual-learning loop (SPEC §5, §6), by level:
+"""The continual-learning loop (design §5, §6), by level:
 
 - `plan`: what each member does in an epoch, from the schedules alone (no JAX);
 - `core`: the member-stacked group state and the compiled programs over the member axis,

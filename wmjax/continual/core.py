@@ -1,5 +1,6 @@
 """The pure core of the continual loop: a member-stacked group state and the compiled programs
-that advance it, built once per run by `build_loop_programs` (no process-wide caches).
+that advance it, each made by its `make_*` factory and all built once per run by
+`build_loop_programs` (no process-wide caches).
 
 A group's state (`GroupState`) holds, with a leading member axis on every leaf, M's train state,
 M* (the snapshot frozen at the last exposure boundary), C's state and C* when the controller is
@@ -32,7 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from wmjax.config import ExperimentConfig
+from wmjax.config import ExperimentConfig, MDNConfig, RehearsalConfig
 from wmjax.continual.plan import MemberPlan
 from wmjax.continual.schedule import Member
 from wmjax.controller import ControllerTrainer, make_controller_trainer
@@ -197,40 +198,85 @@ def build_loop_programs(
     loop once; `vae` (V's programs, built here by default) gives C and the agent data V. Each
     compiled entry point counts its traces in `trace_counts` (the tests' check that nothing
     retraces across exposures, epochs or a resume)."""
-    mdn, rehearsal = config.mdn, config.rehearsal
-    model = MDNRNN(
+    model = _make_mdn_model(config)
+    optimizer = make_mdn_optimizer(config.mdn.learning_rate, config.mdn.grad_clip)
+    vae = make_vae_programs(config.vae, config.precision.compute_dtype) if vae is None else vae
+    controller = _make_controller(config, vae, model)
+    controller_model = None if controller is None else controller.controller_model
+    trace_counts: Counter = Counter()
+    score_fn = _make_score_fn(model, config.mdn)
+    return LoopPrograms(
+        config=config,
+        model=model,
+        optimizer=optimizer,
+        controller=controller,
+        vae_encoder=vae.encoder if config.rehearsal.data_mode == "agent" else None,
+        vae_model=vae.model,
+        generate=make_generator(model, controller_model),
+        begin_epoch=make_begin_epoch(trace_counts),
+        make_pools=make_pools_program(model, controller_model, config.rehearsal, trace_counts),
+        train_and_score={
+            with_sim: make_train_and_score(
+                model, optimizer, config.rehearsal, score_fn, trace_counts, with_sim=with_sim
+            )
+            for with_sim in (True, False)
+        },
+        score=make_score(score_fn, trace_counts),
+        finite_per_member=make_finite_per_member(trace_counts),
+        trace_counts=trace_counts,
+    )
+
+
+def _make_mdn_model(config: ExperimentConfig) -> MDNRNN:
+    """M of `config` (its latent size, `mdn` architecture and compute dtype)."""
+    return MDNRNN(
         latent_dim=config.vae.latent_dim,
-        hidden_size=mdn.hidden_size,
-        n_mixtures=mdn.n_mixtures,
+        hidden_size=config.mdn.hidden_size,
+        n_mixtures=config.mdn.n_mixtures,
         compute_dtype=config.precision.compute_dtype,
     )
-    optimizer = make_mdn_optimizer(mdn.learning_rate, mdn.grad_clip)
-    vae = make_vae_programs(config.vae, config.precision.compute_dtype) if vae is None else vae
-    controller = (
-        make_controller_trainer(
-            config.a2c,
-            vae.model,
-            model,
-            env_config=config.env,
-            compute_dtype=config.precision.compute_dtype,
-        )
-        if config.a2c.enabled
-        else None
+
+
+def _make_controller(
+    config: ExperimentConfig, vae: VAEPrograms, model: MDNRNN
+) -> ControllerTrainer | None:
+    """C's trainer on V and M, or None when `a2c.enabled` is off."""
+    if not config.a2c.enabled:
+        return None
+    return make_controller_trainer(
+        config.a2c,
+        vae.model,
+        model,
+        env_config=config.env,
+        compute_dtype=config.precision.compute_dtype,
     )
-    controller_model = None if controller is None else controller.controller_model
 
-    trace_counts: Counter = Counter()
 
-    def traced(name: str, fn: Callable) -> Callable:
-        """`fn`, jitted, counting in `trace_counts[name]` each time JAX traces it."""
+def _traced(trace_counts: Counter, name: str, fn: Callable) -> Callable:
+    """`fn`, jitted, counting in `trace_counts[name]` each time JAX traces it."""
 
-        @functools.wraps(fn)
-        def counted(*args):
-            trace_counts[name] += 1
-            return fn(*args)
+    @functools.wraps(fn)
+    def counted(*args):
+        trace_counts[name] += 1
+        return fn(*args)
 
-        return jax.jit(counted)
+    return jax.jit(counted)
 
+
+def make_begin_epoch(
+    trace_counts: Counter,
+) -> Callable[[GroupState, jax.Array, jax.Array], GroupState]:
+    """Jitted `begin_epoch(state, freezes, new_exposure)` (traces counted as "begin_epoch")."""
+    return _traced(trace_counts, "begin_epoch", begin_epoch)
+
+
+def make_pools_program(
+    model: MDNRNN, controller_model: Any, rehearsal: RehearsalConfig, trace_counts: Counter
+) -> Callable[..., Rollouts]:
+    """Jitted `make_pools(mdn_params, controller_params, keys, regenerates, pools) -> Rollouts`:
+    per member (`jax.vmap`), a fresh pool of `rehearsal.n_rollouts` × `rehearsal.length` slim
+    rollouts from its M* (and C*) where `regenerates`, else its old pool (traces counted as
+    "make_pools")."""
     generate_fn = make_generate_fn(model, controller_model)
 
     def make_pools(
@@ -249,47 +295,56 @@ def build_loop_programs(
         fresh = jax.vmap(one)(mdn_params, controller_params, keys)
         return select_members(regenerates, fresh, pools)
 
+    return _traced(trace_counts, "make_pools", make_pools)
+
+
+def _make_score_fn(model: MDNRNN, mdn: MDNConfig) -> Callable[[Any, MDNBatch], dict]:
+    """The pure `score(params, segments)`: every member's (`jax.vmap` over params) test loss
+    on every task's segments (`jax.vmap` over the tasks' leading axis)."""
     evaluate = make_mdn_evaluator(model, chunk_size=min(128, mdn.eval_segments))
 
     def score(params: Any, segments: MDNBatch) -> dict:
         per_member = lambda p: jax.vmap(lambda seg: evaluate(p, seg))(segments)  # noqa: E731
         return jax.vmap(per_member)(params)
 
-    epochs = {
-        with_sim: _make_member_epoch(
-            model, optimizer, rehearsal.real_per_batch, rehearsal.sim_per_batch, with_sim
-        )
-        for with_sim in (True, False)
-    }
+    return score
 
-    def make_train_and_score(member_epoch: Callable) -> Callable:
-        def train_and_score(train, real, pools, use_sim, keys, active, segments):
-            in_axes = (0, 0, None if pools is None else 0, 0, 0)
-            epoch = jax.vmap(member_epoch, in_axes=in_axes)
-            new_train, losses = epoch(train, real, pools, use_sim, keys)
-            new_train = select_members(active, new_train, train)
-            return new_train, losses, score(new_train.params, segments)
 
-        return train_and_score
+def make_score(score_fn: Callable, trace_counts: Counter) -> Callable[[Any, MDNBatch], dict]:
+    """Jitted `score_fn` (`_make_score_fn`; traces counted as "score")."""
+    return _traced(trace_counts, "score", score_fn)
 
-    return LoopPrograms(
-        config=config,
-        model=model,
-        optimizer=optimizer,
-        controller=controller,
-        vae_encoder=vae.encoder if config.rehearsal.data_mode == "agent" else None,
-        vae_model=vae.model,
-        generate=make_generator(model, controller_model),
-        begin_epoch=traced("begin_epoch", begin_epoch),
-        make_pools=traced("make_pools", make_pools),
-        train_and_score={
-            with_sim: traced(f"train_and_score[with_sim={with_sim}]", make_train_and_score(fn))
-            for with_sim, fn in epochs.items()
-        },
-        score=traced("score", score),
-        finite_per_member=traced("finite_per_member", finite_per_member),
-        trace_counts=trace_counts,
+
+def make_train_and_score(
+    model: MDNRNN,
+    optimizer: Any,
+    rehearsal: RehearsalConfig,
+    score_fn: Callable,
+    trace_counts: Counter,
+    *,
+    with_sim: bool,
+) -> Callable:
+    """Jitted `train_and_score(train, real, pools, use_sim, keys, active, segments) -> (train,
+    losses, scores)`: one epoch (`_make_member_epoch`, with simulated rollouts or without) of
+    every member, kept where `active`, then `score_fn` of the new parameters (traces counted
+    as "train_and_score[with_sim=...]")."""
+    member_epoch = _make_member_epoch(
+        model, optimizer, rehearsal.real_per_batch, rehearsal.sim_per_batch, with_sim
     )
+
+    def train_and_score(train, real, pools, use_sim, keys, active, segments):
+        in_axes = (0, 0, None if pools is None else 0, 0, 0)
+        epoch = jax.vmap(member_epoch, in_axes=in_axes)
+        new_train, losses = epoch(train, real, pools, use_sim, keys)
+        new_train = select_members(active, new_train, train)
+        return new_train, losses, score_fn(new_train.params, segments)
+
+    return _traced(trace_counts, f"train_and_score[with_sim={with_sim}]", train_and_score)
+
+
+def make_finite_per_member(trace_counts: Counter) -> Callable[[Any], jax.Array]:
+    """Jitted `finite_per_member` (traces counted as "finite_per_member")."""
+    return _traced(trace_counts, "finite_per_member", finite_per_member)
 
 
 def _make_member_epoch(model: MDNRNN, optimizer: Any, n_real: int, n_sim: int, with_sim: bool):

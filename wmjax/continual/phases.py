@@ -1,5 +1,5 @@
 """The host-side phases of an exposure, which step real emulators: C's training at the end of
-every exposure (SPEC §4, §6), and with `rehearsal.data_mode = 'agent'` the real rollouts M*/C*
+every exposure (design §4, §6), and with `rehearsal.data_mode = 'agent'` the real rollouts M*/C*
 play for M after the first exposure (`wmjax.continual.agent_data`).
 
 C's phase, per member whose exposure ends with the epoch: train C on the exposure's task in
@@ -30,7 +30,7 @@ from wmjax.infra.guards import Diverged
 from wmjax.infra.io import append_jsonl
 from wmjax.infra.rng import ExposureStream, exposure_seed
 from wmjax.infra.tracking import Tracker, controller_episode_scalars, controller_window_scalars
-from wmjax.world_model.train_vae import encode_dataset
+from wmjax.world_model.encode import encode_dataset
 
 
 def train_controllers(

@@ -1,7 +1,7 @@
 """The plan of one epoch of the continual loop: what each member of a group does in it, derived
 from the schedules alone (no JAX, no state), so the loop's control flow is a table to test.
 
-Per member and global epoch (SPEC §5, §6):
+Per member and global epoch (design §5, §6):
 - `freezes`: the epoch starts an exposure after the first, so M and C are frozen as M*, C*
   before it trains;
 - `new_exposure`: early stopping starts afresh;

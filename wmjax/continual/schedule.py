@@ -1,4 +1,4 @@
-"""The task-exposure schedule of the continual experiment (SPEC §6), and who follows it.
+"""The task-exposure schedule of the continual experiment (design §6), and who follows it.
 
 Each task gets `epochs_per_task` M-epochs split into `exposures_per_task` exposures: exposure k
 (of the n the task has left) lasts a uniform integer in [min_epochs, floor(epochs_left / n)],

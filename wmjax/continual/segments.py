@@ -13,7 +13,7 @@ from wmjax.world_model.batches import MDNBatch, exact_batch
 
 
 def fixed_test_segments(latents: Latents, n_segments: int, seq_len: int, seed: int) -> MDNBatch:
-    """SPEC §6 [decision]: all `seq_len` windows of the test rollouts, or a fixed sample of
+    """design §6 (choice): all `seq_len` windows of the test rollouts, or a fixed sample of
     `n_segments` of them, with one fixed z draw per frame; padded with masked windows to exactly
     `n_segments` so every task's set has one shape."""
     rng = np.random.default_rng(seed)

@@ -1,4 +1,4 @@
-"""The shell of the continual loop (SPEC §5, §6): restore or initialise each group, loop over
+"""The shell of the continual loop (design §5, §6): restore or initialise each group, loop over
 its epochs, and do the loop's only I/O: logs, checkpoints, progress, the exposure parameters
 the figures read, and C's phase in real envs. The maths is in `wmjax.continual.core`; what
 each epoch does is `wmjax.continual.plan`.
@@ -161,9 +161,9 @@ def member_layout(
     """The placement of every group and the groups of `config`'s members: the layout recorded
     in `out/layout.json` when the run started (a resumed run keeps it, so its numbers do not
     change), else the layout of `devices` (`config.devices` of them, 0 for all), recorded by
-    process 0. A run whose checkpoints predate the file had one member per device and one
-    device. A ConfigError (one line) when the recorded layout needs more devices than this
-    process has, or another number of processes."""
+    process 0 (a run with checkpoints but no such file: one device). A ConfigError (one line)
+    when the recorded layout needs more devices than this process has, or another number of
+    processes."""
     path = out / LAYOUT_FILE
     if path.exists():
         recorded = json.loads(path.read_text())
@@ -211,9 +211,9 @@ def member_layout(
 
 def run_group(loop: Loop, group_index: int, members: Sequence[Member], *, n_groups: int) -> None:
     """Train `members` through every epoch, resuming from the group's last checkpoint."""
-    config, programs, placement = loop.config, loop.programs, loop.placement
+    config, placement = loop.config, loop.placement
     ckpt_dir = loop.out / "checkpoints" / f"group{group_index}"
-    state = initial_state(programs, members)
+    state = initial_state(loop.programs, members)
     start_epoch = 0
     restored = restore_latest_verified(ckpt_dir, state, warn=loop.log)  # None: no checkpoint
     if restored is not None:
@@ -235,34 +235,10 @@ def run_group(loop: Loop, group_index: int, members: Sequence[Member], *, n_grou
             plans = plan_epoch(
                 loop.schedules, members, epoch, first_epoch=start_epoch, on_demand=on_demand
             )
-            state, pools = _begin_epoch(loop, members, plans, state, pools)
-            state, record = _train_and_score(loop, group_index, epoch, members, plans, state, pools)
-            _check_divergence(loop, members, epoch, state, record)
-            append_jsonl(loop.out / EPOCH_LOG, record)
-            if loop.tracker is not None:
-                loop.tracker.scalars(mdn_epoch_scalars(record, config.tasks), epoch, axis="M/epoch")
-            if programs.controller is not None:
-                state = train_controllers(
-                    programs,
-                    members,
-                    plans,
-                    state,
-                    vae_params=loop.vae_params,
-                    out=loop.out,
-                    n_exposures=lambda m: len(loop.schedules[m.replication]),
-                    log=loop.log,
-                    progress=loop.progress,
-                    tracker=loop.tracker,
-                )
-            if loop.tracker is not None:
-                loop.tracker.flush()  # before the checkpoint: a resumed run skips these points
-            save_checkpoint(
-                ckpt_dir,
-                epoch + 1,
-                state,
-                {"epoch": epoch + 1, "members": [m.name for m in members]},
-                max_to_keep=2,
+            state, pools, record = _run_epoch(
+                loop, group_index, epoch, members, plans, state, pools
             )
+            _checkpoint_epoch(loop, ckpt_dir, epoch, members, state)
             check_stop()  # a safe point: this epoch is checkpointed
             bar.update(1)
             shown = record["members"][0]["train_loss"]
@@ -272,6 +248,56 @@ def run_group(loop: Loop, group_index: int, members: Sequence[Member], *, n_grou
         bar.close()
     for i, member in enumerate(members):  # the final parameters, for the figures
         _save_exposure_params(loop, member, len(loop.schedules[member.replication]) - 1, state, i)
+
+
+def _run_epoch(
+    loop: Loop,
+    group_index: int,
+    epoch: int,
+    members: Sequence[Member],
+    plans: Sequence[MemberPlan],
+    state: GroupState,
+    pools: Any,
+) -> tuple[GroupState, Any, dict]:
+    """One global epoch of the group, up to its checkpoint (steps 1 to 4 of the module
+    docstring); returns the state, the pools and the epoch's log record."""
+    programs = loop.programs
+    state, pools = _begin_epoch(loop, members, plans, state, pools)
+    state, record = _train_and_score(loop, group_index, epoch, members, plans, state, pools)
+    _check_divergence(loop, members, epoch, state, record)
+    append_jsonl(loop.out / EPOCH_LOG, record)
+    if loop.tracker is not None:
+        loop.tracker.scalars(mdn_epoch_scalars(record, loop.config.tasks), epoch, axis="M/epoch")
+    if programs.controller is not None:
+        state = train_controllers(
+            programs,
+            members,
+            plans,
+            state,
+            vae_params=loop.vae_params,
+            out=loop.out,
+            n_exposures=lambda m: len(loop.schedules[m.replication]),
+            log=loop.log,
+            progress=loop.progress,
+            tracker=loop.tracker,
+        )
+    return state, pools, record
+
+
+def _checkpoint_epoch(
+    loop: Loop, ckpt_dir: Path, epoch: int, members: Sequence[Member], state: GroupState
+) -> None:
+    """Flush the tracker, then checkpoint the group after `epoch` (step 5 of the module
+    docstring): a resumed run skips the flushed points."""
+    if loop.tracker is not None:
+        loop.tracker.flush()
+    save_checkpoint(
+        ckpt_dir,
+        epoch + 1,
+        state,
+        {"epoch": epoch + 1, "members": [m.name for m in members]},
+        max_to_keep=2,
+    )
 
 
 def _begin_epoch(
@@ -353,14 +379,37 @@ def _train_and_score(
         shared=loop.test_segments,
     )
     losses, scores = jax.device_get((losses, scores))
-    stopping = state.stopping
-    if config.schedule.early_stopping:
-        current = np.array(
-            [scores["loss"][i][config.tasks.index(p.position.task)] for i, p in enumerate(plans)]
-        )
-        stopping = early_stopping_update(stopping, current, active, config.schedule.early_stopping)
-        stopping = placement.place(stopping)
-    record = {
+    stopping = _update_stopping(loop, plans, state.stopping, scores, active)
+    record = _epoch_record(group_index, epoch, members, plans, active, losses, scores)
+    return state._replace(train=train, stopping=stopping), record
+
+
+def _update_stopping(
+    loop: Loop, plans: Sequence[MemberPlan], stopping: Any, scores: dict, active: np.ndarray
+) -> Any:
+    """Early stopping after the epoch, on each member's test loss of its current task
+    (unchanged when `schedule.early_stopping` is off)."""
+    config = loop.config
+    if not config.schedule.early_stopping:
+        return stopping
+    current = np.array(
+        [scores["loss"][i][config.tasks.index(p.position.task)] for i, p in enumerate(plans)]
+    )
+    stopping = early_stopping_update(stopping, current, active, config.schedule.early_stopping)
+    return loop.placement.place(stopping)
+
+
+def _epoch_record(
+    group_index: int,
+    epoch: int,
+    members: Sequence[Member],
+    plans: Sequence[MemberPlan],
+    active: np.ndarray,
+    losses: np.ndarray,
+    scores: dict,
+) -> dict:
+    """The epoch's line of `log.jsonl`: per real member, its task, train and test losses."""
+    return {
         "group": group_index,
         "epoch": epoch,
         "members": [
@@ -380,7 +429,6 @@ def _train_and_score(
             if not m.padding
         ],
     }
-    return state._replace(train=train, stopping=stopping), record
 
 
 def _check_divergence(

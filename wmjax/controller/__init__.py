@@ -1,4 +1,4 @@
-"""C's training (SPEC §4): A2C on world-model features in real envs, and distillation from C*.
+"""C's training (design §4): A2C on world-model features in real envs, and distillation from C*.
 
 By level, each importing only those above it in this list:
 - `wmjax.controller.a2c`: the containers, the builders of C, its optimizer and initial state,
@@ -8,7 +8,7 @@ By level, each importing only those above it in this list:
 - `wmjax.controller.loop`: the host env loop (`train_controller`, one exposure) and the
   random-policy baseline.
 
-SPEC §4's reward metric, `median_reward_windows`, is in `wmjax.controller.reward`.
+design §4's reward metric, `median_reward_windows`, is in `wmjax.controller.reward`.
 """
 
 from wmjax.controller.a2c import (

@@ -1,8 +1,8 @@
-"""C's training, the pure level (SPEC §4): the containers that cross the jit boundary, the
+"""C's training, the pure level (design §4): the containers that cross the jit boundary, the
 builders of C's module, optimizer and initial state, and pure host helpers. The losses
 (`nstep_returns`, `a2c_loss`, `controller_distillation_loss`) are in `wmjax.models.losses`.
 
-Optimizer [decision] (SPEC §4, DeepRL's Atari A2C): `optax.chain(clip_by_global_norm(5),
+Optimizer (choice) (design §4, DeepRL's Atari A2C): `optax.chain(clip_by_global_norm(5),
 rmsprop(1e-4, decay=0.99, eps=1e-5, eps_in_sqrt=False))`. PyTorch's RMSprop, which DeepRL uses,
 keeps v ← α·v + (1 − α)·g² from v = 0 and steps lr·g / (√v + ε); optax's default
 (`eps_in_sqrt=True`) divides by √(v + ε) instead, so eps_in_sqrt=False is the faithful choice
@@ -13,7 +13,7 @@ Distillation keeps its own RMSprop statistics (`ControllerState.distill_opt_stat
 gradients are ~1/τ = 100× the A2C gradients' scale, and a shared ν would shrink the next few
 hundred A2C steps.
 
-Init [decision]: C's actor and critic kernels are scaled by 1e-3 after flax's init, as DeepRL's
+Init (choice): C's actor and critic kernels are scaled by 1e-3 after flax's init, as DeepRL's
 `layer_init(..., 1e-3)` heads, so the first policy is near-uniform and the first values near 0.
 
 Shape legend: N envs, T rollout steps (n = 5), L latent (32), H LSTM hidden (256), A actions (6),
@@ -34,11 +34,11 @@ from wmjax.models.controller import Controller
 from wmjax.models.mdn_rnn import Carry
 
 MAX_EPISODE_STEPS = A2CConfig.max_episode_steps
-"""[decision] Episode cap for C's envs, in agent steps (`A2CConfig.max_episode_steps`)."""
+"""(choice) Episode cap for C's envs, in agent steps (`A2CConfig.max_episode_steps`)."""
 DISTILL_BATCH_ROLLOUTS = A2CConfig.distill_batch_rollouts
-"""[decision] Simulated rollouts per distillation minibatch (`A2CConfig.distill_batch_rollouts`)."""
+"""(choice) Simulated rollouts per distillation minibatch (`A2CConfig.distill_batch_rollouts`)."""
 HEAD_INIT_SCALE = A2CConfig.head_init_scale
-"""[decision] Scale of C's actor and critic kernels at init (`A2CConfig.head_init_scale`)."""
+"""(choice) Scale of C's actor and critic kernels at init (`A2CConfig.head_init_scale`)."""
 
 
 # ---- containers ------------------------------------------------------------------------------

@@ -1,18 +1,18 @@
-"""C's host env loop (SPEC §4): one exposure of A2C (with distillation from C*) in real envs,
+"""C's host env loop (design §4): one exposure of A2C (with distillation from C*) in real envs,
 driving a `ControllerTrainer`'s compiled programs, and the random-policy baseline.
 
 Real env semantics (`wmjax.data.envs.VectorAtari`, next-step autoreset): the step after an episode
 end only resets that env (its action is ignored). Such steps are stored with mask 0 and are in
 no loss; the frame they return starts the new episode, so the LSTM carry is zeroed before it.
-An episode ends at game over (SPEC §1) or at `max_episode_steps`; both cut the returns (no
+An episode ends at game over (design §1) or at `max_episode_steps`; both cut the returns (no
 bootstrap at a time limit, as in the DeepRL reference). The bootstrap value V(s_n) of a rollout
 comes from one more `act` call on the frame after its last step, with the same (pre-update)
 parameters; its carry is kept and its features [z_n, h_n] become the next rollout's first step,
 where `make_policy_fn` (C and the action draw only) samples a_n with the updated parameters. So
 every frame goes through V and M exactly once and the rollouts stay exactly on-policy (DeepRL,
-baselines and purejaxrl instead re-run the whole network on s_n, here +20% of V's work).
+baselines and purejaxrl instead re-run the whole network on s_n, V and M included).
 
-Env groups (`a2c.env_groups` = G) [decision]: the N envs are G vector envs of consecutive envs
+Env groups (`a2c.env_groups` = G) (choice): the N envs are G vector envs of consecutive envs
 (reset seeds as for one: `env_seeds(seed, N)` split), and each step runs group by group: receive
 group g's previous step, act on it, send its actions, so group g's emulators step in their C++
 threads while C acts on the groups after it (double-buffered sampling, as in Sample Factory or
@@ -22,20 +22,20 @@ emulators are stepped changes: every env still takes its step t with the actions
 parameters, the rollout is the same (n, N) block in env order and the update the same
 synchronous A2C step over all N envs (so is the bootstrap, per group).
 
-Acting inside XLA (`a2c.acting = "xla"`) [decision]: each rollout and its update are one jitted
+Acting inside XLA (`a2c.acting = "xla"`) (choice): each rollout and its update are one jitted
 program (`wmjax.controller.programs.make_xla_rollout_fn`) that steps the envs through ale-py's
 XLA env step; the same rollout, computed in another order (C's draw, the env step, then V and M
 on the returned frame), and the host reads each step's rewards and episode ends back for the
 episode log.
 
-Frames: a frame is one agent step of one env (SPEC §4), reset steps included; an exposure runs
+Frames: a frame is one agent step of one env (design §4), reset steps included; an exposure runs
 ceil(frames / (N·n)) rollouts of N envs × n steps. Frame indices in the episode log count from
 the exposure's start.
 
-Distillation [decision]: for every `distill_every` real frames, after the rollout that completes
+Distillation (choice): for every `distill_every` real frames, after the rollout that completes
 them, one phase of ≈ `distill_frames` simulated frames: round(distill_frames / (B·S))
 minibatches (at least 1) of B = 16 pseudo-rollouts × S steps (16 × 32 = 512 frames, the
-simulated half of M's rehearsal batch, SPEC §5), each drawn uniformly without replacement from
+simulated half of M's rehearsal batch, design §5), each drawn uniformly without replacement from
 the exposure's pool; the loss is `controller_distillation_loss` (masked KL to softmax(π*/τ)),
 on its own RMSprop statistics (`wmjax.controller.a2c`).
 """
@@ -128,6 +128,37 @@ def _joined(parts: list[Any]) -> Any:
 # ---- the exposure loop -------------------------------------------------------------------------
 
 
+class _Distillation:
+    """The exposure's distillation phases from C*: one after each rollout that completes
+    another `a2c.distill_every` real frames (none without pseudo-samples)."""
+
+    def __init__(self, trainer: ControllerTrainer, pseudo_samples: Any | None, key: jax.Array):
+        self.trainer, self.key = trainer, key
+        self.pool = distill_pool(pseudo_samples) if pseudo_samples is not None else None
+        if self.pool is not None:
+            self.n_minibatches = trainer.distill_minibatches(self.pool.z.shape[1])
+        self.frames_since = self.phases = 0
+
+    def after_rollout(self, state: ControllerState, rollout_frames: int) -> ControllerState:
+        every = self.trainer.a2c.distill_every
+        self.frames_since += rollout_frames
+        if self.pool is None or self.frames_since < every:
+            return state
+        self.frames_since -= every
+        keys = jax.random.split(jax.random.fold_in(self.key, self.phases), self.n_minibatches)
+        state, _ = self.trainer.distill_step(state, self.pool, keys)
+        self.phases += 1
+        return state
+
+
+def _check_finite(state: ControllerState, task: str, frame: int) -> None:
+    """Raise `Diverged` when C's parameters are not finite."""
+    if not all_finite(state.params):
+        raise Diverged(
+            f"C diverged: task {task}, frame {frame:,} of the exposure: non-finite parameters"
+        )
+
+
 def train_controller(
     trainer: ControllerTrainer,
     state: ControllerState,
@@ -151,17 +182,13 @@ def train_controller(
     state and the exposure's `EpisodeLog`. The progress bar shows frames, frames/s and the
     median raw score of the episodes that ended in the last `a2c.reward_window` frames."""
     a2c = trainer.a2c
-    n_envs, n_steps = a2c.n_envs, a2c.n_steps
     frames = a2c.frames_per_exposure if frames is None else frames
-    rollout_frames = n_envs * n_steps
+    rollout_frames = a2c.n_envs * a2c.n_steps
     n_rollouts = max(1, math.ceil(frames / rollout_frames))
 
     act_key, distill_key = jax.random.split(jax.random.key(seed))
-    pool = distill_pool(pseudo_samples) if pseudo_samples is not None else None
-    if pool is not None:
-        n_minibatches = trainer.distill_minibatches(pool.z.shape[1])
-
-    tracker = _EpisodeTracker(n_envs)
+    distillation = _Distillation(trainer, pseudo_samples, distill_key)
+    tracker = _EpisodeTracker(a2c.n_envs)
     bar = progress_bar(
         n_rollouts * rollout_frames,
         f"C {task}",
@@ -170,35 +197,19 @@ def train_controller(
         leave=False,
         unit_scale=True,
     )
-    frames_since_distill = distill_phases = 0
     next_check = a2c.reward_window
     acting = _xla_acting if a2c.acting == "xla" else _host_acting
     with acting(trainer, task, seed, act_key, vae_params, mdn_params, tracker) as rollout_step:
         for rollout_index in range(n_rollouts):
             state = rollout_step(state)  # n steps of the envs and one A2C update
+            state = distillation.after_rollout(state, rollout_frames)
             frame = (rollout_index + 1) * rollout_frames
-
-            # ---- distillation from C* every distill_every real frames
-            frames_since_distill += rollout_frames
-            if pool is not None and frames_since_distill >= a2c.distill_every:
-                frames_since_distill -= a2c.distill_every
-                keys = jax.random.split(
-                    jax.random.fold_in(distill_key, distill_phases), n_minibatches
-                )
-                state, _ = trainer.distill_step(state, pool, keys)
-                distill_phases += 1
-
+            last = rollout_index + 1 == n_rollouts
             check_stop()  # C's phase restarts from the epoch's checkpoint: any rollout is safe
-            if frame >= next_check or rollout_index + 1 == n_rollouts:  # once per reward window
+            if frame >= next_check or last:  # once per reward window
                 next_check += a2c.reward_window
-                if not all_finite(state.params):
-                    raise Diverged(
-                        f"C diverged: task {task}, frame {frame:,} of the exposure: non-finite "
-                        "parameters"
-                    )
-            if progress and (
-                (rollout_index + 1) % _PROGRESS_EVERY == 0 or rollout_index + 1 == n_rollouts
-            ):
+                _check_finite(state, task, frame)
+            if progress and ((rollout_index + 1) % _PROGRESS_EVERY == 0 or last):
                 bar.set_postfix(
                     median_score=f"{tracker.recent_median(frame - a2c.reward_window):.0f}",
                     episodes=len(tracker.records),
@@ -209,6 +220,113 @@ def train_controller(
 
 
 RolloutStep = Callable[[ControllerState], ControllerState]
+
+
+class _HostActor:
+    """The envs as `a2c.env_groups` vector envs stepped from Python (`_host_acting`): each
+    group's LSTM carries, frames and episode starts, and the rollout's reward, done and mask
+    buffers."""
+
+    def __init__(
+        self,
+        trainer: ControllerTrainer,
+        envs: list[VectorAtari],
+        groups: list[slice],
+        key: jax.Array,
+        vae_params: Any,
+        mdn_params: Any,
+        tracker: _EpisodeTracker,
+    ) -> None:
+        self.trainer, self.envs, self.groups, self.tracker = trainer, envs, groups, tracker
+        self.vae_params, self.mdn_params = vae_params, mdn_params
+        n_envs, n_steps = trainer.a2c.n_envs, trainer.a2c.n_steps
+        keys = [key] if len(groups) == 1 else list(jax.random.split(key, len(groups)))
+        sizes = [g.stop - g.start for g in groups]
+        hidden = trainer.mdn_model.hidden_size
+        self.carries = [
+            ActorCarry(zero_carry((n,), hidden), k) for n, k in zip(sizes, keys, strict=True)
+        ]
+        self.obs: list[np.ndarray | None] = [None] * len(groups)
+        self.episode_start = [np.ones(n, bool) for n in sizes]
+        self.rewards = np.zeros((n_steps, n_envs), np.float32)
+        self.dones = np.zeros((n_steps, n_envs), np.float32)
+        self.mask = np.zeros((n_steps, n_envs), np.float32)
+        # per group, s_n's outputs from the last bootstrap: they start the next rollout
+        self.observed: list[ActOutputs | None] = [None] * len(groups)
+        self.pending: list[StepResult | None] = [None] * len(groups)  # a step's results so far
+        self.frame = 0
+
+    def reset(self, seeds: np.ndarray) -> None:
+        self.obs = [env.reset(seeds[g]) for env, g in zip(self.envs, self.groups, strict=True)]
+
+    def receive(self, g: int, t: int) -> None:
+        """Group g's step t from its emulators; once every group has it, step t is logged."""
+        result = self.envs[g].recv()
+        rows = self.groups[g]
+        self.rewards[t, rows] = result.reward
+        self.dones[t, rows] = result.terminated | result.truncated
+        self.mask[t, rows] = ~result.is_reset_step
+        self.obs[g], self.episode_start[g] = result.obs, result.is_reset_step
+        self.pending[g] = result
+        if g == len(self.groups) - 1:
+            self.frame += self.trainer.a2c.n_envs
+            self.tracker.update(_joined(self.pending), self.frame)
+
+    def act(self, state: ControllerState, g: int, t: int) -> ActOutputs:
+        """C acts on group g's frame of step t and sends the actions to its emulators; s_0 of a
+        rollout after the first went through V and M in the last bootstrap."""
+        observed = self.observed[g]
+        if t == 0 and observed is not None:
+            outputs, self.carries[g] = self.trainer.policy(
+                state.params, observed.z, observed.h, self.carries[g]
+            )
+        else:
+            outputs, self.carries[g] = self._act_on_frame(state, g)
+        self.envs[g].send(np.asarray(outputs.actions))
+        return outputs
+
+    def rollout_step(self, state: ControllerState) -> ControllerState:
+        """One rollout of n steps and its A2C update. Group g's step t is sent to its
+        emulators as soon as C has acted on it, and received just before C acts on g's step
+        t+1: meanwhile C acts on the other groups (module docstring)."""
+        features_z, features_h, actions = [], [], []
+        for t in range(self.trainer.a2c.n_steps):
+            outputs = []
+            for g in range(len(self.groups)):
+                if t > 0:
+                    self.receive(g, t - 1)
+                outputs.append(self.act(state, g, t))
+            features_z.append(_joined([o.z for o in outputs]))
+            features_h.append(_joined([o.h for o in outputs]))
+            actions.append(_joined([o.actions for o in outputs]))
+        self._bootstrap(state)
+        rollout = A2CRollout(
+            jnp.stack(features_z),
+            jnp.stack(features_h),
+            jnp.stack(actions),
+            self.rewards.copy(),
+            self.dones.copy(),
+            self.mask.copy(),
+            _joined([o.value for o in self.observed]),
+        )
+        state, _ = self.trainer.a2c_step(state, rollout)
+        return state
+
+    def _bootstrap(self, state: ControllerState) -> None:
+        """V(s_n) with the same parameters; s_n's features start the next rollout."""
+        for g in range(len(self.groups)):
+            self.receive(g, self.trainer.a2c.n_steps - 1)
+            self.observed[g], self.carries[g] = self._act_on_frame(state, g)
+
+    def _act_on_frame(self, state: ControllerState, g: int) -> tuple[ActOutputs, ActorCarry]:
+        return self.trainer.act(
+            state.params,
+            self.vae_params,
+            self.mdn_params,
+            self.carries[g],
+            self.obs[g],
+            self.episode_start[g],
+        )
 
 
 @contextlib.contextmanager
@@ -224,97 +342,23 @@ def _host_acting(
     """`a2c.acting = "host"`: the envs stepped from Python, one jitted `act` per step and env
     group (`a2c.env_groups`, module docstring); yields `rollout_step(state) -> state`, one
     rollout and its A2C update."""
-    a2c = trainer.a2c
-    n_envs, n_steps = a2c.n_envs, a2c.n_steps
-    groups = env_groups(n_envs, a2c.env_groups)
-    group_keys = [key] if len(groups) == 1 else list(jax.random.split(key, len(groups)))
-    sizes = [g.stop - g.start for g in groups]
-    hidden = trainer.mdn_model.hidden_size
-    carries = [
-        ActorCarry(zero_carry((n,), hidden), k) for n, k in zip(sizes, group_keys, strict=True)
-    ]
-    seeds = env_seeds(seed, n_envs)
-    frame = 0
+    n_envs = trainer.a2c.n_envs
+    groups = env_groups(n_envs, trainer.a2c.env_groups)
     with contextlib.ExitStack() as stack:
         envs = [
             stack.enter_context(
                 VectorAtari(
-                    task, n, env_config=trainer.env_config, max_steps=trainer.max_episode_steps
+                    task,
+                    g.stop - g.start,
+                    env_config=trainer.env_config,
+                    max_steps=trainer.max_episode_steps,
                 )
             )
-            for n in sizes
+            for g in groups
         ]
-        obs = [env.reset(seeds[g]) for env, g in zip(envs, groups, strict=True)]
-        episode_start = [np.ones(n, bool) for n in sizes]
-        rewards = np.zeros((n_steps, n_envs), np.float32)
-        dones = np.zeros((n_steps, n_envs), np.float32)
-        mask = np.zeros((n_steps, n_envs), np.float32)
-        observed: list[ActOutputs | None] = [None] * len(groups)
-        pending: list[StepResult | None] = [None] * len(groups)  # a step's results so far
-
-        def receive(g: int, t: int) -> None:
-            """Group g's step t from its emulators; once every group has it, step t is logged."""
-            nonlocal frame
-            result = envs[g].recv()
-            rows = groups[g]
-            rewards[t, rows] = result.reward
-            dones[t, rows] = result.terminated | result.truncated
-            mask[t, rows] = ~result.is_reset_step
-            obs[g], episode_start[g] = result.obs, result.is_reset_step
-            pending[g] = result
-            if g == len(groups) - 1:
-                frame += n_envs
-                tracker.update(_joined(pending), frame)
-
-        def rollout_step(state: ControllerState) -> ControllerState:
-            # ---- act for n steps, storing [z_t, h_t] of each step. Group g's step t is sent to
-            # its emulators as soon as C has acted on it, and received just before C acts on
-            # g's step t+1: meanwhile C acts on the other groups (module docstring).
-            features_z, features_h, actions = [], [], []
-            for t in range(n_steps):
-                step_z, step_h, step_actions = [], [], []
-                for g in range(len(groups)):
-                    if t > 0:
-                        receive(g, t - 1)
-                    if t == 0 and observed[g] is not None:  # s_0 went through V and M already
-                        outputs, carries[g] = trainer.policy(
-                            state.params, observed[g].z, observed[g].h, carries[g]
-                        )
-                    else:
-                        outputs, carries[g] = trainer.act(
-                            state.params,
-                            vae_params,
-                            mdn_params,
-                            carries[g],
-                            obs[g],
-                            episode_start[g],
-                        )
-                    envs[g].send(np.asarray(outputs.actions))
-                    step_z.append(outputs.z)
-                    step_h.append(outputs.h)
-                    step_actions.append(outputs.actions)
-                features_z.append(_joined(step_z))
-                features_h.append(_joined(step_h))
-                actions.append(_joined(step_actions))
-            # ---- bootstrap V(s_n) with the same parameters; s_n's features start the next rollout
-            for g in range(len(groups)):
-                receive(g, n_steps - 1)
-                observed[g], carries[g] = trainer.act(
-                    state.params, vae_params, mdn_params, carries[g], obs[g], episode_start[g]
-                )
-            rollout = A2CRollout(
-                jnp.stack(features_z),
-                jnp.stack(features_h),
-                jnp.stack(actions),
-                rewards.copy(),
-                dones.copy(),
-                mask.copy(),
-                _joined([o.value for o in observed]),
-            )
-            state, _ = trainer.a2c_step(state, rollout)
-            return state
-
-        yield rollout_step
+        actor = _HostActor(trainer, envs, groups, key, vae_params, mdn_params, tracker)
+        actor.reset(env_seeds(seed, n_envs))
+        yield actor.rollout_step
 
 
 @contextlib.contextmanager
@@ -372,7 +416,7 @@ def random_policy_episodes(
     env_config: EnvConfig = EnvConfig(),
     max_episode_steps: int = MAX_EPISODE_STEPS,
 ) -> EpisodeLog:
-    """The episode log of SPEC §1's random data policy on `n_envs` envs of `task` for
+    """The episode log of design §1's random data policy on `n_envs` envs of `task` for
     ceil(frames / n_envs) vector steps, counted as C's training counts frames (the yardstick
     of C's learning: same envs, same frames)."""
     rng = np.random.default_rng(seed)

@@ -1,4 +1,4 @@
-"""C's compiled programs (SPEC §4): A2C on world-model features, and distillation from C*.
+"""C's compiled programs (design §4): A2C on world-model features, and distillation from C*.
 
 Compiled entry points, each made once by a factory that closes over the modules and the optimizer
 (only arrays cross the jit boundary, so new tasks, exposures and M parameters reuse the compiles):
@@ -201,6 +201,35 @@ class StepLog(NamedTuple):
     is_reset_step: jax.Array  # bool
 
 
+def _make_observe(vae_model: VAE, mdn_model: MDNRNN) -> Callable[..., tuple[jax.Array, Carry]]:
+    """`observe(vae_params, mdn_params, lstm, frames, starts) -> (z, lstm)`: frames (N, 64, 64,
+    3) uint8 through V (z = μ) and M's LSTM step, the carry zeroed first where `starts` (N,);
+    V and M are stop-gradiented."""
+
+    def observe(vae_params, mdn_params, lstm, frames, starts):
+        vae_params = jax.lax.stop_gradient(vae_params)
+        mdn_params = jax.lax.stop_gradient(mdn_params)
+        z, _ = vae_model.apply(vae_params, to_unit_float(frames), method=VAE.encode)
+        lstm = jax.tree.map(lambda x: jnp.where(starts[:, None], 0.0, x), lstm)
+        return z, mdn_model.apply(mdn_params, lstm, z, method=MDNRNN.lstm_step)
+
+    return observe
+
+
+def _scanned_rollout(outputs: ActOutputs, log: StepLog, bootstrap: jax.Array) -> A2CRollout:
+    """The `A2CRollout` of a scan's per-step (T, N) outputs and log: rewards clipped to their
+    sign, dones at game over or time limit, reset steps masked out."""
+    return A2CRollout(
+        outputs.z,
+        outputs.h,
+        outputs.actions,
+        jnp.sign(log.raw_reward),
+        (log.terminated | log.truncated).astype(jnp.float32),
+        (~log.is_reset_step).astype(jnp.float32),
+        bootstrap,
+    )
+
+
 def make_xla_rollout_fn(
     vae_model: VAE,
     mdn_model: MDNRNN,
@@ -222,12 +251,7 @@ def make_xla_rollout_fn(
       clipped to their sign, dones are game over or time limit, reset steps are masked: the
       rollout `a2c_step` gets is the host loop's, computed in another order."""
 
-    def observe(vae_params, mdn_params, lstm, frames, starts):
-        vae_params = jax.lax.stop_gradient(vae_params)
-        mdn_params = jax.lax.stop_gradient(mdn_params)
-        z, _ = vae_model.apply(vae_params, to_unit_float(frames), method=VAE.encode)
-        lstm = jax.tree.map(lambda x: jnp.where(starts[:, None], 0.0, x), lstm)
-        return z, mdn_model.apply(mdn_params, lstm, z, method=MDNRNN.lstm_step)
+    observe = _make_observe(vae_model, mdn_model)
 
     def start(vae_params, mdn_params, handle, frames, key) -> ActingState:
         n = frames.shape[0]
@@ -252,15 +276,7 @@ def make_xla_rollout_fn(
 
         acting, (outputs, log) = jax.lax.scan(step, acting, None, length=n_steps)
         bootstrap = controller_model.apply(state.params, acting.z, acting.h).value
-        rollout = A2CRollout(
-            outputs.z,
-            outputs.h,
-            outputs.actions,
-            jnp.sign(log.raw_reward),
-            (log.terminated | log.truncated).astype(jnp.float32),
-            (~log.is_reset_step).astype(jnp.float32),
-            bootstrap,
-        )
+        rollout = _scanned_rollout(outputs, log, bootstrap)
         state, _ = a2c_step(state, rollout)
         return state, acting, rollout, log
 
@@ -309,6 +325,33 @@ class ControllerTrainer:
         return max(1, round(self.a2c.distill_frames / frames))
 
 
+def _a2c_and_env(
+    config: ExperimentConfig | A2CConfig, env_config: EnvConfig | None
+) -> tuple[A2CConfig, EnvConfig]:
+    """C's config and the env config: `env_config`, else the experiment's (`EnvConfig()` for
+    an A2CConfig)."""
+    if isinstance(config, ExperimentConfig):
+        return config.a2c, env_config or config.env
+    return config, env_config or EnvConfig()
+
+
+def _overridden(
+    a2c: A2CConfig,
+    max_episode_steps: int | None,
+    distill_batch_rollouts: int | None,
+    head_init_scale: float | None,
+) -> tuple[int, int, float]:
+    """These three A2CConfig fields, each overridden where given (not None); ValueError when
+    max_episode_steps < 1."""
+    max_episode_steps = a2c.max_episode_steps if max_episode_steps is None else max_episode_steps
+    if distill_batch_rollouts is None:
+        distill_batch_rollouts = a2c.distill_batch_rollouts
+    head_init_scale = a2c.head_init_scale if head_init_scale is None else head_init_scale
+    if max_episode_steps < 1:
+        raise ValueError(f"max_episode_steps must be >= 1, got {max_episode_steps}")
+    return max_episode_steps, distill_batch_rollouts, head_init_scale
+
+
 def make_controller_trainer(
     config: ExperimentConfig | A2CConfig,
     vae_model: VAE,
@@ -324,18 +367,10 @@ def make_controller_trainer(
     points once. `env_config` defaults to `config.env` (or `EnvConfig()` for an A2CConfig); the
     other keyword arguments override the A2CConfig fields of the same name; C computes in
     `compute_dtype` (`precision.compute_dtype`)."""
-    if isinstance(config, ExperimentConfig):
-        a2c = config.a2c
-        env_config = env_config or config.env
-    else:
-        a2c = config
-        env_config = env_config or EnvConfig()
-    max_episode_steps = a2c.max_episode_steps if max_episode_steps is None else max_episode_steps
-    if distill_batch_rollouts is None:
-        distill_batch_rollouts = a2c.distill_batch_rollouts
-    head_init_scale = a2c.head_init_scale if head_init_scale is None else head_init_scale
-    if max_episode_steps < 1:
-        raise ValueError(f"max_episode_steps must be >= 1, got {max_episode_steps}")
+    a2c, env_config = _a2c_and_env(config, env_config)
+    max_episode_steps, distill_batch_rollouts, head_init_scale = _overridden(
+        a2c, max_episode_steps, distill_batch_rollouts, head_init_scale
+    )
     controller_model = make_controller(a2c, env_config.n_actions, compute_dtype)
     optimizer = make_controller_optimizer(a2c)
     a2c_step = make_a2c_step(

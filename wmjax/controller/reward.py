@@ -20,7 +20,7 @@ class RewardWindows(NamedTuple):
 def median_reward_windows(
     episodes: Any, window: int, total_frames: int | None = None
 ) -> RewardWindows:
-    """SPEC §4's metric: the median episode reward per window of `window` frames, from
+    """design §4's metric: the median episode reward per window of `window` frames, from
     `episodes`, finished episodes with arrays `.frame` (end frame), `.raw_score` and
     `.clipped_return` (e.g. a `wmjax.controller.EpisodeLog`).
 

@@ -1,4 +1,4 @@
-"""The on-disk rollout dataset (SPEC §1), by level: `store` (the format of `out_dir/<game>/`:
+"""The on-disk rollout dataset (design §1), by level: `store` (the format of `out_dir/<game>/`:
 shards, manifest, checks, lazy memory-mapped loading), `sampling` (segment and frame sampling by
 index, on top of `store`) and `collection` (collection with the random policy, writing through
 `store`). The names other modules use are re-exported here."""

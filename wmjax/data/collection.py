@@ -1,4 +1,4 @@
-"""Collection of the rollout dataset (SPEC §1) with the random policy, resumable shard by shard
+"""Collection of the rollout dataset (design §1) with the random policy, resumable shard by shard
 (the on-disk format is `wmjax.data.store`'s).
 
 Rollout attempt j of a game follows an action plan drawn from (seed, game, j) alone and starts
@@ -269,32 +269,43 @@ def _collect_into(
         if todo
         else None
     )
-    # Shards are written by one background thread while the emulators step on (numpy's writes
-    # and hashlib release the GIL); at most one write is pending, so memory stays at two shards.
+    try:
+        _write_missing_shards(game_dir, settings, shard_names, set(todo), env, bar)
+    finally:
+        bar.close()
+        if env is not None:
+            env.close()
+    _write_manifest(game_dir, _manifest(game_dir, settings, shard_names))
+    return game_dir
+
+
+def _write_missing_shards(
+    game_dir: Path,
+    settings: CollectSettings,
+    shard_names: list[str],
+    todo: set[int],
+    env: VectorAtari | None,
+    bar: _NoProgress | _TqdmProgress,
+) -> None:
+    """Write the shards in `todo` (indices into `shard_names`), each from the attempts after
+    the shard before it. Shards are written by one background thread while the emulators step
+    on (numpy's writes and hashlib release the GIL); at most one write is pending, so memory
+    stays at two shards."""
     writer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="wmjax-shard-writer")
     pending = None
     try:
         stream, first_attempt = None, 0
         for k, name in enumerate(shard_names):
             if k not in todo:  # intact: the next shard starts after its last attempt
-                first_attempt = json.loads((game_dir / name / SHARD_META).read_text())["attempts"][
-                    1
-                ]
-                stream = None
+                meta = json.loads((game_dir / name / SHARD_META).read_text())
+                first_attempt, stream = meta["attempts"][1], None
                 continue
             if stream is None:
                 stream = _accepted_rollouts(env, settings, first_attempt, bar)
             ids = settings.shard_ids(k)
             taken = [next(stream) for _ in ids]
             arrays = _shard_arrays([rollout for _, rollout in taken])
-            meta = {
-                "format_version": FORMAT_VERSION,
-                "settings": settings.as_dict(),
-                "shard": k,
-                "rollout_ids": [ids.start, ids.stop],
-                "attempts": [first_attempt, taken[-1][0] + 1],
-                "lengths": [len(rollout[1]) for _, rollout in taken],
-            }
+            meta = _shard_meta(settings, k, ids, first_attempt, taken)
             if pending is not None:
                 pending.result()  # re-raises a failed write here
             pending = writer.submit(_write_shard, game_dir, name, arrays, meta)
@@ -304,10 +315,24 @@ def _collect_into(
             pending.result()
     finally:
         writer.shutdown(wait=True)
-        bar.close()
-        if env is not None:
-            env.close()
 
+
+def _shard_meta(
+    settings: CollectSettings, k: int, ids: range, first_attempt: int, taken: list[tuple]
+) -> dict:
+    """The recorded metadata of shard `k`: its rollouts and the attempts they came from."""
+    return {
+        "format_version": FORMAT_VERSION,
+        "settings": settings.as_dict(),
+        "shard": k,
+        "rollout_ids": [ids.start, ids.stop],
+        "attempts": [first_attempt, taken[-1][0] + 1],
+        "lengths": [len(rollout[1]) for _, rollout in taken],
+    }
+
+
+def _manifest(game_dir: Path, settings: CollectSettings, shard_names: list[str]) -> dict:
+    """The game's manifest, from every shard's recorded metadata."""
     shards = []
     for name in shard_names:
         meta = json.loads((game_dir / name / SHARD_META).read_text())
@@ -319,9 +344,7 @@ def _collect_into(
                 "lengths": meta["lengths"],
             }
         )
-    manifest = {"format_version": FORMAT_VERSION, "settings": settings.as_dict(), "shards": shards}
-    _write_manifest(game_dir, manifest)
-    return game_dir
+    return {"format_version": FORMAT_VERSION, "settings": settings.as_dict(), "shards": shards}
 
 
 def _refuse_other_settings(game_dir: Path, settings: CollectSettings) -> None:

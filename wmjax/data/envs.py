@@ -1,4 +1,4 @@
-"""Atari on the host (SPEC §1): ALE v5 games through gymnasium + ale-py, the 6-action map and the
+"""Atari on the host (design §1): ALE v5 games through gymnasium + ale-py, the 6-action map and the
 random data policy. Any game ale-py ships plays (`wmjax.config.atari_games`), by its snake_case
 ROM id (`montezuma_revenge`: the C++ vector env takes the ROM id, gymnasium `ALE/<Name>-v5`).
 
@@ -35,7 +35,7 @@ def game_id(game: str) -> str:
 
 
 def clip_reward(raw_reward: np.ndarray) -> np.ndarray:
-    """SPEC §1: rewards clipped to their sign (-1, 0, 1), as float32."""
+    """design §1: rewards clipped to their sign (-1, 0, 1), as float32."""
     return np.sign(raw_reward).astype(np.float32)
 
 
@@ -75,7 +75,7 @@ class StepResult(NamedTuple):
 
 
 class VectorAtari:
-    """N emulators of one game stepped together in C++ threads, with our settings (SPEC §1).
+    """N emulators of one game stepped together in C++ threads, with our settings (design §1).
 
     `max_steps` agent steps end an episode with `truncated` (ALE counts emulator frames, so the
     limit is passed as max_steps * frameskip)."""
@@ -233,7 +233,7 @@ def flag_resets(xp, was_done, reward, terminated, truncated):
 
 
 def make_gym_env(game: str, env_config: EnvConfig = EnvConfig(), **kwargs) -> gym.Env:
-    """One gymnasium ALE v5 env with SPEC §1's emulator settings (native 210x160 RGB frames).
+    """One gymnasium ALE v5 env with design §1's emulator settings (native 210x160 RGB frames).
 
     Used by the plain-loop benchmark baseline and by the env-settings tests."""
     import ale_py

@@ -1,4 +1,4 @@
-"""The on-disk rollout dataset (SPEC §1): its format, the writing and checking of shards, and
+"""The on-disk rollout dataset (design §1): its format, the writing and checking of shards, and
 lazy loading.
 
 Layout of `out_dir/<game>/`:

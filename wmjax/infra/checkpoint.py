@@ -266,6 +266,62 @@ def save_checkpoint(
             _remove_step(directory, old_step)
 
 
+def _read_manifest(manifest_path: Path) -> dict:
+    try:
+        return json.loads(manifest_path.read_text())
+    except json.JSONDecodeError as error:
+        raise CheckpointCorruptError(f"unreadable manifest {manifest_path}: {error}") from error
+
+
+def _verify_files(step_dir: Path, recorded_files: dict[str, str]) -> None:
+    """Every stored file is byte-identical to what was written."""
+    for relative, recorded in recorded_files.items():
+        path = step_dir / relative
+        if not path.is_file():
+            raise CheckpointCorruptError(f"checkpoint file {path} is missing")
+        if _file_sha256(path) != recorded:
+            raise CheckpointCorruptError(f"checkpoint file {path} does not match its SHA-256")
+
+
+def _decode_step(directory: Path, step: int, host_template: Any) -> tuple[Any, Any]:
+    """(state, metadata) of `step` as stored (by orbax, or by one of several processes)."""
+    step_dir = directory / str(step)
+    try:
+        if (step_dir / LOCAL_STATE).exists():  # saved by one of several processes
+            return _restore_process_local(step_dir, host_template)
+        manager = _manager(directory)
+        try:
+            restored = manager.restore(
+                step,
+                args=ocp.args.Composite(
+                    state=ocp.args.StandardRestore(_abstract(host_template)),
+                    metadata=ocp.args.JsonRestore(),
+                ),
+            )
+        finally:
+            manager.close()
+        return restored.state, restored.metadata
+    except Exception as error:  # tensorstore/orbax/numpy decoding errors
+        raise CheckpointCorruptError(f"cannot decode checkpoint {step_dir}: {error}") from error
+
+
+def _verify_decoded(step_dir: Path, manifest: dict, state: Any, metadata: dict) -> None:
+    """The decoded state and metadata match the digests taken before saving."""
+    leaf_digests = _leaf_digests(_to_host(state))
+    if _state_digest(leaf_digests) != manifest["state_sha256"]:
+        bad = [p for p, h in leaf_digests.items() if manifest["leaf_sha256"].get(p) != h]
+        raise CheckpointCorruptError(
+            f"state in {step_dir / 'state'} does not match its SHA-256 (leaves: {bad or 'structure'})"
+        )
+    if (
+        hashlib.sha256(_canonical_json(metadata).encode()).hexdigest()
+        != manifest["metadata_sha256"]
+    ):
+        raise CheckpointCorruptError(
+            f"metadata in {step_dir / 'metadata'} does not match its SHA-256"
+        )
+
+
 def restore_checkpoint(
     directory: str | os.PathLike, template: Any, step: int | None = None
 ) -> tuple[int, Any, dict] | None:
@@ -283,55 +339,11 @@ def restore_checkpoint(
     step_dir = directory / str(step)
     if not manifest_path.exists() or not step_dir.is_dir():
         return None
-    try:
-        manifest = json.loads(manifest_path.read_text())
-    except json.JSONDecodeError as error:
-        raise CheckpointCorruptError(f"unreadable manifest {manifest_path}: {error}") from error
-
-    # 1. every stored file is byte-identical to what was written
-    recorded_files = manifest["files"]
-    for relative, recorded in recorded_files.items():
-        path = step_dir / relative
-        if not path.is_file():
-            raise CheckpointCorruptError(f"checkpoint file {path} is missing")
-        if _file_sha256(path) != recorded:
-            raise CheckpointCorruptError(f"checkpoint file {path} does not match its SHA-256")
-
-    # 2. the decoded state and metadata match the digests taken before saving
-    host_template = _to_host(template)
-    try:
-        if (step_dir / LOCAL_STATE).exists():  # saved by one of several processes
-            state, metadata = _restore_process_local(step_dir, host_template)
-        else:
-            manager = _manager(directory)
-            try:
-                restored = manager.restore(
-                    step,
-                    args=ocp.args.Composite(
-                        state=ocp.args.StandardRestore(_abstract(host_template)),
-                        metadata=ocp.args.JsonRestore(),
-                    ),
-                )
-            finally:
-                manager.close()
-            state, metadata = restored.state, restored.metadata
-    except Exception as error:  # tensorstore/orbax/numpy decoding errors
-        raise CheckpointCorruptError(f"cannot decode checkpoint {step_dir}: {error}") from error
-
-    leaf_digests = _leaf_digests(_to_host(state))
-    if _state_digest(leaf_digests) != manifest["state_sha256"]:
-        bad = [p for p, h in leaf_digests.items() if manifest["leaf_sha256"].get(p) != h]
-        raise CheckpointCorruptError(
-            f"state in {step_dir / 'state'} does not match its SHA-256 (leaves: {bad or 'structure'})"
-        )
+    manifest = _read_manifest(manifest_path)
+    _verify_files(step_dir, manifest["files"])
+    state, metadata = _decode_step(directory, step, _to_host(template))
     metadata = dict(metadata or {})
-    if (
-        hashlib.sha256(_canonical_json(metadata).encode()).hexdigest()
-        != manifest["metadata_sha256"]
-    ):
-        raise CheckpointCorruptError(
-            f"metadata in {step_dir / 'metadata'} does not match its SHA-256"
-        )
+    _verify_decoded(step_dir, manifest, state, metadata)
     return step, _match_template(template, state), metadata
 
 

@@ -5,9 +5,13 @@ logs) silences them all."""
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 from typing import Any
 
 from tqdm.auto import tqdm
+
+Log = Callable[[str], None]
+"""Where a stage's progress lines go: `print`, `progress_write` or a notebook's logger."""
 
 
 def progress_bar(

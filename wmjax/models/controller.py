@@ -1,4 +1,4 @@
-"""C: the actor-critic controller (SPEC §4): [z_t, h_t] -> dense 512 ReLU -> 6 logits and a value.
+"""C: the actor-critic controller (design §4): [z_t, h_t] -> dense 512 ReLU -> 6 logits and a value.
 
 Shape legend: B batch, T time, L latent (32), A actions (6), H hidden (256).
 """

@@ -107,7 +107,7 @@ def clamp_log_sigma(log_sigma: jax.Array) -> jax.Array:
 
 
 def gmm_nll(pi_logits: jax.Array, mu: jax.Array, log_sigma: jax.Array, x: jax.Array) -> jax.Array:
-    """Mixture NLL per latent dim, averaged over L (SPEC §3):
+    """Mixture NLL per latent dim, averaged over L (design §3):
 
         (1/L) Σ_l −log Σ_g softmax(Π_l)_g N(x_l; μ_lg, σ_lg),   σ = exp(clamp(log σ))
 
@@ -129,7 +129,7 @@ def bce_with_logits(logits: jax.Array, targets: jax.Array) -> jax.Array:
 def distillation_loss(
     student_logits: jax.Array, teacher_logits: jax.Array, tau: float = 0.01
 ) -> jax.Array:
-    """Policy distillation from C* (SPEC §4), returned in KL form:
+    """Policy distillation from C* (design §4), returned in KL form:
 
         KL(p_T ‖ p_S) = Σ_a p_T,a (log p_T,a − log p_S,a),  p_T = softmax(π*/τ), p_S = softmax(π/τ)
 
@@ -147,7 +147,7 @@ MDN_TERMS = ("gmm", "reward", "done")
 def mdn_loss_from_outputs(
     outputs: Any, z: jax.Array, rewards: jax.Array, dones: jax.Array, mask: jax.Array
 ) -> tuple[jax.Array, dict[str, jax.Array]]:
-    """M's loss over segments from the head's outputs over every step (SPEC §3).
+    """M's loss over segments from the head's outputs over every step (design §3).
 
     Alignment over a segment of T steps (outputs[t] = head([h_t, one_hot(a_t)]), h_t after z_t):
       gmm    : outputs[t] vs z[t+1] for t = 0..T−2 (T−1 predictions), valid iff mask[t+1];
@@ -207,7 +207,7 @@ def mdn_loss(
 def nstep_returns(
     rewards: jax.Array, dones: jax.Array, bootstrap_value: jax.Array, gamma: float | jax.Array
 ) -> jax.Array:
-    """A2C's n-step returns, cut at episode ends (SPEC §4), by a reverse `lax.scan` over time:
+    """A2C's n-step returns, cut at episode ends (design §4), by a reverse `lax.scan` over time:
 
         G_T = V(s_T),   G_t = r_t + γ·(1 − d_t)·G_{t+1},   t = T−1, …, 0
 
@@ -241,7 +241,7 @@ def a2c_loss(
     value_weight: float = 0.5,
     entropy_weight: float = 0.01,
 ) -> tuple[jax.Array, dict[str, jax.Array]]:
-    """The synchronous advantage actor-critic loss over a batch of n-step rollouts (SPEC §4):
+    """The synchronous advantage actor-critic loss over a batch of n-step rollouts (design §4):
 
         (π, V) = C([z, h]),  A = sg(G − V)
         policy  = −mean[log π(a | z, h) · A]
@@ -275,7 +275,7 @@ def a2c_loss(
 def controller_distillation_loss(
     params: Any, batch: Any, *, model: Any, tau: float = 0.01
 ) -> tuple[jax.Array, dict[str, jax.Array]]:
-    """C's distillation from C* on simulated steps (SPEC §4), masked:
+    """C's distillation from C* on simulated steps (design §4), masked:
 
         loss = Σ mask · KL(softmax(π*/τ) ‖ softmax(C([z, h])/τ)) / Σ mask
 

@@ -1,4 +1,4 @@
-"""M: an LSTM over latents with a mixture-density head (SPEC §3).
+"""M: an LSTM over latents with a mixture-density head (design §3).
 
 Semantics: h_t = LSTM(z_t, h_{t-1}); the head on [h_t, one_hot(a_t)] predicts z_{t+1} (a GMM with G
 components per latent dim), the reward r_t and the done logit d_t. The LSTM follows

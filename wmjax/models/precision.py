@@ -1,7 +1,9 @@
 """The compute dtype of V, M and C (`precision.compute_dtype`): matmuls and convolutions take
 their inputs in `compute_dtype` and accumulate and return float32 (`preferred_element_type`).
 Parameters, optimizer states, activations between layers, losses and the MDN's log-density stay
-float32. With "float32" every helper is the plain float32 op it replaces, bit for bit.
+float32. With "float32" every helper is the plain float32 op it replaces, bit for bit; "auto"
+is resolved at trace time by `wmjax.infra.hardware.concrete_compute_dtype` (a run resolves it
+once, at its start, and records the result).
 """
 
 from __future__ import annotations
@@ -11,7 +13,9 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-COMPUTE_DTYPES = ("float32", "bfloat16")
+from wmjax.infra.hardware import concrete_compute_dtype
+
+COMPUTE_DTYPES = ("auto", "float32", "bfloat16")
 
 
 def check_compute_dtype(compute_dtype: str) -> None:
@@ -39,6 +43,7 @@ def low_precision_dot_general(compute_dtype: str):
 def dense_kwargs(compute_dtype: str) -> dict[str, Any]:
     """Keyword arguments of `nn.Dense` for `compute_dtype` (none for float32: flax's own op)."""
     check_compute_dtype(compute_dtype)
+    compute_dtype = concrete_compute_dtype(compute_dtype)
     if compute_dtype == "float32":
         return {}
     return {"dot_general": low_precision_dot_general(compute_dtype)}
@@ -46,6 +51,7 @@ def dense_kwargs(compute_dtype: str) -> dict[str, Any]:
 
 def matmul(x: jax.Array, w: jax.Array, compute_dtype: str = "float32") -> jax.Array:
     """x @ w over x's last and w's first axis, float32 out."""
+    compute_dtype = concrete_compute_dtype(compute_dtype)
     if compute_dtype == "float32":
         return x @ w
     dtype = jnp.dtype(compute_dtype)
@@ -59,6 +65,7 @@ def matmul(x: jax.Array, w: jax.Array, compute_dtype: str = "float32") -> jax.Ar
 
 def einsum(spec: str, a: jax.Array, b: jax.Array, compute_dtype: str = "float32") -> jax.Array:
     """`jnp.einsum(spec, a, b)`, float32 out."""
+    compute_dtype = concrete_compute_dtype(compute_dtype)
     if compute_dtype == "float32":
         return jnp.einsum(spec, a, b)
     dtype = jnp.dtype(compute_dtype)
@@ -67,6 +74,7 @@ def einsum(spec: str, a: jax.Array, b: jax.Array, compute_dtype: str = "float32"
 
 def conv(x: jax.Array, kernel: jax.Array, compute_dtype: str = "float32", **kwargs) -> jax.Array:
     """`lax.conv_general_dilated(x, kernel, **kwargs)`, float32 out."""
+    compute_dtype = concrete_compute_dtype(compute_dtype)
     if compute_dtype == "float32":
         return jax.lax.conv_general_dilated(x, kernel, **kwargs)
     dtype = jnp.dtype(compute_dtype)

@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from wmjax.analysis.report import build_metrics, summary_table, write_report
+from wmjax.analysis.report import Figures, build_metrics, summary_table, write_report
 from wmjax.config import ConfigError, ExperimentConfig, upgrade_recorded
 from wmjax.continual import LoopPrograms, build_loop_programs, run_continual
 from wmjax.continual.results import METRICS_CSV, metrics_csv_text, metrics_rows
@@ -25,14 +25,13 @@ from wmjax.data import DatasetError, FrameIndex, OtherSettings, collect, is_comp
 from wmjax.data.latents import Latents, from_rollouts, has_latents, load_latents, save_latents
 from wmjax.infra import distributed
 from wmjax.infra.guards import check_stop, exclusive
+from wmjax.infra.hardware import cpu_info, resolve_compute_dtype
 from wmjax.infra.io import write_json_atomic, write_text_atomic
-from wmjax.infra.progress import progress_iter
+from wmjax.infra.progress import Log, progress_iter
 from wmjax.infra.rng import Domain, VaeStream, named_rng
 from wmjax.infra.tracking import Tracker, open_tracker, summary_scalars
-from wmjax.world_model.train_vae import VAEPrograms, encode_dataset, make_vae_programs, train_vae
-
-Log = Callable[[str], None]
-Figures = list[tuple[str, str]]
+from wmjax.world_model.encode import encode_dataset
+from wmjax.world_model.train_vae import VAEPrograms, make_vae_programs, train_vae
 
 LOCATION_FIELDS = (
     "out",
@@ -296,6 +295,44 @@ class FinishedRun:
         return value
 
 
+def resolve_precision(config: ExperimentConfig, log: Log = print) -> ExperimentConfig:
+    """`config` with `precision.compute_dtype` concrete: "auto" becomes the dtype a run in
+    `config.run_dir` started with (its config.json), or else what this device computes
+    natively (`wmjax.infra.hardware`); one log line names the dtype, why, and the CPU."""
+    import jax
+
+    requested, cpu = config.precision.compute_dtype, cpu_info()
+    recorded = _recorded(config).get("precision", {}).get("compute_dtype")
+    if requested == "auto" and recorded in ("float32", "bfloat16"):
+        dtype, why = recorded, "auto: the dtype this run directory started with"
+    else:
+        dtype, why = resolve_compute_dtype(requested, jax.default_backend(), cpu)
+    log(f"[run] computing in {dtype} ({why}); CPU: {cpu.describe()}")
+    return dataclasses.replace(
+        config, precision=dataclasses.replace(config.precision, compute_dtype=dtype)
+    )
+
+
+def _recorded(config: ExperimentConfig) -> dict:
+    path = Path(config.run_dir).absolute() / "config.json"
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return {}  # no run there yet (a damaged one is reported by prepare_run_dir)
+
+
+def machine_record(config: ExperimentConfig) -> dict:
+    """What the timings were measured on: the CPU, JAX's backend and devices, the dtype."""
+    import jax
+
+    return {
+        "cpu": cpu_info().to_dict(),
+        "backend": jax.default_backend(),
+        "devices": sorted({d.device_kind for d in jax.local_devices()}),
+        "compute_dtype": config.precision.compute_dtype,
+    }
+
+
 def run_experiment(
     config: ExperimentConfig,
     analyze: Callable[[FinishedRun], Figures],
@@ -307,6 +344,7 @@ def run_experiment(
     `analyze` (the experiment's figures and analysis: (caption, relative path) figures), and
     the report, holding the run directory's lock throughout (a second process is refused).
     Returns the metrics."""
+    config = resolve_precision(config, log)
     if not distributed.current().is_main:
         return _run_member_process(config, log=log, progress=progress and config.progress)
     with exclusive(config.run_dir, what="a run"):
@@ -372,7 +410,7 @@ def _run_stages(
     track_figures(tracker, out, figures)
     write_json_atomic(out / "metrics.json", run.metrics)
     run.timings["total"] = time.perf_counter() - started
-    write_json_atomic(out / "timings.json", run.timings)
+    write_json_atomic(out / "timings.json", {**run.timings, "machine": machine_record(config)})
     notes = [
         (
             f"C trained for {config.a2c.frames_per_exposure:,} frames per exposure "

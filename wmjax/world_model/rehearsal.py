@@ -1,4 +1,4 @@
-"""Pseudo-rehearsal (SPEC §5): simulated rollouts from frozen snapshots M*, C*.
+"""Pseudo-rehearsal (design §5): simulated rollouts from frozen snapshots M*, C*.
 
 The generator is ONE jitted function, `jax.vmap` over rollouts of a `lax.scan` over time, built
 once by `make_generator`; a new snapshot of the same shapes reuses its compile. One rollout:
@@ -18,15 +18,15 @@ Sampling at temperature τ (as Ha & Schmidhuber's world models): per latent dim 
 from softmax(Π/τ), then z = μ_g + σ_g·sqrt(τ)·ε, σ = exp(clamp(log σ)) with the clamp of
 `wmjax.models.losses.gmm_nll`. τ = 1 samples the model's own mixture. τ must be > 0. Categorical draws
 (mixtures, C*'s actions) invert the CDF at one uniform each, and all of a rollout's step noise is
-drawn before its scan (`StepNoise`): on the CPU this is about a quarter faster than splitting keys
-and drawing Gumbel noise at every step, for the same distributions.
+drawn before its scan (`StepNoise`): cheaper than splitting keys and drawing Gumbel noise at every
+step, for the same distributions (docs/timings.md).
 
 Dones: d_t is stored as a soft target. A done drawn from Bernoulli(d_t) ends the rollout: the step
 with the done stays valid (mask 1) and every later step is masked (mask 0). Rewards r_t are the
 raw reward unit (an estimate of the clipped reward, not re-clipped).
 
 Without C* (no controller model, or a snapshot without controller params), actions follow the
-random data policy of SPEC §1 — repeat the previous action (the seed action at t = 0) with
+random data policy of design §1 — repeat the previous action (the seed action at t = 0) with
 probability 1/2, else draw one of the A uniformly (which may repeat it too, so
 P(a_t = a_{t−1}) = 1/2 + 1/(2A) = 7/12 for A = 6) — and policy_logits are zeros (a uniform
 softmax; they are only meaningful for distillation, which needs C*).
@@ -134,7 +134,7 @@ def draw_step_noise(key: jax.Array, length: int, latent_dim: int) -> StepNoise:
 def random_policy_action(
     u_repeat: jax.Array, u_action: jax.Array, previous_action: jax.Array, n_actions: int
 ) -> jax.Array:
-    """SPEC §1's data policy from two uniforms: the previous action when u_repeat < 1/2, else
+    """design §1's data policy from two uniforms: the previous action when u_repeat < 1/2, else
     action ⌊u_action·A⌋ (uniform over A)."""
     fresh = jnp.minimum((u_action * n_actions).astype(jnp.int32), n_actions - 1)
     return jnp.where(u_repeat < 0.5, previous_action, fresh)
@@ -234,7 +234,7 @@ def make_rehearsal_batch(
     real_batch: MDNBatch, sim: Rollouts, key: jax.Array, *, n_sim: int | None = None
 ) -> MDNBatch:
     """M's rehearsal batch: the real segments (B_real, T) followed by `n_sim` simulated rollouts
-    (default B_real: SPEC's 1:1, 16 + 16) drawn without replacement from the pool `sim`
+    (default B_real: design §5's 1:1, 16 + 16) drawn without replacement from the pool `sim`
     (length T, as the real segments). Simulated latents are exact (logvar = −inf), dones soft,
     masks as generated. Everything is float32 (actions int32), so one train-step compile
     serves every rehearsal batch."""
@@ -292,7 +292,7 @@ def decode_rollouts(
 
 
 def rollout_gif_name(iteration: int, task: str | int) -> str:
-    """SPEC §7's name for the GIF of iteration X's simulated rollouts of task Y: `m.X.Y.gif`."""
+    """design §7's name for the GIF of iteration X's simulated rollouts of task Y: `m.X.Y.gif`."""
     return f"m.{iteration}.{task}.gif"
 
 

@@ -1,6 +1,6 @@
-"""Training and evaluation of M (SPEC §3): jitted entry points built by `make_*` factories.
+"""Training and evaluation of M (design §3): jitted entry points built by `make_*` factories.
 
-One batch container serves real and simulated segments: `wmjax.world_model.batches.MDNBatch`. The train step draws z = μ + exp(½ log σ²)·ε afresh inside the step (SPEC §2);
+One batch container serves real and simulated segments: `wmjax.world_model.batches.MDNBatch`. The train step draws z = μ + exp(½ log σ²)·ε afresh inside the step (design §2);
 segments whose z is given exactly (simulated rollouts, or a fixed evaluation draw) carry
 mu = z and logvar = −inf (σ = 0), built by `exact_batch`. So one compiled step takes real-only
 batches (B = 16) and rehearsal batches (16 real + 16 simulated, B = 32) alike, one compile per
@@ -43,7 +43,7 @@ def sample_z(mu: jax.Array, logvar: jax.Array, key: jax.Array) -> jax.Array:
 def make_mdn_optimizer(
     learning_rate: float = 1e-3, grad_clip: float = 1.0
 ) -> optax.GradientTransformation:
-    """Adam with a global-norm gradient clip (SPEC §3 [decision]); build once per run."""
+    """Adam with a global-norm gradient clip (design §3 (choice)); build once per run."""
     return optax.chain(optax.clip_by_global_norm(grad_clip), optax.adam(learning_rate))
 
 

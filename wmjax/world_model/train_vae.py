@@ -1,11 +1,12 @@
-"""V's training: a jitted Adam step, the fixed test-set evaluation, early stopping with a
-checkpoint after every epoch (resumable), and encoding rollouts to (μ, log σ²) (SPEC §2).
+"""V's training: a jitted Adam step, the fixed test-set evaluation, and early stopping with a
+checkpoint after every epoch (resumable) (design §2). Encoding rollouts by V is
+`wmjax.world_model.encode`.
 
 Compiled entry points, each made once by a factory and closed over the module and optimizer:
-`make_vae_train_step`, `make_vae_eval_step`, `make_vae_encoder`; `make_vae_programs` builds
-all of them once for a run and is passed to what needs them. Frames cross the jit boundary
-as uint8 (B, 64, 64, 3) and become floats in [0, 1] inside. Shape legend: B batch, T time
-(frames of one rollout), L latent dims.
+`make_vae_train_step`, `make_vae_eval_step` and the encoder (`make_vae_encoder`);
+`make_vae_programs` builds all of them once for a run and is passed to what needs them. Frames
+cross the jit boundary as uint8 (B, 64, 64, 3) and become floats in [0, 1] inside. Shape
+legend: B batch, T time (frames of one rollout), L latent dims.
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any, NamedTuple, Protocol
 
@@ -28,7 +29,8 @@ from wmjax.infra.progress import progress_bar, progress_write
 from wmjax.infra.rng import Domain, VaeStream, named_key, named_rng
 from wmjax.infra.tracking import Tracker, vae_epoch_scalars
 from wmjax.models.losses import make_vae_loss
-from wmjax.models.vae import IMAGE_SHAPE, VAE, init_vae_params, to_unit_float
+from wmjax.models.vae import VAE, init_vae_params, to_unit_float
+from wmjax.world_model.encode import make_vae_encoder
 
 CHECKPOINT_SUBDIR = "vae"
 _PROGRESS_EVERY = 20  # steps between progress-bar updates (each one waits for the device)
@@ -74,7 +76,7 @@ def make_vae(cfg: Any, compute_dtype: str = "float32") -> VAE:
 
 
 def make_vae_optimizer(learning_rate: float = 1e-4) -> optax.GradientTransformation:
-    """V's optimizer: Adam (SPEC §2; lr 1e-4 is the [decision] default, `VAEConfig.learning_rate`)."""
+    """V's optimizer: Adam (design §2; lr 1e-4 is the (choice) default, `VAEConfig.learning_rate`)."""
     return optax.adam(learning_rate)
 
 
@@ -115,7 +117,7 @@ def make_vae_train_step(
 
     The batch loss is computed as `batch_chunks` independent half/quarter-batch chains
     (`mean_over_chunks`; same loss and gradient): XLA's CPU runtime runs them concurrently and
-    their activations stay in cache, measured ~10-20% faster on 2 cores than one chain.
+    their activations stay in cache.
     The input state is donated: do not use it after the call.
     """
     loss_fn = make_vae_loss(model, kl_tolerance)
@@ -230,7 +232,8 @@ class VAEPrograms(NamedTuple):
 
 def make_vae_programs(cfg: Any, compute_dtype: str = "float32") -> VAEPrograms:
     """Build V (computing in `compute_dtype`), Adam and every jitted program of V once (pass
-    the result to `train_vae` and `encode_dataset`, so a run compiles each once)."""
+    the result to `train_vae` and `wmjax.world_model.encode.encode_dataset`, so a run compiles
+    each once)."""
     model = make_vae(cfg, compute_dtype)
     optimizer = make_vae_optimizer(cfg.learning_rate)
     kl_tolerance = kl_tolerance_of(cfg)
@@ -241,6 +244,160 @@ def make_vae_programs(cfg: Any, compute_dtype: str = "float32") -> VAEPrograms:
         make_vae_eval_step(model, kl_tolerance),
         make_vae_encoder(model),
     )
+
+
+def _fresh_record() -> dict:
+    """The training record before the first epoch (checkpointed with the state)."""
+    return {
+        "epoch": 0,
+        "best_test_loss": math.inf,
+        "best_epoch": 0,
+        "epochs_without_improvement": 0,
+        "history": [],
+    }
+
+
+def _start_or_resume(
+    programs: VAEPrograms, checkpoint_dir: Path, seed: int
+) -> tuple[VAETrainState, Any, dict]:
+    """(train state, best parameters, record): fresh from `seed`, or from the last checkpoint
+    in `checkpoint_dir` that verifies."""
+    key = named_key(seed, Domain.VAE, VaeStream.INIT)
+    state = init_vae_train_state(programs.model, programs.optimizer, key)
+    best_params = _host_copy(state.params)
+    record = _fresh_record()
+    template = {"state": state, "best_params": best_params}
+    resumed = restore_latest_verified(checkpoint_dir, template, warn=progress_write)
+    if resumed is not None:
+        _, restored, metadata = resumed
+        state, best_params = restored["state"], restored["best_params"]
+        record = {name: metadata[name] for name in record}
+        record["best_test_loss"] = float(record["best_test_loss"])
+    # restored arrays are committed to a device, fresh ones are not: commit both alike so the
+    # train step compiles once either way
+    state = jax.device_put(state, jax.sharding.SingleDeviceSharding(jax.local_devices()[0]))
+    return state, best_params, record
+
+
+def _should_stop(cfg: Any, record: dict) -> bool:
+    """Out of epochs or of patience, by the current config (so a finished run can be extended)."""
+    out_of_epochs = cfg.max_epochs is not None and record["epoch"] >= cfg.max_epochs
+    return out_of_epochs or record["epochs_without_improvement"] >= cfg.patience
+
+
+def _train_epoch(
+    train_step: Callable,
+    state: VAETrainState,
+    frames_source: FrameSource,
+    indices: np.ndarray,
+    *,
+    label: str,
+    progress: bool,
+) -> tuple[VAETrainState, list[jax.Array], float]:
+    """One train step per row of `indices` (steps, B); returns the state, the steps' losses (on
+    the device) and the images per second after the first step (which may compile)."""
+    steps, batch_size = indices.shape
+    bar = progress_bar(steps, label, enabled=progress, leave=False)
+    train_losses = []
+    for step_index, batch_indices in enumerate(indices):
+        frames = np.asarray(frames_source[batch_indices])
+        state, metrics = train_step(state, frames)
+        train_losses.append(metrics["loss"])
+        done = step_index + 1
+        if done == 1:  # the clock starts after the first step (a compile, the first time)
+            jax.block_until_ready(metrics)
+            start = time.perf_counter()
+        if done % _PROGRESS_EVERY == 0 or done == steps:
+            loss = float(metrics["loss"])  # waits for the device: bounds the queue
+            elapsed = max(time.perf_counter() - start, 1e-9)
+            bar.set_postfix(
+                loss=f"{loss:.1f}", images_per_s=f"{(done - 1) * batch_size / elapsed:.0f}"
+            )
+            bar.update(done - bar.n)
+    bar.close()
+    elapsed = max(time.perf_counter() - start, 1e-9)
+    return state, train_losses, (steps - 1) * batch_size / elapsed
+
+
+def _check_finite(epoch: int, train_loss: float, test_loss: float, params: Any) -> None:
+    """Raise `Diverged` when a loss or a parameter of the epoch is not finite."""
+    if not (math.isfinite(train_loss) and math.isfinite(test_loss)) or not all_finite(params):
+        raise Diverged(
+            f"V diverged: epoch {epoch}: train loss {train_loss:.3g}, test loss "
+            f"{test_loss:.3g} (non-finite loss or parameters); the last good checkpoint "
+            "is kept"
+        )
+
+
+def _record_epoch(
+    cfg: Any, record: dict, epoch: int, train_loss: float, test: dict, images_per_s: float
+) -> bool:
+    """Add the epoch to `record` (early stopping's counters and the history); True when its
+    test loss is a new best by more than `cfg.min_delta`."""
+    improved = test["loss"] < record["best_test_loss"] - cfg.min_delta
+    if improved:
+        record.update(best_test_loss=test["loss"], best_epoch=epoch, epochs_without_improvement=0)
+    else:
+        record["epochs_without_improvement"] += 1
+    record["epoch"] = epoch
+    record["history"].append(
+        {
+            "epoch": epoch,
+            "train_loss": train_loss,
+            "test_loss": test["loss"],
+            "test_reconstruction": test["reconstruction"],
+            "test_kl": test["kl"],
+            "images_per_s": images_per_s,
+        }
+    )
+    return improved
+
+
+def _run_epoch(
+    cfg: Any,
+    programs: VAEPrograms,
+    state: VAETrainState,
+    record: dict,
+    frames_source: FrameSource,
+    test_frames: np.ndarray,
+    *,
+    seed: int,
+    progress: bool,
+) -> tuple[VAETrainState, bool]:
+    """The epoch after `record["epoch"]`: its train steps, the test loss (one fixed ε per test
+    frame, from the seed), the divergence check and its row in `record`; returns the state and
+    whether the test loss is a new best."""
+    epoch = record["epoch"] + 1
+    steps_per_epoch = cfg.epoch_samples // cfg.batch_size
+    indices = _epoch_indices(len(frames_source), steps_per_epoch, cfg.batch_size, seed, epoch)
+    state, train_losses, images_per_s = _train_epoch(
+        programs.train_step,
+        state,
+        frames_source,
+        indices,
+        label=f"V epoch {epoch}",
+        progress=progress,
+    )
+    test_key = named_key(seed, Domain.VAE, VaeStream.TEST_NOISE)
+    test = evaluate_vae(programs.eval_step, state.params, test_frames, test_key, cfg.encode_batch)
+    train_loss = float(np.mean(jax.device_get(train_losses)))
+    _check_finite(epoch, train_loss, test["loss"], state.params)
+    return state, _record_epoch(cfg, record, epoch, train_loss, test, images_per_s)
+
+
+def _report_epoch(record: dict, improved: bool, *, progress: bool, tracker: Tracker | None) -> None:
+    """The epoch's line (with `progress`) and its scalars to `tracker`, flushed."""
+    row = record["history"][-1]
+    if progress:
+        progress_write(
+            f"V epoch {row['epoch']}: train {row['train_loss']:.2f} "
+            f"test {row['test_loss']:.2f} (recon {row['test_reconstruction']:.2f}, "
+            f"kl {row['test_kl']:.2f}) {row['images_per_s']:.0f} images/s"
+            + (" *" if improved else f" ({record['epochs_without_improvement']} w/o gain)")
+        )
+    if tracker is not None:
+        tracker.scalars(vae_epoch_scalars(row), row["epoch"], axis="V/epoch")
+        tracker.flush()
 
 
 def train_vae(
@@ -270,107 +427,22 @@ def train_vae(
     losses (`wmjax.infra.tracking`), flushed before the epoch's checkpoint.
     """
     programs = make_vae_programs(cfg) if programs is None else programs
-    model, optimizer = programs.model, programs.optimizer
-    train_step, eval_step = programs.train_step, programs.eval_step
     checkpoint_dir = Path(workdir).absolute() / CHECKPOINT_SUBDIR
     test_frames = _fixed_test_subset(test_frames, cfg.test_samples, seed)
     if len(test_frames) == 0:
         raise ValueError("train_vae needs at least one test frame")
-    num_frames = len(frames_source)
-    steps_per_epoch = cfg.epoch_samples // cfg.batch_size
-    test_key = named_key(seed, Domain.VAE, VaeStream.TEST_NOISE)
+    state, best_params, record = _start_or_resume(programs, checkpoint_dir, seed)
 
-    state = init_vae_train_state(model, optimizer, named_key(seed, Domain.VAE, VaeStream.INIT))
-    best_params = _host_copy(state.params)
-    record = {
-        "epoch": 0,
-        "best_test_loss": math.inf,
-        "best_epoch": 0,
-        "epochs_without_improvement": 0,
-        "history": [],
-    }
-    template = {"state": state, "best_params": best_params}
-    resumed = restore_latest_verified(checkpoint_dir, template, warn=progress_write)
-    if resumed is not None:
-        _, restored, metadata = resumed
-        state, best_params = restored["state"], restored["best_params"]
-        record = {name: metadata[name] for name in record}
-        record["best_test_loss"] = float(record["best_test_loss"])
-    # restored arrays are committed to a device, fresh ones are not: commit both alike so the
-    # train step compiles once either way
-    state = jax.device_put(state, jax.sharding.SingleDeviceSharding(jax.local_devices()[0]))
-
-    def should_stop() -> bool:  # from the current config, so a finished run can be extended
-        out_of_epochs = cfg.max_epochs is not None and record["epoch"] >= cfg.max_epochs
-        return out_of_epochs or record["epochs_without_improvement"] >= cfg.patience
-
-    epoch = record["epoch"]
-    while not should_stop():
-        epoch += 1
-        indices = _epoch_indices(num_frames, steps_per_epoch, cfg.batch_size, seed, epoch)
-        bar = progress_bar(steps_per_epoch, f"V epoch {epoch}", enabled=progress, leave=False)
-        train_losses = []
-        for step_index, batch_indices in enumerate(indices):
-            frames = np.asarray(frames_source[batch_indices])
-            state, metrics = train_step(state, frames)
-            train_losses.append(metrics["loss"])
-            done = step_index + 1
-            if done == 1:  # the clock starts after the first step (a compile, the first time)
-                jax.block_until_ready(metrics)
-                start = time.perf_counter()
-            if done % _PROGRESS_EVERY == 0 or done == steps_per_epoch:
-                loss = float(metrics["loss"])  # waits for the device: bounds the queue
-                elapsed = max(time.perf_counter() - start, 1e-9)
-                bar.set_postfix(
-                    loss=f"{loss:.1f}", images_per_s=f"{(done - 1) * cfg.batch_size / elapsed:.0f}"
-                )
-                bar.update(done - bar.n)
-        bar.close()
-        elapsed = max(time.perf_counter() - start, 1e-9)
-        images_per_s = (steps_per_epoch - 1) * cfg.batch_size / elapsed
-
-        test = evaluate_vae(eval_step, state.params, test_frames, test_key, cfg.encode_batch)
-        train_loss = float(np.mean(jax.device_get(train_losses)))
-        if not (math.isfinite(train_loss) and math.isfinite(test["loss"])) or not all_finite(
-            state.params
-        ):
-            raise Diverged(
-                f"V diverged: epoch {epoch}: train loss {train_loss:.3g}, test loss "
-                f"{test['loss']:.3g} (non-finite loss or parameters); the last good checkpoint "
-                "is kept"
-            )
-        improved = test["loss"] < record["best_test_loss"] - cfg.min_delta
+    while not _should_stop(cfg, record):
+        state, improved = _run_epoch(
+            cfg, programs, state, record, frames_source, test_frames, seed=seed, progress=progress
+        )
         if improved:
             best_params = _host_copy(state.params)
-            record.update(
-                best_test_loss=test["loss"], best_epoch=epoch, epochs_without_improvement=0
-            )
-        else:
-            record["epochs_without_improvement"] += 1
-        record["epoch"] = epoch
-        record["history"].append(
-            {
-                "epoch": epoch,
-                "train_loss": train_loss,
-                "test_loss": test["loss"],
-                "test_reconstruction": test["reconstruction"],
-                "test_kl": test["kl"],
-                "images_per_s": images_per_s,
-            }
-        )
-        if progress:
-            progress_write(
-                f"V epoch {epoch}: train {record['history'][-1]['train_loss']:.2f} "
-                f"test {test['loss']:.2f} (recon {test['reconstruction']:.2f}, kl {test['kl']:.2f}) "
-                f"{images_per_s:.0f} images/s"
-                + (" *" if improved else f" ({record['epochs_without_improvement']} w/o gain)")
-            )
-        if tracker is not None:
-            tracker.scalars(vae_epoch_scalars(record["history"][-1]), epoch, axis="V/epoch")
-            tracker.flush()
+        _report_epoch(record, improved, progress=progress, tracker=tracker)
         save_checkpoint(
             checkpoint_dir,
-            epoch,
+            record["epoch"],
             {"state": state, "best_params": best_params},
             {**record, "config": _config_record(cfg)},
             max_to_keep=2,
@@ -384,87 +456,3 @@ def train_vae(
         record["epoch"],
         record["history"],
     )
-
-
-# ---- encoding ---------------------------------------------------------------------------------
-
-
-def make_vae_encoder(model: VAE) -> Callable[[Any, jax.Array], tuple[jax.Array, jax.Array]]:
-    """`jax.jit`ted `(params, frames (B, 64, 64, 3) uint8) -> (μ, log σ²)`, each (B, L) float16."""
-
-    def encode(params: Any, frames: jax.Array) -> tuple[jax.Array, jax.Array]:
-        mu, logvar = model.apply(params, to_unit_float(frames), method=VAE.encode)
-        return mu.astype(jnp.float16), logvar.astype(jnp.float16)
-
-    return jax.jit(encode)
-
-
-def encode_dataset(
-    params: Any,
-    rollout_frames: Iterable[np.ndarray],
-    *,
-    model: VAE,
-    batch_size: int = 256,
-    encoder: Callable | None = None,
-) -> Iterator[tuple[np.ndarray, np.ndarray]]:
-    """Encode each rollout's uint8 frames (T, 64, 64, 3) to (μ, log σ²), each (T, L) float16.
-
-    A generator, one result per input rollout, in order. Frames of consecutive rollouts are
-    packed into batches of exactly `batch_size` (the last one zero-padded), so the jitted
-    encoder compiles once and memory stays bounded by a few batches plus one rollout.
-    Pass `encoder` (from `make_vae_encoder`) to reuse a compiled encoder across calls.
-    Values are stored as float16 (about 3 significant digits, ample for sampling z).
-    """
-    encode = encoder if encoder is not None else make_vae_encoder(model)
-    pending_frames: list[np.ndarray] = []  # frames waiting for a full batch
-    pending_count = 0
-    owners: list[
-        list
-    ] = []  # per unfinished rollout: [frames left to encode, mu parts, logvar parts]
-
-    def run_batch(frames: np.ndarray) -> None:
-        valid = len(frames)
-        if valid < batch_size:
-            padding = np.zeros((batch_size - valid, *frames.shape[1:]), np.uint8)
-            frames = np.concatenate([frames, padding])
-        mu, logvar = jax.device_get(encode(params, frames))
-        offset = 0
-        for owner in owners:  # hand the rows to the rollouts they came from, oldest first
-            if offset == valid:
-                break
-            take = min(owner[0], valid - offset)
-            if take:
-                owner[1].append(mu[offset : offset + take])
-                owner[2].append(logvar[offset : offset + take])
-                owner[0] -= take
-                offset += take
-
-    def finished() -> Iterator[tuple[np.ndarray, np.ndarray]]:
-        while owners and owners[0][0] == 0:
-            _, mus, logvars = owners.pop(0)
-            latent = (0, model.latent_dim)
-            yield (
-                np.concatenate(mus) if mus else np.zeros(latent, np.float16),
-                np.concatenate(logvars) if logvars else np.zeros(latent, np.float16),
-            )
-
-    for frames in rollout_frames:
-        frames = np.asarray(frames)
-        if frames.ndim != 4 or frames.shape[1:] != IMAGE_SHAPE or frames.dtype != np.uint8:
-            raise ValueError(
-                f"expected uint8 frames (T, 64, 64, 3), got {frames.dtype} {frames.shape}"
-            )
-        owners.append([len(frames), [], []])
-        pending_frames.append(frames)
-        pending_count += len(frames)
-        if pending_count >= batch_size:
-            joined = np.concatenate(pending_frames)
-            start = 0
-            while pending_count - start >= batch_size:
-                run_batch(joined[start : start + batch_size])
-                start += batch_size
-            pending_frames, pending_count = [joined[start:]], pending_count - start
-        yield from finished()
-    if pending_count:
-        run_batch(np.concatenate(pending_frames))
-    yield from finished()
