@@ -147,8 +147,24 @@ def run(report) -> None:
     report("epoch_s_sequential_R3", sequential, "s")
     report("epoch_s_vmapped_R3", vmapped, "s")
     report("vmapped_vs_sequential_R3", sequential / vmapped, "x")
+    _fraction_of_peak(report, programs.config, with_one, without_one)
     _members_in_parallel(report, programs, epoch_of)
     _one_member_ceiling(report)
+
+
+def _fraction_of_peak(report, config, with_s: float, without_s: float) -> None:
+    """The share of the cores' float32 FMA peak one member's epoch reaches (`bench/flops.py`
+    counts its matmul FLOPs from the shapes)."""
+    from bench.flops import clock_ghz, epoch_flops, fma_peak_flops
+    from wmjax.infra.hardware import cpu_info
+
+    cpu = cpu_info()
+    peak = fma_peak_flops(cpu, clock_ghz())
+    report("peak_gflops_fp32_fma", peak / 1e9, "GFLOP/s")
+    for name, seconds, rehearsal in (("with", with_s, True), ("without", without_s, False)):
+        flops = epoch_flops(config, with_rehearsal=rehearsal)
+        report(f"epoch_gflop_{name}", flops / 1e9, "GFLOP")
+        report(f"fraction_of_peak_{name}", flops / seconds / peak, "x")
 
 
 def _members_in_parallel(report, programs, epoch_of) -> None:

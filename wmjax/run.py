@@ -27,6 +27,7 @@ from wmjax.data import DatasetError  # noqa: E402
 from wmjax.infra import distributed  # noqa: E402
 from wmjax.infra.checkpoint import CheckpointCorruptError  # noqa: E402
 from wmjax.infra.guards import DirectoryLocked, Diverged, StopRequested, install_stop_handlers  # noqa: E402
+from wmjax.infra.io import DamagedFile  # noqa: E402
 from wmjax.pipeline.experiments import load_experiment  # noqa: E402
 
 
@@ -50,7 +51,7 @@ def main(argv: list[str] | None = None) -> int:
         experiment.run(config)
     except (ConfigError, MissingAnalysisDeps, DirectoryLocked) as error:
         fail(str(error))
-    except (DatasetError, Diverged, CheckpointCorruptError) as error:
+    except (DatasetError, Diverged, CheckpointCorruptError, DamagedFile) as error:
         fail(str(error), status=1)
     except StopRequested as stop:
         command = " ".join(["python -m wmjax.run", *map(shlex.quote, argv)])

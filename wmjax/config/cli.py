@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import contextlib
 import io
+import os
 import re
 import sys
 from collections.abc import Sequence
@@ -24,10 +25,24 @@ _BOX_CHARS = re.compile(r"[│╭╮╰╯─]+")
 
 
 def fail(message: str, status: int = 2) -> None:
-    """Print `error: message` as one line on stderr and exit with `status`."""
+    """Print `error: message` as one line on stderr and exit with `status`. Nothing follows the
+    line: what libraries' threads still print while the process ends (orbax's and
+    tensorstore's callbacks after a failed write) goes to /dev/null."""
     one_line = " ".join(message.split())
-    print(f"error: {one_line}", file=sys.stderr)
+    print(f"error: {one_line}", file=sys.stderr, flush=True)
+    _silence_stderr()
     raise SystemExit(status)
+
+
+def _silence_stderr() -> None:
+    if hasattr(sys, "ps1") or "ipykernel" in sys.modules:
+        return  # an interactive session goes on after the error: keep its stderr
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, 2)
+        os.close(devnull)
+    except OSError:
+        pass
 
 
 def _one_line_from_tyro(text: str) -> str:

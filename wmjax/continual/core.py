@@ -1,6 +1,5 @@
 """The pure core of the continual loop: a member-stacked group state and the compiled programs
-that advance it, each made by its `make_*` factory and all built once per run by
-`build_loop_programs` (no process-wide caches).
+that advance it, each made by its `make_*` factory, all built once per run by `build_loop_programs`.
 
 A group's state (`GroupState`) holds, with a leading member axis on every leaf, M's train state,
 M* (the snapshot frozen at the last exposure boundary), C's state and C* when the controller is

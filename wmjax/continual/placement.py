@@ -14,19 +14,30 @@ programs; elementwise programs (`begin_epoch`, the finite check) do run as one S
 
 A group whose members do not fill its devices is padded with masked copies of its first
 member (`Member.padding`): they compute and are never trained, logged or saved.
+
+`member_layout` decides a run's layout once, when it starts, and records it in `layout.json`,
+so a resumed run keeps it.
 """
 
 from __future__ import annotations
 
 import functools
+import json
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import jax
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from wmjax.config import ConfigError, ExperimentConfig
+from wmjax.continual.schedule import Member, member_groups
+from wmjax.infra import distributed
+from wmjax.infra.io import write_json_atomic
+from wmjax.infra.progress import progress_write
 
 MEMBER_AXIS = "member"
 
@@ -122,3 +133,88 @@ def placement_for(n_members: int, devices: Sequence[Any], *, stack: bool) -> Pla
     replications as one group)."""
     per_device = math.ceil(n_members / len(devices)) if stack else 1
     return Placement(tuple(devices), per_device)
+
+
+LAYOUT_FILE = "layout.json"
+"""How the run's members were laid out when it started (groups, devices, processes)."""
+
+
+def member_layout(
+    out: Path, config: ExperimentConfig, devices: Sequence[Any], processes: distributed.Processes
+) -> tuple[Placement, list[list[Member]]]:
+    """The placement of every group and the groups of `config`'s members: the layout recorded
+    in `out/layout.json` when the run started (a resumed run keeps it, so its numbers do not
+    change), else the layout of `devices` (`config.devices` of them, 0 for all), recorded by
+    process 0 (a run with checkpoints but no such file: one device). A ConfigError (one line)
+    when the recorded layout needs more devices than this process has, or another number of
+    processes."""
+    path = out / LAYOUT_FILE
+    recorded = _recorded_layout(path)
+    if recorded is not None:
+        n_devices, per_device, n_processes = (
+            recorded["devices"],
+            recorded["per_device"],
+            recorded["processes"],
+        )
+    elif _one_member_groups(out, config):  # a run from before layout.json: one device
+        n_devices, n_processes = 1, 1
+        per_device = config.replications if config.vmap_replications else 1
+    else:
+        if config.devices > len(devices):
+            raise ConfigError(
+                f"devices={config.devices} is invalid: allowed 0 (every device) or 1.."
+                f"{len(devices)} (this process's devices)"
+            )
+        wanted = list(devices[: config.devices or len(devices)])
+        n_members = config.replications * (2 if config.grouping == "replication" else 1)
+        if not config.vmap_replications:
+            wanted = wanted[: max(1, min(len(wanted), n_members))]
+        placement = placement_for(config.replications, wanted, stack=config.vmap_replications)
+        n_devices, per_device, n_processes = len(wanted), placement.per_device, processes.count
+    if n_devices > len(devices) or n_processes != processes.count:
+        raise ConfigError(
+            f"out={str(out)!r} holds a run laid out over {n_devices} device(s) per process and "
+            f"{n_processes} process(es) ({LAYOUT_FILE}); this process has {len(devices)} and the "
+            f"run {processes.count}: resume with at least {n_devices} device(s) and "
+            f"{n_processes} process(es), or choose another --out"
+        )
+    placement = Placement(tuple(devices[:n_devices]), per_device)
+    groups = member_groups(config, placement.size, grouping=config.grouping)
+    if recorded is None and processes.is_main:
+        write_json_atomic(
+            path,
+            {
+                "devices": n_devices,
+                "per_device": per_device,
+                "processes": n_processes,
+                "groups": [[m.name for m in g] for g in groups],
+            },
+        )
+    return placement, groups
+
+
+def _recorded_layout(path: Path) -> dict | None:
+    """The layout `path` records; None where it is missing, or damaged (one warning: it is laid
+    out again, as when the run started, over the same devices)."""
+    if not path.exists():
+        return None
+    try:
+        recorded = json.loads(path.read_text())
+        if all(isinstance(recorded.get(k), int) for k in ("devices", "per_device", "processes")):
+            return recorded
+    except (ValueError, UnicodeDecodeError, AttributeError):
+        pass
+    progress_write(
+        f"warning: {path} is damaged: the members are laid out again over this process's devices"
+    )
+    return None
+
+
+def _one_member_groups(out: Path, config: ExperimentConfig) -> bool:
+    """The run's checkpoints hold one member per group (a run of one device)."""
+    folder = out / "checkpoints"
+    groups = [p for p in folder.glob("group*") if p.name[5:].isdigit()] if folder.is_dir() else []
+    n_members = config.replications * 2
+    if not folder.is_dir() or config.vmap_replications:
+        return False
+    return not groups or len(groups) >= n_members

@@ -13,7 +13,7 @@ from pathlib import Path
 
 from wmjax.config import ExperimentConfig
 from wmjax.continual.schedule import CONDITIONS, Exposure, schedules_for
-from wmjax.infra.io import read_jsonl
+from wmjax.infra.io import DamagedFile, read_jsonl
 from wmjax.infra.rng import replication_seed
 
 EPOCH_LOG = "log.jsonl"
@@ -77,8 +77,9 @@ def collect_results(
                     trained[row["condition"]][epoch] = row.get("trained", True)
         missing = [c for c in CONDITIONS if any(v is None for v in curves[c])]
         if missing:
-            raise RuntimeError(
-                f"replication {r} has no logged epochs for {missing}; the run is incomplete"
+            raise DamagedFile(
+                f"{Path(out_dir) / EPOCH_LOG} lacks epochs of replication {r} ({', '.join(missing)}) "
+                "that the run has passed: restore the file, or delete the run directory and run again"
             )
         result = {
             "seed": replication_seed(config.seed, r),
@@ -92,8 +93,10 @@ def collect_results(
             for c in CONDITIONS:
                 entries = [rewards.get((r, c, e)) for e in range(len(schedule))]
                 if any(x is None for x in entries):
-                    raise RuntimeError(
-                        f"replication {r} ({c}) lacks C's reward for some exposures; the run is incomplete"
+                    raise DamagedFile(
+                        f"{Path(out_dir) / REWARDS_LOG} lacks C's reward of some exposures of "
+                        f"replication {r} ({c}) that the run has passed: restore the file, or "
+                        "delete the run directory and run again"
                     )
                 result["reward"][c] = [
                     {k: v for k, v in x.items() if k not in ("replication", "condition")}

@@ -25,7 +25,6 @@ the epoch before (M's last epoch of the exposure is recomputed identically).
 
 from __future__ import annotations
 
-import json
 import os
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -36,7 +35,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from wmjax.config import ConfigError, ExperimentConfig
+from wmjax.config import ExperimentConfig
 from wmjax.continual.core import (
     GroupState,
     LoopPrograms,
@@ -49,16 +48,16 @@ from wmjax.continual.core import (
     train_keys,
 )
 from wmjax.continual.phases import RealData, train_controllers
-from wmjax.continual.placement import Placement, placement_for
+from wmjax.continual.placement import LAYOUT_FILE, Placement, member_layout  # noqa: F401 (re-exported)
 from wmjax.continual.plan import MemberPlan, member_mask, plan_epoch
-from wmjax.continual.results import EPOCH_LOG, REWARDS_LOG, collect_results
-from wmjax.continual.schedule import Exposure, Member, member_groups, schedules_for
+from wmjax.continual.results import EPOCH_LOG, REWARDS_LOG, collect_results, read_log
+from wmjax.continual.schedule import Exposure, Member, schedules_for
 from wmjax.continual.segments import fixed_test_segments, real_epoch_batches
 from wmjax.data.latents import Latents
 from wmjax.infra import distributed
 from wmjax.infra.checkpoint import restore_latest_verified, save_checkpoint
 from wmjax.infra.guards import Diverged, check_stop
-from wmjax.infra.io import append_jsonl, repair_jsonl, write_json_atomic
+from wmjax.infra.io import DamagedFile, append_jsonl, repair_jsonl, verify_jsonl
 from wmjax.infra.progress import progress_bar
 from wmjax.infra.rng import test_segments_seed
 from wmjax.infra.tracking import Tracker, mdn_epoch_scalars
@@ -116,25 +115,14 @@ def run_continual(
     if processes.is_main:
         for name in (EPOCH_LOG, REWARDS_LOG):
             repair_jsonl(out / name)
+            verify_jsonl(out / name)  # a damaged record is found before any training
     placement, groups = member_layout(out, config, jax.local_devices(), processes)
     distributed.barrier("continual-start")  # the logs are repaired, the layout recorded
-    mdn = config.mdn
-    test_segments = stack_members(
-        [
-            fixed_test_segments(
-                test_latents[t],
-                mdn.eval_segments,
-                mdn.seq_len,
-                test_segments_seed(mdn.eval_seed, j),
-            )
-            for j, t in enumerate(config.tasks)
-        ]
-    )
     loop = Loop(
         programs=programs,
         out=out,
         schedules=schedules_for(config),
-        test_segments=placement.replicate(test_segments),
+        test_segments=placement.replicate(_test_segments(config, test_latents)),
         real_data=RealData(programs, train_latents, vae_params, log),
         vae_params=vae_params,
         log=log,
@@ -151,62 +139,33 @@ def run_continual(
     return collect_results(out, config, loop.schedules)
 
 
-LAYOUT_FILE = "layout.json"
-"""How the run's members were laid out when it started (groups, devices, processes)."""
-
-
-def member_layout(
-    out: Path, config: ExperimentConfig, devices: Sequence[Any], processes: distributed.Processes
-) -> tuple[Placement, list[list[Member]]]:
-    """The placement of every group and the groups of `config`'s members: the layout recorded
-    in `out/layout.json` when the run started (a resumed run keeps it, so its numbers do not
-    change), else the layout of `devices` (`config.devices` of them, 0 for all), recorded by
-    process 0 (a run with checkpoints but no such file: one device). A ConfigError (one line)
-    when the recorded layout needs more devices than this process has, or another number of
-    processes."""
-    path = out / LAYOUT_FILE
-    if path.exists():
-        recorded = json.loads(path.read_text())
-        n_devices, per_device, n_processes = (
-            recorded["devices"],
-            recorded["per_device"],
-            recorded["processes"],
+def _check_logged(out: Path, group_index: int, start_epoch: int, ckpt_dir: Path) -> None:
+    """`DamagedFile` (one line) where log.jsonl lacks epochs the group's checkpoint has passed:
+    their record is lost, and only retraining the group brings it back."""
+    logged = {epoch for group, epoch in read_log(out) if group == group_index}
+    lost = [epoch for epoch in range(start_epoch) if epoch not in logged]
+    if lost:
+        raise DamagedFile(
+            f"{out / EPOCH_LOG} lacks epochs {lost[0]}..{lost[-1]} of group {group_index}, which "
+            f"its checkpoint has passed: restore the file, or delete {ckpt_dir} to train that "
+            "group again"
         )
-    elif (out / "checkpoints").is_dir():
-        n_devices, n_processes = 1, 1
-        per_device = config.replications if config.vmap_replications else 1
-    else:
-        if config.devices > len(devices):
-            raise ConfigError(
-                f"devices={config.devices} is invalid: allowed 0 (every device) or 1.."
-                f"{len(devices)} (this process's devices)"
+
+
+def _test_segments(config: ExperimentConfig, test_latents: dict[str, Latents]) -> MDNBatch:
+    """Every task's fixed test segments, stacked over the tasks."""
+    mdn = config.mdn
+    return stack_members(
+        [
+            fixed_test_segments(
+                test_latents[t],
+                mdn.eval_segments,
+                mdn.seq_len,
+                test_segments_seed(mdn.eval_seed, j),
             )
-        wanted = list(devices[: config.devices or len(devices)])
-        n_members = config.replications * (2 if config.grouping == "replication" else 1)
-        if not config.vmap_replications:
-            wanted = wanted[: max(1, min(len(wanted), n_members))]
-        placement = placement_for(config.replications, wanted, stack=config.vmap_replications)
-        n_devices, per_device, n_processes = len(wanted), placement.per_device, processes.count
-    if n_devices > len(devices) or n_processes != processes.count:
-        raise ConfigError(
-            f"out={str(out)!r} holds a run laid out over {n_devices} device(s) per process and "
-            f"{n_processes} process(es) ({LAYOUT_FILE}); this process has {len(devices)} and the "
-            f"run {processes.count}: resume with at least {n_devices} device(s) and "
-            f"{n_processes} process(es), or choose another --out"
-        )
-    placement = Placement(tuple(devices[:n_devices]), per_device)
-    groups = member_groups(config, placement.size, grouping=config.grouping)
-    if not path.exists() and processes.is_main:
-        write_json_atomic(
-            path,
-            {
-                "devices": n_devices,
-                "per_device": per_device,
-                "processes": n_processes,
-                "groups": [[m.name for m in g] for g in groups],
-            },
-        )
-    return placement, groups
+            for j, t in enumerate(config.tasks)
+        ]
+    )
 
 
 def run_group(loop: Loop, group_index: int, members: Sequence[Member], *, n_groups: int) -> None:
@@ -218,6 +177,7 @@ def run_group(loop: Loop, group_index: int, members: Sequence[Member], *, n_grou
     restored = restore_latest_verified(ckpt_dir, state, warn=loop.log)  # None: no checkpoint
     if restored is not None:
         start_epoch, state, _ = restored
+        _check_logged(loop.out, group_index, start_epoch, ckpt_dir)
     if start_epoch >= loop.total_epochs:
         return
     state = placement.place(state)

@@ -34,7 +34,7 @@ from wmjax.data.store import (
     _write_shard,
 )
 from wmjax.infra.guards import check_stop, exclusive
-from wmjax.infra.progress import progress_bar
+from wmjax.infra.progress import progress_bar, progress_write
 from wmjax.infra.rng import collection_entropy
 
 
@@ -245,7 +245,10 @@ def collect(
         frameskip=env_config.frameskip,
         repeat_action_probability=env_config.repeat_action_probability,
     )
-    with exclusive(Path(out_dir).absolute() / game, what="a collection") as game_dir:
+    # another process collecting the same game (a seed started beside this one): wait for it,
+    # then find its shards complete
+    folder = Path(out_dir).absolute() / game
+    with exclusive(folder, what="a collection", wait=progress_write) as game_dir:
         return _collect_into(
             game_dir, settings, n_envs=n_envs, env_config=env_config, progress=progress
         )

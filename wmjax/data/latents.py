@@ -1,8 +1,10 @@
 """The encoded dataset M trains on: per game and split, V's μ and log σ² of every frame (float16,
 which keeps 3 significant digits, ample for a latent that M re-samples every batch) beside the
 rollouts' actions, clipped rewards and dones, all flat with rollout offsets. Small enough to keep
-in memory (the paper scale is ~60 MB per game), stored as one uncompressed `.npz` per split,
-written atomically.
+in memory, stored as one uncompressed `.npz` per split, written atomically, with its SHA-256
+digest beside it (`<game>.<split>.sha256`, written after the npz): a damaged, truncated or
+undigested file is re-encoded from V and the dataset by the encode stage (`latents_problem`),
+and `load_latents` refuses one that fails its digest.
 """
 
 from __future__ import annotations
@@ -14,6 +16,8 @@ from pathlib import Path
 import numpy as np
 
 from wmjax.data import sample_segments
+from wmjax.data.store import DatasetError
+from wmjax.infra.io import file_sha256, write_text_atomic
 
 FIELDS = ("mu", "logvar", "actions", "rewards", "dones", "offsets")
 
@@ -57,8 +61,28 @@ def latents_path(directory: str | os.PathLike, game: str, split: str) -> Path:
     return Path(directory).absolute() / f"{game}.{split}.npz"
 
 
+def digest_path(directory: str | os.PathLike, game: str, split: str) -> Path:
+    return latents_path(directory, game, split).with_suffix(".sha256")
+
+
+def latents_problem(directory: str | os.PathLike, game: str, split: str) -> str | None:
+    """What is wrong with the stored latents of (game, split), or None where they are intact."""
+    path, digest = latents_path(directory, game, split), digest_path(directory, game, split)
+    if not path.exists():
+        return "is missing"
+    if not digest.exists():
+        return f"has no SHA-256 digest ({digest.name} is missing)"
+    try:
+        expected = digest.read_text().strip()
+    except (OSError, UnicodeDecodeError):
+        expected = ""
+    if file_sha256(path) != expected:
+        return f"does not match its SHA-256 digest ({digest.name}): damaged or truncated"
+    return None
+
+
 def save_latents(directory: str | os.PathLike, game: str, split: str, latents: Latents) -> Path:
-    """Write `latents` atomically (temporary file, fsync, rename)."""
+    """Write `latents` atomically (temporary file, fsync, rename), then its digest."""
     path = latents_path(directory, game, split)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp.npz")
@@ -67,16 +91,25 @@ def save_latents(directory: str | os.PathLike, game: str, split: str, latents: L
         handle.flush()
         os.fsync(handle.fileno())
     os.replace(tmp, path)
+    write_text_atomic(digest_path(directory, game, split), file_sha256(path) + "\n")
     return path
 
 
 def load_latents(directory: str | os.PathLike, game: str, split: str) -> Latents:
+    """The latents of (game, split); a DatasetError naming the file where it fails its digest."""
+    problem = latents_problem(directory, game, split)
+    if problem is not None:
+        raise DatasetError(
+            f"{latents_path(directory, game, split)} {problem}; run the same command again to "
+            "re-encode it from V and the dataset"
+        )
     with np.load(latents_path(directory, game, split)) as stored:
         return Latents(**{name: stored[name] for name in FIELDS})
 
 
 def has_latents(directory: str | os.PathLike, game: str, split: str) -> bool:
-    return latents_path(directory, game, split).exists()
+    """Stored and intact (`latents_problem` is None)."""
+    return latents_problem(directory, game, split) is None
 
 
 def from_rollouts(rollouts, mu_logvar) -> Latents:

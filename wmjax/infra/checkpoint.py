@@ -22,12 +22,16 @@ on restore when the template holds a typed key; raw uint32 keys are plain arrays
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import hashlib
 import json
 import os
 import re
 import shutil
-from collections.abc import Callable
+import sys
+import tempfile
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -37,7 +41,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 from wmjax.infra import distributed
-from wmjax.infra.io import write_text_atomic
+from wmjax.infra.io import file_sha256, write_text_atomic
 
 MANIFEST_SUFFIX = ".integrity.json"
 FORMAT_VERSION = 1
@@ -91,17 +95,9 @@ def _canonical_json(metadata: dict) -> str:
     return json.dumps(metadata, sort_keys=True, separators=(",", ":"))
 
 
-def _file_sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as handle:
-        for block in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
-
-
 def _file_digests(step_dir: Path) -> dict[str, str]:
     return {
-        str(path.relative_to(step_dir)): _file_sha256(path)
+        str(path.relative_to(step_dir)): file_sha256(path)
         for path in sorted(step_dir.rglob("*"))
         if path.is_file()
     }
@@ -126,6 +122,8 @@ def _remove_step(directory: Path, step: int) -> None:
     """Manifest first, so an interrupted removal leaves an incomplete (ignored) step."""
     _manifest_path(directory, step).unlink(missing_ok=True)
     shutil.rmtree(directory / str(step), ignore_errors=True)
+    for leftover in directory.glob(f"{step}.orbax-checkpoint-tmp*"):  # a save the disk cut short
+        shutil.rmtree(leftover, ignore_errors=True)
 
 
 def _abstract(host_tree: Any) -> Any:
@@ -235,19 +233,10 @@ def save_checkpoint(
     if distributed.current().count > 1:
         _save_process_local(directory / str(step), host_state, metadata_json)
     else:
-        manager = _manager(directory, create=True)
         try:
-            saved = manager.save(
-                step,
-                force=True,
-                args=ocp.args.Composite(
-                    state=ocp.args.StandardSave(host_state),
-                    metadata=ocp.args.JsonSave(json.loads(metadata_json)),
-                ),
-            )
-            manager.wait_until_finished()
-        finally:
-            manager.close()
+            saved = _save_with_orbax(directory, step, host_state, metadata_json)
+        except Exception as error:  # tensorstore's status errors are ValueErrors, not OSErrors
+            raise as_os_error(error, directory / str(step)) from None
         if not saved:
             raise RuntimeError(f"orbax declined to save step {step} in {directory}")
 
@@ -266,6 +255,76 @@ def save_checkpoint(
             _remove_step(directory, old_step)
 
 
+@contextlib.contextmanager
+def _stderr_held() -> Iterator[None]:
+    """Send fd 2 to a temporary file for the block: its text goes back to stderr when the block
+    succeeds, and is dropped when it raises. orbax and tensorstore log a failed write from their
+    threads (absl tracebacks, asyncio callbacks) before the error reaches the caller, which
+    reports it in one line."""
+    sys.stderr.flush()
+    saved = os.dup(2)
+    succeeded = False
+    with tempfile.TemporaryFile() as held:
+        os.dup2(held.fileno(), 2)
+        try:
+            yield
+            succeeded = True
+        finally:
+            sys.stderr.flush()
+            os.dup2(saved, 2)
+            os.close(saved)
+            if succeeded:
+                held.seek(0)
+                text = held.read()
+                if text:
+                    os.write(2, text)
+
+
+def _save_with_orbax(directory: Path, step: int, host_state: Any, metadata_json: str) -> bool:
+    with _stderr_held():
+        return _orbax_save(directory, step, host_state, metadata_json)
+
+
+def _orbax_save(directory: Path, step: int, host_state: Any, metadata_json: str) -> bool:
+    manager = _manager(directory, create=True)
+    try:
+        saved = manager.save(
+            step,
+            force=True,
+            args=ocp.args.Composite(
+                state=ocp.args.StandardSave(host_state),
+                metadata=ocp.args.JsonSave(json.loads(metadata_json)),
+            ),
+        )
+        manager.wait_until_finished()
+    finally:
+        manager.close()
+    return saved
+
+
+STATUS_ERRNO = {
+    "RESOURCE_EXHAUSTED": errno.ENOSPC,
+    "No space left on device": errno.ENOSPC,
+    "PERMISSION_DENIED": errno.EACCES,
+    "Permission denied": errno.EACCES,
+    "Read-only file system": errno.EROFS,
+    "NOT_FOUND": errno.ENOENT,
+}
+"""Words of tensorstore's (absl) status errors and their OS error numbers."""
+
+
+def as_os_error(error: BaseException, path: Path) -> OSError:
+    """`error` of a checkpoint library as the OSError it stands for (naming `path`), so the
+    entry point reports it in one line like any other write error."""
+    if isinstance(error, OSError):
+        return error if error.filename else OSError(error.errno, error.strerror, str(path))
+    text = str(error)
+    for word, number in STATUS_ERRNO.items():
+        if word in text:
+            return OSError(number, os.strerror(number), str(path))
+    return OSError(errno.EIO, f"the checkpoint library failed: {_one_line(error)}", str(path))
+
+
 def _read_manifest(manifest_path: Path) -> dict:
     try:
         return json.loads(manifest_path.read_text())
@@ -279,7 +338,7 @@ def _verify_files(step_dir: Path, recorded_files: dict[str, str]) -> None:
         path = step_dir / relative
         if not path.is_file():
             raise CheckpointCorruptError(f"checkpoint file {path} is missing")
-        if _file_sha256(path) != recorded:
+        if file_sha256(path) != recorded:
             raise CheckpointCorruptError(f"checkpoint file {path} does not match its SHA-256")
 
 

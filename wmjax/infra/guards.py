@@ -3,7 +3,9 @@ SIGTERM / SIGINT at safe points, and divergence treated as an error, never as a 
 
 - `exclusive(directory)`: an OS file lock (`flock`) on `directory/.lock` for the holder's
   lifetime; the OS drops it when the process dies, so a kill -9 never leaves a stale lock. A
-  second process is refused at once (`DirectoryLocked`, naming the holder's PID).
+  second process is refused at once (`DirectoryLocked`, naming the holder's PID), or, with
+  `wait` (a dataset's collection: several seeds started together need the same one), told in
+  one line and blocked until the holder is done.
 - `install_stop_handlers()` (the entry point calls it): the first SIGTERM or SIGINT only asks
   for a stop, which the loops honour at their next safe point (`check_stop()`: after an epoch's
   checkpoint, between C's rollouts, between shards), raising `StopRequested`; a second one stops
@@ -53,9 +55,15 @@ class Diverged(RuntimeError):
 
 
 @contextlib.contextmanager
-def exclusive(directory: str | os.PathLike, *, what: str = "a run") -> Iterator[Path]:
+def exclusive(
+    directory: str | os.PathLike,
+    *,
+    what: str = "a run",
+    wait: Callable[[str], None] | None = None,
+) -> Iterator[Path]:
     """Hold the lock of `directory` (created if missing) while the block runs; `what` names
-    the holder in the refusal ("a run", "a collection")."""
+    the holder in the refusal ("a run", "a collection"). With `wait`, a held lock is not a
+    refusal: `wait` gets one line naming the holder, then this blocks until it is free."""
     directory = Path(directory).absolute()
     directory.mkdir(parents=True, exist_ok=True)
     path = directory / LOCK_FILE
@@ -68,10 +76,16 @@ def exclusive(directory: str | os.PathLike, *, what: str = "a run") -> Iterator[
                 raise
             handle.seek(0)
             holder = handle.read().strip() or "unknown"
-            raise DirectoryLocked(
-                f"{directory} is in use by {what} of another process (PID {holder}); wait for "
-                "it to finish, or use another directory"
-            ) from None
+            if wait is not None:
+                wait(
+                    f"{directory} is in use by {what} of another process (PID {holder}): waiting for it"
+                )
+                fcntl.flock(handle.fileno(), fcntl.LOCK_EX)
+            else:
+                raise DirectoryLocked(
+                    f"{directory} is in use by {what} of another process (PID {holder}); wait "
+                    "for it to finish, or use another directory"
+                ) from None
         handle.seek(0)
         handle.truncate()
         handle.write(f"{os.getpid()}\n")

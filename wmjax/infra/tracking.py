@@ -29,12 +29,13 @@ run's id is kept in `<run>/wandb_run_id.txt`, so a resumed run continues the sam
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import struct
 import time
 import uuid
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -162,12 +163,14 @@ class Tracker:
     def flush(self) -> None:
         """Make every write so far durable (flushed and fsynced)."""
         if self._writer is not None:
-            self._writer.flush()
+            with self._naming_the_directory():
+                self._writer.flush()
 
     def close(self, *, failed: bool = False) -> None:
         """Flush and close the event file, and finish the W&B run (exit code 1 if `failed`)."""
         if self._writer is not None:
-            self._writer.close()
+            with self._naming_the_directory():
+                self._writer.close()
             self._writer = None
         if self._wandb is not None:
             self._wandb.finish(exit_code=1 if failed else 0)
@@ -185,7 +188,18 @@ class Tracker:
             # file name's time) never share a file
             n_files = len(list(self.directory.glob(_EVENT_FILE_GLOB)))
             self._writer = EventsWriter(str(self.directory / "events"), f".{n_files}")
-        self._writer.write_event(Event(wall_time=time.time(), step=step, summary=summary))
+        with self._naming_the_directory():
+            self._writer.write_event(Event(wall_time=time.time(), step=step, summary=summary))
+
+    @contextlib.contextmanager
+    def _naming_the_directory(self) -> Iterator[None]:
+        """An OSError of the event writer (a full disk) names the event files' folder."""
+        try:
+            yield
+        except OSError as error:
+            if error.filename:
+                raise
+            raise OSError(error.errno, error.strerror, str(self.directory)) from None
 
     def _wandb_log(self, values: dict[str, Any], step: int, axis: str) -> None:
         if self._wandb is None:

@@ -22,11 +22,18 @@ from wmjax.config import ConfigError, ExperimentConfig, upgrade_recorded
 from wmjax.continual import LoopPrograms, build_loop_programs, run_continual
 from wmjax.continual.results import METRICS_CSV, metrics_csv_text, metrics_rows
 from wmjax.data import DatasetError, FrameIndex, OtherSettings, collect, is_complete, load_split
-from wmjax.data.latents import Latents, from_rollouts, has_latents, load_latents, save_latents
+from wmjax.data.latents import (
+    Latents,
+    from_rollouts,
+    latents_path,
+    latents_problem,
+    load_latents,
+    save_latents,
+)
 from wmjax.infra import distributed
 from wmjax.infra.guards import check_stop, exclusive
 from wmjax.infra.hardware import cpu_info, resolve_compute_dtype
-from wmjax.infra.io import write_json_atomic, write_text_atomic
+from wmjax.infra.io import DamagedFile, write_json_atomic, write_text_atomic
 from wmjax.infra.progress import Log, progress_iter
 from wmjax.infra.rng import Domain, VaeStream, named_rng
 from wmjax.infra.tracking import Tracker, open_tracker, summary_scalars
@@ -55,7 +62,7 @@ def prepare_run_dir(config: ExperimentConfig) -> Path:
     path = out / "config.json"
     wanted = json.loads(json.dumps(config.to_dict()))
     if path.exists():
-        recorded = upgrade_recorded(json.loads(path.read_text()))
+        recorded = _read_recorded_config(path)
         changed = [f for f in _changed_fields(recorded, wanted) if f not in LOCATION_FIELDS]
         if changed:
             raise ConfigError(
@@ -66,6 +73,18 @@ def prepare_run_dir(config: ExperimentConfig) -> Path:
     out.mkdir(parents=True, exist_ok=True)
     write_json_atomic(path, wanted)
     return out
+
+
+def _read_recorded_config(path: Path) -> dict:
+    """The config a run directory records; `DamagedFile` (one line) where it cannot be read."""
+    try:
+        return upgrade_recorded(json.loads(path.read_text()))
+    except (ValueError, UnicodeDecodeError, TypeError, KeyError, AttributeError) as error:
+        raise DamagedFile(
+            f"{path} is damaged ({type(error).__name__}): it records the options this run was "
+            "made with; restore it, or delete it to resume with the options given now (the "
+            "checkpoints are kept)"
+        ) from None
 
 
 def _changed_fields(a: dict, b: dict, prefix: str = "") -> list[str]:
@@ -185,8 +204,14 @@ def encode_stage(
     directory = out / "latents"
     for game in games:
         for split in ("train", "test"):
-            if has_latents(directory, game, split):
+            problem = latents_problem(directory, game, split)
+            if problem is None:
                 continue
+            if latents_path(directory, game, split).exists():
+                log(
+                    f"[encode] {latents_path(directory, game, split)} {problem}: re-encoding it "
+                    "from V and the dataset"
+                )
             rollouts = load_split(config.data_dir, game, split)
             shown = progress_iter(
                 rollouts, f"encode {game} {split}", enabled=progress, unit="rollout"
