@@ -32,9 +32,14 @@ class FileKind:
     pick: Callable[[Path], Path]
 
 
+def _step_order(path: Path) -> tuple[int, str]:
+    prefix = path.name.split(".")[0]
+    return (int(prefix) if prefix.isdigit() else -1, path.name)
+
+
 def _first(pattern: str) -> Callable[[Path], Path]:
     def pick(root: Path) -> Path:
-        found = sorted(root.glob(pattern))
+        found = sorted(root.glob(pattern), key=_step_order)
         if not found:
             raise FileNotFoundError(f"no {pattern} under {root}")
         return found[-1]  # the newest step where steps are numbered
@@ -42,10 +47,13 @@ def _first(pattern: str) -> Callable[[Path], Path]:
     return pick
 
 
-def _largest_in(pattern: str) -> Callable[[Path], Path]:
+def _largest_in_newest_step(folder: str) -> Callable[[Path], Path]:
+    """The largest file of the newest numbered step folder of `folder` (a checkpoint)."""
+
     def pick(root: Path) -> Path:
-        folder = _first(pattern)(root)
-        return max((p for p in folder.rglob("*") if p.is_file()), key=lambda p: p.stat().st_size)
+        steps = [p for p in (root / folder).iterdir() if p.is_dir() and p.name.isdigit()]
+        newest = max(steps, key=lambda p: int(p.name))
+        return max((p for p in newest.rglob("*") if p.is_file()), key=lambda p: p.stat().st_size)
 
     return pick
 
@@ -62,12 +70,14 @@ KINDS = (
     FileKind("figure", _first("run/figures/loss_curves_rep0.png")),
     FileKind("latents", _first("run/latents/riverraid.train.npz")),
     FileKind("latents digest", _first("run/latents/riverraid.train.sha256")),
-    FileKind("V checkpoint", _largest_in("run/vae/[0-9]")),
-    FileKind("V checkpoint manifest", _first("run/vae/[0-9].integrity.json")),
-    FileKind("M/C checkpoint", _largest_in("run/checkpoints/group0/[0-9]*[0-9]")),
+    FileKind("V checkpoint", _largest_in_newest_step("run/vae")),
+    FileKind("V checkpoint manifest", _first("run/vae/*.integrity.json")),
+    FileKind("M/C checkpoint", _largest_in_newest_step("run/checkpoints/group0")),
     FileKind("M/C checkpoint manifest", _first("run/checkpoints/group0/*.integrity.json")),
-    FileKind("exposure parameters", _largest_in("run/exposure_params/with_rehearsal/[0-9]")),
-    FileKind("exposure controller", _largest_in("run/exposure_controller/with_rehearsal/[0-9]")),
+    FileKind("exposure parameters", _largest_in_newest_step("run/exposure_params/with_rehearsal")),
+    FileKind(
+        "exposure controller", _largest_in_newest_step("run/exposure_controller/with_rehearsal")
+    ),
     FileKind("TensorBoard events", _first("run/tensorboard/events.out.tfevents.*")),
     FileKind("dataset manifest", _first("data/riverraid/manifest.json")),
     FileKind("dataset shard", _first("data/riverraid/shard_00000/frames.npy")),

@@ -152,17 +152,21 @@ def test_collect_cli_errors_are_one_line():
     assert not Path("/tmp/x").exists()
 
 
-def test_a_second_collector_of_a_game_is_refused(tmp_path):
-    """While one process holds a game's dataset folder, `python -m wmjax.collect` into it is
-    refused at once with one line naming the folder and the holder's PID."""
+def test_a_second_collector_of_a_game_waits_for_the_first(tmp_path):
+    """While one process holds a game's dataset folder, `python -m wmjax.collect` into it says
+    so in one line naming the folder and the holder's PID, collects nothing while it waits, and
+    collects once the holder lets go (two collections of one game never run at once)."""
+    argv = [sys.executable, "-m", "wmjax.collect", "--games", "pong", "--out", str(tmp_path)]
+    argv += ["--rollouts", "2", "--min-len", "5", "--max-len", "10", "--n-envs", "1"]
+    env = dict(os.environ, TQDM_DISABLE="1")
     with exclusive(tmp_path / "pong", what="a collection"):
-        result = subprocess.run(
-            [sys.executable, "-m", "wmjax.collect", "--games", "pong", "--out", str(tmp_path)],
-            capture_output=True,
-            text=True,
-            timeout=120,
+        waiting = subprocess.Popen(
+            argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env
         )
-    assert result.returncode == 2, result.stderr
-    (line,) = [line for line in result.stderr.splitlines() if line.strip()]
-    assert str(tmp_path / "pong") in line and f"PID {os.getpid()}" in line
-    assert not list((tmp_path / "pong").glob("shard_*"))
+        line = waiting.stdout.readline()
+        assert str(tmp_path / "pong") in line and f"(PID {os.getpid()}): waiting" in line
+        time.sleep(0.5)
+        assert waiting.poll() is None and not list((tmp_path / "pong").glob("shard_*"))
+    rest, _ = waiting.communicate(timeout=120)
+    assert waiting.returncode == 0, rest
+    assert (tmp_path / "pong" / "manifest.json").exists()

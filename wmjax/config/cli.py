@@ -24,12 +24,22 @@ T = TypeVar("T")
 _BOX_CHARS = re.compile(r"[│╭╮╰╯─]+")
 
 
+_ERROR_FD = [2]
+
+
+def keep_error_line_on(fd: int) -> None:
+    """Write `fail`'s line to `fd` (a copy of the terminal's stderr) where fd 2 has become a
+    sink for what libraries' threads print after a failure (`wmjax.infra.checkpoint`)."""
+    _ERROR_FD[0] = fd
+
+
 def fail(message: str, status: int = 2) -> None:
     """Print `error: message` as one line on stderr and exit with `status`. Nothing follows the
     line: what libraries' threads still print while the process ends (orbax's and
     tensorstore's callbacks after a failed write) goes to /dev/null."""
     one_line = " ".join(message.split())
-    print(f"error: {one_line}", file=sys.stderr, flush=True)
+    sys.stderr.flush()
+    os.write(_ERROR_FD[0], f"error: {one_line}\n".encode())
     _silence_stderr()
     raise SystemExit(status)
 

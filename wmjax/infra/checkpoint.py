@@ -40,6 +40,7 @@ import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 
+from wmjax.config.cli import keep_error_line_on
 from wmjax.infra import distributed
 from wmjax.infra.io import file_sha256, write_text_atomic
 
@@ -271,13 +272,21 @@ def _stderr_held() -> Iterator[None]:
             succeeded = True
         finally:
             sys.stderr.flush()
-            os.dup2(saved, 2)
-            os.close(saved)
-            if succeeded:
+            if succeeded or hasattr(sys, "ps1") or "ipykernel" in sys.modules:
+                os.dup2(saved, 2)
                 held.seek(0)
                 text = held.read()
-                if text:
+                if text and succeeded:
                     os.write(2, text)
+            else:
+                # the failed save's threads go on printing (tensorstore's callbacks into
+                # orbax's closed event loop): fd 2 stays a sink until the process ends, and
+                # the entry point's one line goes to the terminal's stderr
+                keep_error_line_on(os.dup(saved))
+                devnull = os.open(os.devnull, os.O_WRONLY)
+                os.dup2(devnull, 2)
+                os.close(devnull)
+            os.close(saved)
 
 
 def _save_with_orbax(directory: Path, step: int, host_state: Any, metadata_json: str) -> bool:
