@@ -36,6 +36,19 @@ def available_sections() -> list[str]:
     )
 
 
+def machine_line() -> tuple[dict, str]:
+    """What every measurement of this run was taken on: bench.json's `machine` and the first
+    line printed (the CPU, its extensions, and the dtype of the sections)."""
+    cpu = cpu_info()
+    auto, why = resolve_compute_dtype("auto", "cpu", cpu)
+    machine = {"cpu": cpu.to_dict(), "cpu_preset_compute_dtype": auto}
+    line = (
+        f"bench on {cpu.describe()}; the sections at the cpu preset's sizes (continual) compute "
+        f"in {auto} ({why}), the others in float32 unless a metric names bf16"
+    )
+    return machine, line
+
+
 def main(argv: list[str] | None = None) -> int:
     sections = available_sections()
     parser = argparse.ArgumentParser(prog="python -m bench", description=__doc__)
@@ -48,14 +61,8 @@ def main(argv: list[str] | None = None) -> int:
             print(f"error: --section {name!r} is not one of {sections}", file=sys.stderr)
             return 2
 
-    cpu = cpu_info()
-    auto, why = resolve_compute_dtype("auto", "cpu", cpu)
-    machine = {"cpu": cpu.to_dict(), "auto_compute_dtype": auto}
-    print(
-        f"bench on {cpu.describe()}; dtype: float32 unless a metric names bf16 "
-        f"(the presets' auto would compute in {auto}: {why.removeprefix('auto: ')})",
-        flush=True,
-    )
+    machine, line = machine_line()
+    print(line, flush=True)
     results: dict[str, dict] = {}
     out_path = Path(args.out)
     if out_path.exists():  # keep other sections' earlier numbers when running one section

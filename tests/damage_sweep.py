@@ -157,19 +157,22 @@ def reference_run(root: Path) -> str:
 
 def main(argv: list[str]) -> int:
     scratch = Path(argv[0] if argv else "/tmp/wmjax-damage-sweep").absolute()
-    shutil.rmtree(scratch, ignore_errors=True)
+    first = int(argv[1]) if len(argv) > 1 else 0  # resume a sweep at its case `first`
     reference = scratch / "reference"
-    expected = reference_run(reference)
+    if first == 0 or metrics_digest(reference / "run") is None:
+        shutil.rmtree(scratch, ignore_errors=True)
+        reference_run(reference)
+    expected = metrics_digest(reference / "run")
     outcomes = []
-    for kind in KINDS:
-        for how in DAMAGES:
-            outcome = run_case(reference, scratch / "case", kind, how, expected)
-            outcomes.append(outcome)
-            print(
-                f"| {outcome.kind} | {how} | {outcome.result} | {outcome.seconds:.0f} s | "
-                f"{outcome.detail.replace('|', '/')[:200]} |",
-                flush=True,
-            )
+    cases = [(kind, how) for kind in KINDS for how in DAMAGES]
+    for kind, how in cases[first:]:
+        outcome = run_case(reference, scratch / "case", kind, how, expected)
+        outcomes.append(outcome)
+        print(
+            f"| {outcome.kind} | {how} | {outcome.result} | {outcome.seconds:.0f} s | "
+            f"{outcome.detail.replace('|', '/')[:200]} |",
+            flush=True,
+        )
     bad = [o for o in outcomes if not o.ok]
     print(json.dumps({"cases": len(outcomes), "not ok": len(bad)}))
     return 1 if bad else 0
