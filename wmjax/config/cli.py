@@ -44,9 +44,14 @@ def fail(message: str, status: int = 2) -> None:
     raise SystemExit(status)
 
 
+def interactive() -> bool:
+    """A Python prompt or a notebook: the session goes on after an error, so keep its stderr."""
+    return hasattr(sys, "ps1") or "ipykernel" in sys.modules
+
+
 def _silence_stderr() -> None:
-    if hasattr(sys, "ps1") or "ipykernel" in sys.modules:
-        return  # an interactive session goes on after the error: keep its stderr
+    if interactive():
+        return
     try:
         devnull = os.open(os.devnull, os.O_WRONLY)
         os.dup2(devnull, 2)

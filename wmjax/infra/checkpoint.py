@@ -40,7 +40,7 @@ import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 
-from wmjax.config.cli import keep_error_line_on
+from wmjax.config.cli import interactive, keep_error_line_on
 from wmjax.infra import distributed
 from wmjax.infra.io import file_sha256, write_text_atomic
 
@@ -272,7 +272,7 @@ def _stderr_held() -> Iterator[None]:
             succeeded = True
         finally:
             sys.stderr.flush()
-            if succeeded or hasattr(sys, "ps1") or "ipykernel" in sys.modules:
+            if succeeded or interactive():
                 os.dup2(saved, 2)
                 held.seek(0)
                 text = held.read()
