@@ -1,6 +1,7 @@
 """Collection (wmjax.data.collection): determinism, resume after a kill, repair of damaged
 shards, refusal of other settings, and the collect CLI's errors."""
 
+import dataclasses
 import hashlib
 import os
 import shutil
@@ -14,7 +15,9 @@ import numpy as np
 import pytest
 from conftest import TINY
 
-from wmjax.data.collection import collect
+from wmjax import collect as collect_cli
+from wmjax.config.cli import parse
+from wmjax.data.collection import COLLECT_FIELDS, COLLECT_FLAGS, collect
 from wmjax.data.envs import VectorAtari
 from wmjax.data.store import DatasetError, load_split
 from wmjax.infra.guards import exclusive
@@ -72,6 +75,21 @@ def test_collect_cli_collects_any_ale_game(tmp_path):
     )
     (line,) = [line for line in typo.stderr.splitlines() if line.strip()]
     assert typo.returncode == 2 and "did you mean riverraid" in line, typo.stderr
+
+
+def test_each_collect_flag_sets_its_field_in_the_collector_cli():
+    """The flags an OtherSettings message names (`COLLECT_FLAGS`) are accepted by the parser of
+    `python -m wmjax.collect` and, given a value, each sets its setting's field and no other."""
+    values = {"seed": 3, "n_rollouts": 6, "min_len": 10, "max_len": 500, "rollouts_per_shard": 3}
+    assert set(COLLECT_FLAGS) == set(values)
+
+    def parse_collect(*argv: str):
+        return parse(collect_cli.CollectArgs, ["--out", "d", *argv], prog="collect", description="")
+
+    base = parse_collect()
+    for setting, flag in COLLECT_FLAGS.items():
+        args = parse_collect(flag, str(values[setting]))
+        assert args == dataclasses.replace(base, **{COLLECT_FIELDS[setting]: values[setting]})
 
 
 def test_resume_after_kill_is_byte_identical(tiny_dataset, tmp_path):

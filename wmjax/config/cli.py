@@ -7,10 +7,12 @@ A user mistake (unknown flag, bad value, a value a config's validation refuses) 
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import io
 import os
 import re
 import sys
+import typing
 from collections.abc import Sequence
 from typing import TypeVar
 
@@ -105,6 +107,22 @@ def parse(
     except ConfigError as error:
         fail(str(error))
     raise AssertionError("unreachable")
+
+
+def flag_of(field: str, root: type = ExperimentConfig) -> str:
+    """The flag tyro gives the field `field` (a dotted path through sections) of the dataclass
+    `root` (the run's `ExperimentConfig` unless given): the path with underscores as dashes,
+    `flag_of("data.rollouts_per_game") == "--data.rollouts-per-game"`. A ValueError where
+    `root` has no such field, so a renamed field fails where its flag is derived instead of
+    naming a flag that no longer exists."""
+    section: object = root
+    for name in field.split("."):
+        if not dataclasses.is_dataclass(section) or name not in {
+            f.name for f in dataclasses.fields(section)
+        }:
+            raise ValueError(f"{field!r} is not a field of {root.__name__}")
+        section = typing.get_type_hints(section)[name]
+    return "--" + field.replace("_", "-")
 
 
 def peek(argv: Sequence[str], flag: str, default: str, allowed: Sequence[str] | None = None) -> str:

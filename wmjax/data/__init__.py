@@ -5,6 +5,7 @@ index, on top of `store`) and `collection` (collection with the random policy, w
 
 from wmjax.data.collection import (
     COLLECT_FLAGS,
+    CollectArgs,
     CollectSettings,
     OtherSettings,
     attempt_actions,
@@ -31,6 +32,7 @@ __all__ = [
     "MANIFEST",
     "OtherSettings",
     "SHARD_META",
+    "CollectArgs",
     "CollectSettings",
     "DatasetError",
     "FrameIndex",

@@ -6,6 +6,9 @@ from the game's reset state (the ALE is deterministic here: no sticky actions, n
 rollout i is the i-th attempt that reaches min_len. So the bytes depend on neither the number of
 parallel envs nor timing, and a collection killed at any point continues from the last intact
 shard's recorded attempt and ends byte-identical to an uninterrupted one.
+
+`CollectArgs` is the collector CLI's options (`python -m wmjax.collect` parses them), so the
+flags this module's errors name (`COLLECT_FLAGS`) come from the same fields.
 """
 
 from __future__ import annotations
@@ -21,7 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
-from wmjax.config import EnvConfig, check_game
+from wmjax.config import ConfigError, DataConfig, EnvConfig, check_game, check_games
+from wmjax.config.cli import flag_of
 from wmjax.data.envs import VectorAtari, random_policy_actions
 from wmjax.data.store import (
     FORMAT_VERSION,
@@ -65,14 +69,57 @@ class CollectSettings:
         return dict(self.__dict__)
 
 
-COLLECT_FLAGS = {
-    "seed": "--seed",
-    "n_rollouts": "--rollouts",
-    "min_len": "--min-len",
-    "max_len": "--max-len",
-    "rollouts_per_shard": "--rollouts-per-shard",
+@dataclass(frozen=True)
+class CollectArgs:
+    """Collect random-policy Atari rollouts into a memory-mappable, verifiable dataset (the
+    options of `python -m wmjax.collect`, whose command line tyro builds from these fields)."""
+
+    out: str
+    """Dataset directory (one folder per game)."""
+    games: str = "riverraid,tutankham,crazy_climber"
+    """Comma-separated games: snake_case ROM ids of ale-py (any of its games, e.g. asterix)."""
+    rollouts: int = 1000
+    """Rollouts per game (the first 90% train, the rest test)."""
+    seed: int = 0
+    """Seed: the same seed gives the same bytes."""
+    min_len: int = 100
+    """Shorter rollouts are dropped and replaced."""
+    max_len: int = 1000
+    """Rollouts are truncated at this many steps."""
+    n_envs: int = 8
+    """Emulators stepped in parallel."""
+    rollouts_per_shard: int = 50
+    """Rollouts per shard file set (the unit of resume)."""
+
+    def __post_init__(self) -> None:
+        check_games("games", tuple(self.game_list))
+        if self.seed < 0:
+            raise ConfigError(f"seed={self.seed} is invalid: allowed an integer >= 0")
+        DataConfig(
+            rollouts_per_game=self.rollouts,
+            min_len=self.min_len,
+            max_len=self.max_len,
+            n_envs=self.n_envs,
+            rollouts_per_shard=self.rollouts_per_shard,
+        )
+
+    @property
+    def game_list(self) -> list[str]:
+        return [g.strip() for g in self.games.split(",") if g.strip()]
+
+
+COLLECT_FIELDS = {
+    "seed": "seed",
+    "n_rollouts": "rollouts",
+    "min_len": "min_len",
+    "max_len": "max_len",
+    "rollouts_per_shard": "rollouts_per_shard",
 }
-"""The collector CLI's (`python -m wmjax.collect`) flag of each setting it lets a user set."""
+"""The `CollectArgs` field of each setting the collector CLI lets a user set."""
+
+COLLECT_FLAGS = {setting: flag_of(field, CollectArgs) for setting, field in COLLECT_FIELDS.items()}
+"""The collector CLI's (`python -m wmjax.collect`) flag of each setting it lets a user set,
+derived from its `CollectArgs` field (a field renamed there fails here, at import)."""
 
 
 class OtherSettings(DatasetError):
@@ -81,7 +128,7 @@ class OtherSettings(DatasetError):
 
     def __init__(self, path: Path, game_dir: Path, differences: dict[str, tuple]) -> None:
         self.path, self.game_dir, self.differences = path, game_dir, differences
-        super().__init__(self.message("--out", COLLECT_FLAGS))
+        super().__init__(self.message(flag_of("out", CollectArgs), COLLECT_FLAGS))
 
     def message(self, directory_flag: str, setting_flags: Mapping[str, str]) -> str:
         """One line: what differs (recorded there, asked), and the command's ways out: another
