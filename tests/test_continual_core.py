@@ -12,10 +12,10 @@ from wmjax.continual.core import (
     EarlyStopping,
     build_loop_programs,
     early_stopping_update,
-    initial_state,
     select_members,
 )
 from wmjax.continual.schedule import Member
+from wmjax.continual.state import initial_state
 
 
 def test_early_stopping_update_on_a_scripted_sequence():

@@ -20,7 +20,9 @@ from wmjax.analysis.metrics import (
     reward_areas,
     share_undefined_reason,
 )
+from wmjax.analysis.plots_methods import methods_report_section
 from wmjax.analysis.scorecard import as_number
+from wmjax.continual.results import seconds_per_epoch
 from wmjax.continual.schedule import CONDITIONS
 from wmjax.infra.io import write_text_atomic
 
@@ -261,11 +263,27 @@ def write_report(
         *_decomposition_sections(summary, tasks),
         *_reward_sections(summary, metrics["replications"], tasks),
         *(supp1_section(metrics["supp1"]) if "supp1" in metrics else []),
+        *_methods_section(out_dir, metrics),
         *_figure_section(figures),
     ]
     path = Path(out_dir) / "report.md"
     write_text_atomic(path, "\n".join(parts))
     return path
+
+
+def _methods_section(out_dir: str | os.PathLike, metrics: dict) -> list[str]:
+    """With baselines among the run's methods: the field's metrics, memory, time, verdicts."""
+    methods = metrics.get("methods", list(CONDITIONS))
+    if len(methods) <= len(CONDITIONS) or "field_metrics" not in metrics:
+        return []
+    section = methods_report_section(
+        metrics["field_metrics"],
+        metrics["tasks"],
+        methods,
+        memory=metrics.get("memory", {}).get("stored_bytes"),
+        seconds_per_epoch=seconds_per_epoch(out_dir) or None,
+    )
+    return [section, ""]
 
 
 def _header(config: dict, metrics: dict) -> list[str]:

@@ -17,6 +17,7 @@ from wmjax.config.checks import (
     _check_run_dir_template,
     check_games,
 )
+from wmjax.config.methods import PAPER_METHODS, BaselinesConfig, check_methods
 from wmjax.config.sections import (
     A2CConfig,
     AnalysisConfig,
@@ -65,6 +66,11 @@ class ExperimentConfig:
     """What fills a group: replications of one condition (`condition`: members of one
     condition do the same work, so none waits), or both conditions of a replication side by
     side (`replication`)."""
+    methods: tuple[str, ...] = PAPER_METHODS
+    """The continual-learning methods compared, paired (`wmjax.config.methods`): the paper's
+    with_rehearsal and without_rehearsal, and any of real_replay, noise_rehearsal, ewc,
+    l2_snapshot."""
+    baselines: BaselinesConfig = field(default_factory=BaselinesConfig)
     distributed: DistributedConfig = field(default_factory=DistributedConfig)
     precision: PrecisionConfig = field(default_factory=PrecisionConfig)
     env: EnvConfig = field(default_factory=EnvConfig)
@@ -99,6 +105,20 @@ class ExperimentConfig:
             self.vae_games,
         )
         _check(self.replications >= 1, "replications", "an integer >= 1", self.replications)
+        check_methods(self.methods)
+        _check(
+            not self.a2c.enabled or set(self.methods) == set(PAPER_METHODS),
+            "methods",
+            f"only {' and '.join(PAPER_METHODS)} while a2c.enabled is on (C's side of the "
+            "baselines is not built: --a2c.no-enabled compares them on M)",
+            self.methods,
+        )
+        _check(
+            self.grouping == "condition" or set(self.methods) == set(PAPER_METHODS),
+            "grouping",
+            "'condition' with the baseline methods (each group trains one method)",
+            self.grouping,
+        )
         _check(self.devices >= 0, "devices", "0 (every local device) or a count", self.devices)
         _check(
             self.grouping in ("condition", "replication"),

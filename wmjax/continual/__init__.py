@@ -14,15 +14,12 @@ from wmjax.continual.core import (
     GroupState,
     LoopPrograms,
     build_loop_programs,
-    controller_template,
     early_stopping_update,
-    initial_state,
-    param_template,
-    pseudo_samples,
 )
 from wmjax.continual.plan import MemberPlan, plan_epoch
 from wmjax.continual.results import collect_results, read_log, read_rewards
 from wmjax.continual.shell import run_continual
+from wmjax.continual.state import controller_template, initial_state, param_template, pseudo_samples
 
 __all__ = [
     "EarlyStopping",

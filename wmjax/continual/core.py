@@ -11,10 +11,14 @@ member-axis masks of the epoch's plan (`wmjax.continual.plan`):
 2. `make_pools(M*, C*, keys, regenerates, pools)`: the members' pools of simulated rollouts,
    regenerated from M*/C* where the plan says so (`jax.vmap` over members of the generator,
    itself a `vmap` over rollouts of a `lax.scan` over time);
-3. `train_and_score[rehearses](train, real, pools, use_sim, keys, active, test_segments)`: one
-   epoch of M for every active member (`lax.scan` over its batches; with rehearsal a batch is
-   the real segments followed by simulated rollouts, masked out where use_sim is 0), then every
-   member's test loss on every task; or `score(params, test_segments)` when no member trains.
+3. `train_and_score[variant](train, memory, real, pools, use_mem, keys, record_keys, active,
+   test_segments)`: one epoch of M for every active member (`wmjax.continual.epoch`: a
+   `lax.scan` over its batches; with extra rows a batch is the real segments followed by
+   simulated rollouts or replayed segments, masked out where use_mem is 0; a penalty method
+   adds its penalty toward M*), then every member's test loss on every task; or
+   `score(params, test_segments)` when no member trains. `variant` is the group's method at
+   this epoch (`wmjax.continual.methods.Variant`); the paper's conditions are
+   `Variant("pool")` and `Variant()`.
 
 Every selection between members is a `jnp.where` over the member axis, so each program
 compiles once for a group's shapes, whatever the exposure or epoch.
@@ -33,26 +37,21 @@ import jax.numpy as jnp
 import numpy as np
 
 from wmjax.config import ExperimentConfig, MDNConfig, RehearsalConfig
-from wmjax.continual.plan import MemberPlan
-from wmjax.continual.schedule import Member
+from wmjax.continual.epoch import make_member_epoch
+from wmjax.continual.methods import (
+    SPECS,
+    Variant,
+    fisher_consolidate,
+)
 from wmjax.controller import ControllerTrainer, make_controller_trainer
 from wmjax.infra.guards import finite_per_member
-from wmjax.infra.rng import EpochStream, ReplicationStream, epoch_key, replication_seed
 from wmjax.models.mdn_rnn import MDNRNN
 from wmjax.world_model.batches import MDNBatch
-from wmjax.world_model.rehearsal import (
-    Rollouts,
-    Snapshot,
-    make_generate_fn,
-    make_generator,
-    make_rehearsal_batch,
-)
+from wmjax.world_model.rehearsal import Rollouts, Snapshot, make_generate_fn, make_generator
 from wmjax.world_model.train_mdn import (
     MDNTrainState,
-    init_mdn_state,
     make_mdn_evaluator,
     make_mdn_optimizer,
-    make_mdn_train_step,
 )
 from wmjax.world_model.train_vae import VAEPrograms, make_vae_programs
 
@@ -96,6 +95,8 @@ class GroupState(NamedTuple):
     controller: Any = None  # C's ControllerState (None without the controller)
     controller_snapshot: Any = None  # C* parameters, frozen with M*
     stopping: Any = None  # EarlyStopping of every member
+    reservoir: Any = None  # real_replay's Reservoir (`wmjax.continual.methods`), else None
+    fisher: Any = None  # ewc's Fisher, else None
 
 
 # ---- member-axis helpers -------------------------------------------------------------------
@@ -184,7 +185,7 @@ class LoopPrograms:
     generate: Callable[..., Rollouts]  # one snapshot's pool (figures, analysis, C's phase)
     begin_epoch: Callable[[GroupState, jax.Array, jax.Array], GroupState]
     make_pools: Callable[..., Rollouts]
-    train_and_score: dict[bool, Callable]  # keyed by: does any member rehearse this epoch
+    train_and_score: dict[Variant, Callable]  # the epoch program of each variant the run uses
     score: Callable[[Any, MDNBatch], dict]
     finite_per_member: Callable[[Any], jax.Array]  # (members,) bool: all values finite
     trace_counts: Counter  # traces of each compiled entry point so far (a retrace shows here)
@@ -212,13 +213,11 @@ def build_loop_programs(
         vae_encoder=vae.encoder if config.rehearsal.data_mode == "agent" else None,
         vae_model=vae.model,
         generate=make_generator(model, controller_model),
-        begin_epoch=make_begin_epoch(trace_counts),
+        begin_epoch=make_begin_epoch(trace_counts, config.baselines.ewc_decay),
         make_pools=make_pools_program(model, controller_model, config.rehearsal, trace_counts),
         train_and_score={
-            with_sim: make_train_and_score(
-                model, optimizer, config.rehearsal, score_fn, trace_counts, with_sim=with_sim
-            )
-            for with_sim in (True, False)
+            variant: make_train_and_score(model, optimizer, config, score_fn, trace_counts, variant)
+            for variant in run_variants(config)
         },
         score=make_score(score_fn, trace_counts),
         finite_per_member=make_finite_per_member(trace_counts),
@@ -263,10 +262,11 @@ def _traced(trace_counts: Counter, name: str, fn: Callable) -> Callable:
 
 
 def make_begin_epoch(
-    trace_counts: Counter,
+    trace_counts: Counter, ewc_decay: float = 1.0
 ) -> Callable[[GroupState, jax.Array, jax.Array], GroupState]:
-    """Jitted `begin_epoch(state, freezes, new_exposure)` (traces counted as "begin_epoch")."""
-    return _traced(trace_counts, "begin_epoch", begin_epoch)
+    """Jitted `begin_epoch(state, freezes, new_exposure)` with EWC's decay `ewc_decay` (traces
+    counted as "begin_epoch")."""
+    return _traced(trace_counts, "begin_epoch", functools.partial(begin_epoch, ewc_decay=ewc_decay))
 
 
 def make_pools_program(
@@ -314,31 +314,65 @@ def make_score(score_fn: Callable, trace_counts: Counter) -> Callable[[Any, MDNB
     return _traced(trace_counts, "score", score_fn)
 
 
+def run_variants(config: ExperimentConfig) -> list[Variant]:
+    """Every epoch variant the methods of `config` use (`wmjax.continual.methods.epoch_variant`
+    before and after the first exposure)."""
+    from wmjax.continual.methods import epoch_variant
+
+    variants = []
+    for method in config.methods:
+        for on in (False, True):
+            variant = epoch_variant([SPECS[method]], np.array([on]))
+            if variant not in variants:
+                variants.append(variant)
+    return variants
+
+
+def variant_name(variant: Variant) -> str:
+    """The trace-count name of a variant's program (the paper's keep their names)."""
+    if variant == Variant("pool"):
+        return "train_and_score[with_sim=True]"
+    if variant == Variant():
+        return "train_and_score[with_sim=False]"
+    return (
+        f"train_and_score[rows={variant.rows},penalty={variant.penalty},records={variant.records}]"
+    )
+
+
 def make_train_and_score(
     model: MDNRNN,
     optimizer: Any,
-    rehearsal: RehearsalConfig,
+    config: ExperimentConfig,
     score_fn: Callable,
     trace_counts: Counter,
-    *,
-    with_sim: bool,
+    variant: Variant,
 ) -> Callable:
-    """Jitted `train_and_score(train, real, pools, use_sim, keys, active, segments) -> (train,
-    losses, scores)`: one epoch (`_make_member_epoch`, with simulated rollouts or without) of
-    every member, kept where `active`, then `score_fn` of the new parameters (traces counted
-    as "train_and_score[with_sim=...]")."""
-    member_epoch = _make_member_epoch(
-        model, optimizer, rehearsal.real_per_batch, rehearsal.sim_per_batch, with_sim
+    """Jitted `train_and_score(train, memory, real, pools, use_mem, keys, record_keys, active,
+    segments) -> (train, memory, losses, scores)`: one epoch of `variant`
+    (`wmjax.continual.epoch.make_member_epoch`) of every member, kept where `active`, then
+    `score_fn` of the new parameters (traces counted as `variant_name(variant)`)."""
+    rehearsal = config.rehearsal
+    member_epoch = make_member_epoch(
+        model,
+        optimizer,
+        variant,
+        n_real=rehearsal.real_per_batch,
+        n_extra=rehearsal.sim_per_batch,
+        baselines=config.baselines,
     )
 
-    def train_and_score(train, real, pools, use_sim, keys, active, segments):
-        in_axes = (0, 0, None if pools is None else 0, 0, 0)
+    def train_and_score(train, memory, real, pools, use_mem, keys, record_keys, active, segments):
+        axis = lambda x: None if x is None else 0  # noqa: E731
+        in_axes = (0, 0, 0, axis(pools), 0, 0, axis(record_keys))
         epoch = jax.vmap(member_epoch, in_axes=in_axes)
-        new_train, losses = epoch(train, real, pools, use_sim, keys)
+        new_train, new_memory, losses = epoch(
+            train, memory, real, pools, use_mem, keys, record_keys
+        )
         new_train = select_members(active, new_train, train)
-        return new_train, losses, score_fn(new_train.params, segments)
+        new_memory = select_members(active, new_memory, memory)
+        return new_train, new_memory, losses, score_fn(new_train.params, segments)
 
-    return _traced(trace_counts, f"train_and_score[with_sim={with_sim}]", train_and_score)
+    return _traced(trace_counts, variant_name(variant), train_and_score)
 
 
 def make_finite_per_member(trace_counts: Counter) -> Callable[[Any], jax.Array]:
@@ -346,155 +380,21 @@ def make_finite_per_member(trace_counts: Counter) -> Callable[[Any], jax.Array]:
     return _traced(trace_counts, "finite_per_member", finite_per_member)
 
 
-def _make_member_epoch(model: MDNRNN, optimizer: Any, n_real: int, n_sim: int, with_sim: bool):
-    """`(state, real, pool, use_sim, key) -> (state, losses)` of one member: one epoch as a
-    `lax.scan` over its steps. With `with_sim`, each batch is the real segments followed by
-    `n_sim` rollouts from the member's pool (masked out where use_sim is 0); without, the real
-    segments alone (pool and use_sim unused: pass pool None)."""
-    train_step = make_mdn_train_step(model, optimizer)
-
-    def member_epoch(
-        state: MDNTrainState, real: MDNBatch, pool: Rollouts, use_sim: jax.Array, key: jax.Array
-    ):
-        def body(state, inputs):
-            real_step, step_key = inputs
-            pick_key, z_key = jax.random.split(step_key)
-            if with_sim:
-                batch = make_rehearsal_batch(real_step, pool, pick_key, n_sim=n_sim)
-                batch = batch._replace(mask=batch.mask.at[n_real:].multiply(use_sim))
-            else:
-                batch = real_step
-            state, metrics = train_step(state, batch, z_key)
-            return state, metrics["loss"]
-
-        keys = jax.random.split(key, real.actions.shape[0])
-        return jax.lax.scan(body, state, (real, keys))
-
-    return member_epoch
-
-
-def begin_epoch(state: GroupState, freezes: jax.Array, new_exposure: jax.Array) -> GroupState:
-    """Freeze M*, C* := M, C where `freezes`; restart early stopping where `new_exposure`."""
+def begin_epoch(
+    state: GroupState, freezes: jax.Array, new_exposure: jax.Array, ewc_decay: float = 1.0
+) -> GroupState:
+    """Freeze M*, C* := M, C where `freezes` (and consolidate EWC's Fisher with `ewc_decay`);
+    restart early stopping where `new_exposure`."""
     snapshot = select_members(freezes, state.train.params, state.snapshot)
     c_snapshot = state.controller_snapshot
     if state.controller is not None:
         c_snapshot = select_members(freezes, state.controller.params, c_snapshot)
     n = freezes.shape[0]
     stopping = select_members(new_exposure, EarlyStopping.fresh(n), state.stopping)
-    return state._replace(snapshot=snapshot, controller_snapshot=c_snapshot, stopping=stopping)
-
-
-# ---- states, keys and pools ----------------------------------------------------------------
-
-
-def initial_state(programs: LoopPrograms, members: Sequence[Member]) -> GroupState:
-    """The group's state before its first epoch: both conditions of a replication start from
-    the same M (and C) parameters, drawn from the replication's seed."""
-    config = programs.config
-    keys = [jax.random.PRNGKey(replication_seed(config.seed, m.replication)) for m in members]
-    train = stack_members(
-        [init_mdn_state(programs.model, programs.optimizer, k, config.mdn.seq_len) for k in keys]
-    )
-    stopping = EarlyStopping.fresh(len(members))
-    if programs.controller is None:
-        return GroupState(train=train, snapshot=train.params, stopping=stopping)
-    controller = stack_members(
-        [
-            programs.controller.init(
-                jax.random.fold_in(
-                    jax.random.key(replication_seed(config.seed, m.replication)),
-                    ReplicationStream.CONTROLLER_INIT,
-                )
-            )
-            for m in members
-        ]
-    )
-    return GroupState(train, train.params, controller, controller.params, stopping)
-
-
-def param_template(programs: LoopPrograms) -> Any:
-    """A pytree shaped like one member's M parameters (to restore saved parameters into)."""
-    key = jax.random.PRNGKey(0)
-    state = init_mdn_state(programs.model, programs.optimizer, key, programs.config.mdn.seq_len)
-    return state.params
-
-
-def controller_template(programs: LoopPrograms) -> Any:
-    """A pytree shaped like one member's C parameters (None without the controller)."""
-    if programs.controller is None:
-        return None
-    return programs.controller.init(jax.random.key(0)).params
-
-
-def pool_key(config: ExperimentConfig, replication: int, exposure: int, draw: int) -> jax.Array:
-    """The key of the pool M*/C* generate for `exposure` of `replication` (draw 0 when stored,
-    the epoch in the exposure with on-demand generation)."""
-    return epoch_key(config.seed, replication, exposure, draw, EpochStream.POOL)
-
-
-def pseudo_samples(
-    programs: LoopPrograms,
-    snapshot_params: Any,
-    replication: int,
-    exposure: int,
-    draw: int = 0,
-    controller_params: Any = None,
-) -> Rollouts:
-    """The simulated rollouts (all fields) M* (acting with C* when `controller_params` are
-    given, else the random data policy) generates for `exposure`: exactly the pool the
-    with-rehearsal member trained on, as the same key regenerates it."""
-    rehearsal = programs.config.rehearsal
-    return programs.generate(
-        Snapshot(snapshot_params, controller_params),
-        pool_key(programs.config, replication, exposure, draw),
-        rehearsal.n_rollouts,
-        rehearsal.length,
-        temperature=rehearsal.temperature,
-    )
-
-
-def empty_pools(config: ExperimentConfig, members: Sequence[Member]) -> Rollouts:
-    """Zero pools for a group (one rollout each where no member rehearses: never read)."""
-    n = config.rehearsal.n_rollouts if any(m.rehearses for m in members) else 1
-    t, latent = config.rehearsal.length, config.vae.latent_dim
-    zeros = jnp.zeros((len(members), n, t), jnp.float32)
-    empty = jnp.zeros((len(members), n, t, 0), jnp.float32)
-    return Rollouts(
-        z=jnp.zeros((len(members), n, t, latent), jnp.float32),
-        actions=jnp.zeros((len(members), n, t), jnp.int32),
-        rewards=zeros,
-        dones=zeros,
-        policy_logits=empty,
-        h=empty,
-        mask=zeros,
-    )
-
-
-def pool_keys(
-    config: ExperimentConfig, members: Sequence[Member], plans: Sequence[MemberPlan]
-) -> jax.Array:
-    """Every member's pool key for this epoch (member axis first)."""
-    return jnp.stack(
-        [
-            pool_key(config, m.replication, p.position.exposure, p.draw)
-            for m, p in zip(members, plans, strict=True)
-        ]
-    )
-
-
-def train_keys(
-    config: ExperimentConfig, members: Sequence[Member], plans: Sequence[MemberPlan]
-) -> jax.Array:
-    """Every member's key for M's training steps this epoch (member axis first)."""
-    return jnp.stack(
-        [
-            epoch_key(
-                config.seed,
-                m.replication,
-                p.position.exposure,
-                p.position.epoch_in_exposure,
-                EpochStream.M_TRAIN,
-            )
-            for m, p in zip(members, plans, strict=True)
-        ]
+    fisher = state.fisher
+    if fisher is not None:
+        consolidated = jax.vmap(lambda f: fisher_consolidate(f, ewc_decay))(fisher)
+        fisher = select_members(freezes, consolidated, fisher)
+    return state._replace(
+        snapshot=snapshot, controller_snapshot=c_snapshot, stopping=stopping, fisher=fisher
     )

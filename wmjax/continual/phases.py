@@ -19,10 +19,11 @@ from typing import Any
 import numpy as np
 
 from wmjax.continual.agent_data import collect_agent_latents
-from wmjax.continual.core import GroupState, LoopPrograms, member_slice, pseudo_samples, set_member
+from wmjax.continual.core import GroupState, LoopPrograms, member_slice, set_member
 from wmjax.continual.plan import MemberPlan
 from wmjax.continual.results import REWARDS_LOG, read_rewards
 from wmjax.continual.schedule import Member
+from wmjax.continual.state import pseudo_samples
 from wmjax.controller import train_controller
 from wmjax.controller.reward import median_reward_windows
 from wmjax.data.latents import Latents

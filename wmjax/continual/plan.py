@@ -5,8 +5,12 @@ Per member and global epoch (design §5, §6):
 - `freezes`: the epoch starts an exposure after the first, so M and C are frozen as M*, C*
   before it trains;
 - `new_exposure`: early stopping starts afresh;
-- `rehearses`: the batches mix in simulated rollouts (with-rehearsal members after the first
-  exposure, which never rehearses);
+- `freezes` holds only for methods that update M*/C* (`noise_rehearsal` keeps the untrained
+  ones);
+- `remembers`: the member's method is in use (extra rows or a penalty; after the first
+  exposure, which keeps nothing);
+- `rehearses`: the batches get extra rows: simulated rollouts (pool methods) or replayed real
+  segments (`real_replay`), after the first exposure;
 - `regenerates`: the member's pool of simulated rollouts is (re)built from M*/C* before the
   epoch: at an exposure's first epoch, at the first epoch of a resumed run (pools are not
   checkpointed), and every epoch with `on_demand` generation; `draw` names the pool (0 when
@@ -34,6 +38,7 @@ class MemberPlan(NamedTuple):
     regenerates: bool
     draw: int
     ends_exposure: bool
+    remembers: bool = False
 
 
 def plan_member(
@@ -52,12 +57,13 @@ def plan_member(
     fresh_pool = starts or epoch == first_epoch or on_demand
     return MemberPlan(
         position=pos,
-        freezes=starts and pos.exposure >= 1,
+        freezes=starts and pos.exposure >= 1 and member.spec.freezes,
         new_exposure=starts,
         rehearses=rehearses,
-        regenerates=rehearses and fresh_pool,
+        regenerates=rehearses and member.spec.rows == "pool" and fresh_pool,
         draw=pos.epoch_in_exposure if on_demand else 0,
         ends_exposure=pos.epoch_in_exposure == schedule[pos.exposure].epochs - 1,
+        remembers=member.remembers and pos.exposure >= 1,
     )
 
 

@@ -7,12 +7,15 @@ from __future__ import annotations
 
 import csv
 import io
+import json
 import os
 from collections.abc import Sequence
 from pathlib import Path
 
+import numpy as np
+
 from wmjax.config import ExperimentConfig
-from wmjax.continual.schedule import CONDITIONS, Exposure, schedules_for
+from wmjax.continual.schedule import Exposure, schedules_for
 from wmjax.infra.io import DamagedFile, read_jsonl
 from wmjax.infra.rng import replication_seed
 
@@ -48,6 +51,19 @@ def read_rewards(out_dir: str | os.PathLike) -> dict[tuple[int, str, int], dict]
     return _keyed(Path(out_dir) / REWARDS_LOG, ("replication", "condition", "exposure"))
 
 
+def seconds_per_epoch(out_dir: str | os.PathLike) -> dict[str, float]:
+    """Per method, the median wall seconds of its group-epochs in the last invocation (every
+    process's `epoch_seconds<k>.json`; the median leaves out the epochs that compiled)."""
+    times: dict[str, list[float]] = {}
+    for path in sorted(Path(out_dir).glob("epoch_seconds*.json")):
+        try:
+            for method, values in json.loads(path.read_text()).items():
+                times.setdefault(method, []).extend(values)
+        except (OSError, ValueError, AttributeError):
+            continue  # a timing is not a result: a damaged file only loses its times
+    return {m: float(np.median(v)) for m, v in times.items() if v}
+
+
 def read_log(out_dir: str | os.PathLike) -> dict[tuple[int, int], dict]:
     """M's per-epoch metrics keyed by (group, epoch)."""
     return _keyed(Path(out_dir) / EPOCH_LOG, ("group", "epoch"))
@@ -58,24 +74,25 @@ def collect_results(
     config: ExperimentConfig,
     schedules: Sequence[Sequence[Exposure]] | None = None,
 ) -> list[dict]:
-    """Per replication: {seed, schedule, test_loss: {condition: [[loss of task j after epoch i]]},
-    test_terms, trained, and C's reward entries when the controller is enabled}."""
+    """Per replication: {seed, schedule, test_loss: {condition: [[loss of task j after epoch i]]}
+    (a condition per method of the run), test_terms, trained, and C's reward entries when the
+    controller is enabled}."""
     schedules = schedules_for(config) if schedules is None else schedules
     records = read_log(out_dir)
     rewards = read_rewards(out_dir) if config.a2c.enabled else {}
     total = sum(e.epochs for e in schedules[0])
     replications = []
     for r, schedule in enumerate(schedules):
-        curves: dict[str, list] = {c: [None] * total for c in CONDITIONS}
-        terms: dict[str, list] = {c: [None] * total for c in CONDITIONS}
-        trained: dict[str, list] = {c: [True] * total for c in CONDITIONS}
+        curves: dict[str, list] = {c: [None] * total for c in config.methods}
+        terms: dict[str, list] = {c: [None] * total for c in config.methods}
+        trained: dict[str, list] = {c: [True] * total for c in config.methods}
         for (_, epoch), record in records.items():
             for row in record["members"]:
                 if row["replication"] == r and epoch < total:
                     curves[row["condition"]][epoch] = row["test_loss"]
                     terms[row["condition"]][epoch] = row["test_terms"]
                     trained[row["condition"]][epoch] = row.get("trained", True)
-        missing = [c for c in CONDITIONS if any(v is None for v in curves[c])]
+        missing = [c for c in config.methods if any(v is None for v in curves[c])]
         if missing:
             raise DamagedFile(
                 f"{Path(out_dir) / EPOCH_LOG} lacks epochs of replication {r} ({', '.join(missing)}) "
@@ -90,7 +107,7 @@ def collect_results(
         }
         if config.a2c.enabled:
             result["reward"] = {}
-            for c in CONDITIONS:
+            for c in config.methods:
                 entries = [rewards.get((r, c, e)) for e in range(len(schedule))]
                 if any(x is None for x in entries):
                     raise DamagedFile(
@@ -109,7 +126,7 @@ def collect_results(
 def metrics_rows(tasks: Sequence[str], replications: Sequence[dict]) -> list[dict]:
     """metrics.csv's rows (`METRICS_CSV_COLUMNS`) from the per-replication results
     (`collect_results`, metrics.json's `replications`), ordered by replication, condition (as
-    in CONDITIONS), epoch and task (as in the config)."""
+    in the run's methods), epoch and task (as in the config)."""
     rows = []
     for r, replication in enumerate(replications):
         positions = [
@@ -117,7 +134,7 @@ def metrics_rows(tasks: Sequence[str], replications: Sequence[dict]) -> list[dic
             for exposure, entry in enumerate(replication["schedule"])
             for _ in range(entry["epochs"])
         ]
-        for condition in CONDITIONS:
+        for condition in replication["test_loss"]:
             curve = replication["test_loss"][condition]
             terms, trained = replication["test_terms"][condition], replication["trained"][condition]
             for epoch, ((exposure, trained_task), losses) in enumerate(

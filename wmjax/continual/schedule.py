@@ -5,8 +5,8 @@ Each task gets `epochs_per_task` M-epochs split into `exposures_per_task` exposu
 the last one takes the rest. All exposures are shuffled, except the first, which is the same task
 and duration for every seed of a run.
 
-A *member* is one (replication, condition) pair; every replication has its own schedule
-(`schedules_for`), shared by its two paired conditions. `position` says where a global epoch
+A *member* is one (replication, condition) pair, a condition being one of `config.methods`;
+every replication has its own schedule (`schedules_for`), shared by its paired conditions. `position` says where a global epoch
 falls in a schedule.
 """
 
@@ -19,10 +19,12 @@ from typing import NamedTuple
 import numpy as np
 
 from wmjax.config import ConfigError, ExperimentConfig
+from wmjax.config.methods import PAPER_METHODS
+from wmjax.continual.methods import SPECS, MethodSpec
 from wmjax.infra.rng import first_exposure_entropy, replication_seed
 
-CONDITIONS = ("with_rehearsal", "without_rehearsal")
-"""The paired conditions of every replication."""
+CONDITIONS = PAPER_METHODS
+"""The paper's paired conditions, in every run (`config.methods` may add baselines)."""
 
 
 class Exposure(NamedTuple):
@@ -193,8 +195,20 @@ class Member:
     padding: bool = False
 
     @property
+    def spec(self) -> MethodSpec:
+        """How the member's method keeps earlier tasks (`wmjax.continual.methods`)."""
+        return SPECS[self.condition]
+
+    @property
     def rehearses(self) -> bool:
-        return self.condition == "with_rehearsal"
+        """Its batches get extra rows (simulated rollouts or replayed segments) after the first
+        exposure."""
+        return self.spec.rows != "none"
+
+    @property
+    def remembers(self) -> bool:
+        """Its method keeps earlier tasks after the first exposure (extra rows or a penalty)."""
+        return self.spec.rows != "none" or self.spec.penalty != "none"
 
     @property
     def name(self) -> str:
@@ -225,13 +239,13 @@ def member_groups(
         raise ConfigError(f"group_size={group_size} is invalid: allowed an integer >= 1")
     reps = range(config.replications)
     if grouping == "replication":
-        flat = [Member(r, c) for r in reps for c in CONDITIONS]
+        flat = [Member(r, c) for r in reps for c in config.methods]
         chunks = [flat[i : i + group_size] for i in range(0, len(flat), group_size)]
     else:
         chunks = [
             [Member(r, c) for r in reps[i : i + group_size]]
             for i in range(0, len(reps), group_size)
-            for c in CONDITIONS
+            for c in config.methods
         ]
     return [
         chunk

@@ -3,6 +3,7 @@ task's fixed test segments, assembled with numpy from the encoded dataset (`wmja
 
 from __future__ import annotations
 
+import jax
 import numpy as np
 
 from wmjax.continual.schedule import Position
@@ -10,6 +11,24 @@ from wmjax.data.latents import Latents
 from wmjax.data.sampling import all_segment_starts
 from wmjax.infra.rng import real_batch_entropy
 from wmjax.world_model.batches import MDNBatch, exact_batch
+
+
+def segment_template(seq_len: int, latent_dim: int) -> MDNBatch:
+    """The shapes and dtypes of one real training segment as `real_epoch_batches` gives it (the
+    dataset's: μ, log σ² float16; actions int32; the rest float32): what a reservoir stores."""
+
+    def spec(shape: tuple, dtype) -> jax.ShapeDtypeStruct:
+        return jax.ShapeDtypeStruct(shape, np.dtype(dtype))
+
+    t, latent = (seq_len,), (seq_len, latent_dim)
+    return MDNBatch(
+        spec(latent, np.float16),
+        spec(latent, np.float16),
+        spec(t, np.int32),
+        spec(t, np.float32),
+        spec(t, np.float32),
+        spec(t, np.float32),
+    )
 
 
 def fixed_test_segments(latents: Latents, n_segments: int, seq_len: int, seed: int) -> MDNBatch:

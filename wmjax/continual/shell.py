@@ -26,6 +26,7 @@ the epoch before (M's last epoch of the exposure is recomputed identically).
 from __future__ import annotations
 
 import os
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -40,26 +41,42 @@ from wmjax.continual.core import (
     GroupState,
     LoopPrograms,
     early_stopping_update,
-    empty_pools,
-    initial_state,
     member_slice,
-    pool_keys,
     stack_members,
-    train_keys,
 )
+from wmjax.continual.epoch import Memory
+from wmjax.continual.methods import epoch_variant
 from wmjax.continual.phases import RealData, train_controllers
 from wmjax.continual.placement import LAYOUT_FILE, Placement, member_layout  # noqa: F401 (re-exported)
 from wmjax.continual.plan import MemberPlan, member_mask, plan_epoch
-from wmjax.continual.results import EPOCH_LOG, REWARDS_LOG, collect_results, read_log
+from wmjax.continual.records import (
+    check_divergence,
+    check_logged,
+    epoch_record,
+    summarize_exposures,
+)
+from wmjax.continual.results import EPOCH_LOG, REWARDS_LOG, collect_results
 from wmjax.continual.schedule import Exposure, Member, schedules_for
 from wmjax.continual.segments import fixed_test_segments, real_epoch_batches
+from wmjax.continual.state import (
+    empty_pools,
+    initial_state,
+    pool_keys,
+    train_keys,
+    untrained_losses,
+)
 from wmjax.data.latents import Latents
 from wmjax.infra import distributed
 from wmjax.infra.checkpoint import restore_latest_verified, save_checkpoint
-from wmjax.infra.guards import Diverged, check_stop
-from wmjax.infra.io import DamagedFile, append_jsonl, repair_jsonl, verify_jsonl
+from wmjax.infra.guards import check_stop
+from wmjax.infra.io import (
+    append_jsonl,
+    repair_jsonl,
+    verify_jsonl,
+    write_json_atomic,
+)
 from wmjax.infra.progress import progress_bar
-from wmjax.infra.rng import test_segments_seed
+from wmjax.infra.rng import EpochStream, test_segments_seed
 from wmjax.infra.tracking import Tracker, mdn_epoch_scalars
 from wmjax.world_model.batches import MDNBatch
 
@@ -130,26 +147,30 @@ def run_continual(
         placement=placement,
         tracker=tracker,
     )
+    seconds: dict[str, list[float]] = {}
     for index, members in enumerate(groups):
         if processes.owns(index):
-            run_group(loop, index, members, n_groups=len(groups))
+            times = run_group(loop, index, members, n_groups=len(groups))
+            seconds.setdefault(members[0].condition, []).extend(times)
+    _write_epoch_seconds(out, seconds, processes.index)
     distributed.barrier("continual-done")
     if not processes.is_main:
         return None
-    return collect_results(out, config, loop.schedules)
+    results = collect_results(out, config, loop.schedules)
+    untrained = untrained_losses(programs, jax.device_get(loop.test_segments))
+    for replication, losses in zip(results, untrained, strict=True):
+        replication["untrained_loss"] = losses
+    return results
 
 
-def _check_logged(out: Path, group_index: int, start_epoch: int, ckpt_dir: Path) -> None:
-    """`DamagedFile` (one line) where log.jsonl lacks epochs the group's checkpoint has passed:
-    their record is lost, and only retraining the group brings it back."""
-    logged = {epoch for group, epoch in read_log(out) if group == group_index}
-    lost = [epoch for epoch in range(start_epoch) if epoch not in logged]
-    if lost:
-        raise DamagedFile(
-            f"{out / EPOCH_LOG} lacks epochs {lost[0]}..{lost[-1]} of group {group_index}, which "
-            f"its checkpoint has passed: restore the file, or delete {ckpt_dir} to train that "
-            "group again"
-        )
+EPOCH_SECONDS = "epoch_seconds{process}.json"
+"""Per method, the wall seconds of each group-epoch this invocation trained (process k)."""
+
+
+def _write_epoch_seconds(out: Path, seconds: dict[str, list[float]], process: int) -> None:
+    """Record this invocation's group-epoch times (a resumed run only what it did)."""
+    if seconds:
+        write_json_atomic(out / EPOCH_SECONDS.format(process=process), seconds)
 
 
 def _test_segments(config: ExperimentConfig, test_latents: dict[str, Latents]) -> MDNBatch:
@@ -168,8 +189,11 @@ def _test_segments(config: ExperimentConfig, test_latents: dict[str, Latents]) -
     )
 
 
-def run_group(loop: Loop, group_index: int, members: Sequence[Member], *, n_groups: int) -> None:
-    """Train `members` through every epoch, resuming from the group's last checkpoint."""
+def run_group(
+    loop: Loop, group_index: int, members: Sequence[Member], *, n_groups: int
+) -> list[float]:
+    """Train `members` through every epoch, resuming from the group's last checkpoint; returns
+    the wall seconds of each epoch it trained (C's phase included)."""
     config, placement = loop.config, loop.placement
     ckpt_dir = loop.out / "checkpoints" / f"group{group_index}"
     state = initial_state(loop.programs, members)
@@ -177,9 +201,9 @@ def run_group(loop: Loop, group_index: int, members: Sequence[Member], *, n_grou
     restored = restore_latest_verified(ckpt_dir, state, warn=loop.log)  # None: no checkpoint
     if restored is not None:
         start_epoch, state, _ = restored
-        _check_logged(loop.out, group_index, start_epoch, ckpt_dir)
+        check_logged(loop.out, group_index, start_epoch, ckpt_dir)
     if start_epoch >= loop.total_epochs:
-        return
+        return []
     state = placement.place(state)
     pools = placement.place(empty_pools(config, members))
     on_demand = config.rehearsal.generation == "on_demand"
@@ -190,8 +214,10 @@ def run_group(loop: Loop, group_index: int, members: Sequence[Member], *, n_grou
         unit="epoch",
         initial=start_epoch,
     )
+    times = []
     try:
         for epoch in range(start_epoch, loop.total_epochs):
+            started = time.perf_counter()
             plans = plan_epoch(
                 loop.schedules, members, epoch, first_epoch=start_epoch, on_demand=on_demand
             )
@@ -199,15 +225,17 @@ def run_group(loop: Loop, group_index: int, members: Sequence[Member], *, n_grou
                 loop, group_index, epoch, members, plans, state, pools
             )
             _checkpoint_epoch(loop, ckpt_dir, epoch, members, state)
+            times.append(time.perf_counter() - started)
             check_stop()  # a safe point: this epoch is checkpointed
             bar.update(1)
             shown = record["members"][0]["train_loss"]
             bar.set_postfix(loss="stopped" if shown is None else f"{shown:.3f}")
-            _summarize_exposures(loop, members, plans, epoch, record)
+            summarize_exposures(loop, members, plans, epoch, record)
     finally:
         bar.close()
     for i, member in enumerate(members):  # the final parameters, for the figures
         _save_exposure_params(loop, member, len(loop.schedules[member.replication]) - 1, state, i)
+    return times
 
 
 def _run_epoch(
@@ -224,7 +252,7 @@ def _run_epoch(
     programs = loop.programs
     state, pools = _begin_epoch(loop, members, plans, state, pools)
     state, record = _train_and_score(loop, group_index, epoch, members, plans, state, pools)
-    _check_divergence(loop, members, epoch, state, record)
+    check_divergence(loop, members, epoch, state, record)
     append_jsonl(loop.out / EPOCH_LOG, record)
     if loop.tracker is not None:
         loop.tracker.scalars(mdn_epoch_scalars(record, loop.config.tasks), epoch, axis="M/epoch")
@@ -308,40 +336,55 @@ def _train_and_score(
 ) -> tuple[GroupState, dict]:
     """One epoch of M for the group's active members (early-stopped ones and padding keep
     their state), every member's test loss, early stopping's update; returns the state and
-    the log record (of the real members). Each device runs its own members' program: with
-    simulated rollouts when one of them rehearses, the test loss alone when none trains."""
+    the log record (of the real members). Each device runs its own members' program: the
+    variant of their method at this epoch (`wmjax.continual.methods.epoch_variant`), the test
+    loss alone when none trains."""
     config, programs, placement = loop.config, loop.programs, loop.placement
     padding = np.array([m.padding for m in members])
     active = ~np.asarray(state.stopping.stopped) & ~padding
-    rehearses = member_mask(plans, "rehearses")
+    remembers = member_mask(plans, "remembers")
     n_steps = config.mdn.batches_per_epoch
 
-    def one(d, train, real, pools, use_sim, keys, active_d, segments):
+    def one(d, train, memory, real, pools, use_mem, keys, record_keys, active_d, segments):
         rows = placement.shard_range(d)
         if not active[rows].any():
             losses = jax.device_put(
                 np.zeros((len(rows), n_steps), np.float32), placement.devices[d]
             )
-            return train, losses, programs.score(train.params, segments)
-        with_sim = bool(rehearses[rows].any())
-        return programs.train_and_score[with_sim](
-            train, real, pools if with_sim else None, use_sim, keys, active_d, segments
+            return train, memory, losses, programs.score(train.params, segments)
+        variant = epoch_variant([members[i].spec for i in rows], remembers[rows])
+        return programs.train_and_score[variant](
+            train,
+            memory,
+            real,
+            pools if variant.rows == "pool" else None,
+            use_mem,
+            keys,
+            record_keys if variant.records else None,
+            active_d,
+            segments,
         )
 
-    train, losses, scores = placement.map(
+    memory = Memory(state.snapshot, state.reservoir, state.fisher)
+    train, memory, losses, scores = placement.map(
         one,
         state.train,
+        memory,
         _real_batches(loop, members, plans, state) if active.any() else None,
         pools,
-        jnp.asarray(rehearses, jnp.float32),
+        jnp.asarray(remembers, jnp.float32),
         train_keys(config, members, plans),
+        train_keys(config, members, plans, EpochStream.RESERVOIR),
         active,
         shared=loop.test_segments,
     )
     losses, scores = jax.device_get((losses, scores))
     stopping = _update_stopping(loop, plans, state.stopping, scores, active)
-    record = _epoch_record(group_index, epoch, members, plans, active, losses, scores)
-    return state._replace(train=train, stopping=stopping), record
+    record = epoch_record(group_index, epoch, members, plans, active, losses, scores)
+    state = state._replace(
+        train=train, reservoir=memory.reservoir, fisher=memory.fisher, stopping=stopping
+    )
+    return state, record
 
 
 def _update_stopping(
@@ -357,63 +400,6 @@ def _update_stopping(
     )
     stopping = early_stopping_update(stopping, current, active, config.schedule.early_stopping)
     return loop.placement.place(stopping)
-
-
-def _epoch_record(
-    group_index: int,
-    epoch: int,
-    members: Sequence[Member],
-    plans: Sequence[MemberPlan],
-    active: np.ndarray,
-    losses: np.ndarray,
-    scores: dict,
-) -> dict:
-    """The epoch's line of `log.jsonl`: per real member, its task, train and test losses."""
-    return {
-        "group": group_index,
-        "epoch": epoch,
-        "members": [
-            {
-                "replication": m.replication,
-                "condition": m.condition,
-                "task": p.position.task,
-                "exposure": p.position.exposure,
-                "trained": bool(active[i]),
-                "train_loss": float(np.mean(losses[i])) if active[i] else None,
-                "test_loss": [float(x) for x in scores["loss"][i]],
-                "test_terms": {
-                    k: [float(x) for x in scores[k][i]] for k in ("gmm", "reward", "done")
-                },
-            }
-            for i, (m, p) in enumerate(zip(members, plans, strict=True))
-            if not m.padding
-        ],
-    }
-
-
-def _check_divergence(
-    loop: Loop, members: Sequence[Member], epoch: int, state: GroupState, record: dict
-) -> None:
-    """Raise `Diverged` (before anything of this epoch is logged or checkpointed) when a
-    member's M parameters or losses are not finite, or a loss exceeds mdn.divergence_loss."""
-    limit = loop.config.mdn.divergence_loss
-    finite_params = np.asarray(loop.programs.finite_per_member(state.train.params))
-    real = [(i, m) for i, m in enumerate(members) if not m.padding]
-    for (i, member), row in zip(real, record["members"], strict=True):
-        losses = {
-            f"test loss of {t}": x for t, x in zip(loop.config.tasks, row["test_loss"], strict=True)
-        }
-        if row["train_loss"] is not None:
-            losses["train loss"] = row["train_loss"]
-        bad = [f"{name} {x:.3g}" for name, x in losses.items() if not abs(x) <= limit]
-        if not finite_params[i]:
-            bad.insert(0, "non-finite parameters")
-        if bad:
-            raise Diverged(
-                f"M diverged: member {member.name}, task {row['task']} (exposure "
-                f"{row['exposure'] + 1}), epoch {epoch + 1}: {bad[0]} (limit: non-finite or "
-                f"|loss| > mdn.divergence_loss={limit:g}); the last good checkpoint is kept"
-            )
 
 
 def _real_batches(
@@ -465,24 +451,3 @@ def _save_exposure_params(
             )
         except FileExistsError:  # saved before the run was interrupted
             pass
-
-
-def _summarize_exposures(
-    loop: Loop, members: Sequence[Member], plans: Sequence[MemberPlan], epoch: int, record: dict
-) -> None:
-    """One line per member whose exposure ended with this epoch: every task's test loss."""
-    real = [(m, p) for m, p in zip(members, plans, strict=True) if not m.padding]
-    for (member, plan), row in zip(real, record["members"], strict=True):
-        if not plan.ends_exposure:
-            continue
-        pos = plan.position
-        schedule = loop.schedules[member.replication]
-        losses = ", ".join(
-            f"{t} {x:.3f}" for t, x in zip(loop.config.tasks, row["test_loss"], strict=True)
-        )
-        loop.log(
-            f"[M] {member.name} exposure {pos.exposure + 1}/{len(schedule)} {pos.task} "
-            f"({schedule[pos.exposure].epochs} epochs, to epoch {epoch + 1}"
-            + (", stopped early" if not row["trained"] else "")
-            + f"): test loss {losses}"
-        )

@@ -111,6 +111,7 @@ class EpochStream(enum.IntEnum):
 
     M_TRAIN = 0  # M's training steps: which pseudo-rollouts a batch takes, the z draws
     POOL = 1  # the pseudo-rollouts M*/C* generate (epoch = the draw: 0 when stored)
+    RESERVOIR = 2  # real_replay: the reservoir slots of the epoch's real segments
 
 
 class ExposureStream(enum.IntEnum):

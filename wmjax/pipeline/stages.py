@@ -17,11 +17,27 @@ from typing import Any
 
 import numpy as np
 
+from wmjax.analysis.field_metrics import field_metrics
 from wmjax.analysis.report import Figures, build_metrics, summary_table, write_report
 from wmjax.config import ConfigError, ExperimentConfig, upgrade_recorded
+from wmjax.config.cli import flag_of
 from wmjax.continual import LoopPrograms, build_loop_programs, run_continual
-from wmjax.continual.results import METRICS_CSV, metrics_csv_text, metrics_rows
-from wmjax.data import DatasetError, FrameIndex, OtherSettings, collect, is_complete, load_split
+from wmjax.continual.results import (
+    METRICS_CSV,
+    metrics_csv_text,
+    metrics_rows,
+    seconds_per_epoch,
+)
+from wmjax.continual.state import memory_sizes
+from wmjax.data import (
+    CollectSettings,
+    DatasetError,
+    FrameIndex,
+    OtherSettings,
+    collect,
+    is_complete,
+    load_split,
+)
 from wmjax.data.latents import (
     Latents,
     from_rollouts,
@@ -102,18 +118,23 @@ def _changed_fields(a: dict, b: dict, prefix: str = "") -> list[str]:
 # ---- stages ----------------------------------------------------------------------------------
 
 
-RUN_DATA_FLAGS = {
-    "seed": "--data.seed",
-    "n_rollouts": "--data.rollouts-per-game",
-    "min_len": "--data.min-len",
-    "max_len": "--data.max-len",
-    "repeat_prob": "--data.repeat-prob",
-    "rollouts_per_shard": "--data.rollouts-per-shard",
-    "train_fraction": "--data.train-fraction",
-    "frameskip": "--env.frameskip",
-    "repeat_action_probability": "--env.repeat-action-probability",
+_RENAMED_DATASET_FIELDS = {
+    "n_rollouts": "data.rollouts_per_game",
+    "frameskip": "env.frameskip",
+    "repeat_action_probability": "env.repeat_action_probability",
 }
-"""The run's flag of each dataset setting (named where a dataset directory holds others)."""
+
+DATASET_FIELDS = {
+    f.name: _RENAMED_DATASET_FIELDS.get(f.name, f"data.{f.name}")
+    for f in dataclasses.fields(CollectSettings)
+    if f.name != "game"
+}
+"""The run config's field of each dataset setting (`CollectSettings` but the game): the field
+of the same name in `data`, unless `_RENAMED_DATASET_FIELDS` names another."""
+
+RUN_DATA_FLAGS = {setting: flag_of(field) for setting, field in DATASET_FIELDS.items()}
+"""The run's flag of each dataset setting (named where a dataset directory holds others),
+derived from its config field (a field renamed there fails here, at import)."""
 
 
 def collect_stage(config: ExperimentConfig, log: Log = print, *, progress: bool = True) -> None:
@@ -151,7 +172,7 @@ def collect_stage(config: ExperimentConfig, log: Log = print, *, progress: bool 
                 **recorded,
             )
         except OtherSettings as error:
-            raise DatasetError(error.message("--data-dir", RUN_DATA_FLAGS)) from None
+            raise DatasetError(error.message(flag_of("data_dir"), RUN_DATA_FLAGS)) from None
 
 
 def vae_stage(
@@ -260,7 +281,12 @@ def continual_stage(
     )
     if replications is None:  # another process of the run: process 0 writes the metrics
         return {}
-    metrics = build_metrics(config.tasks, replications)
+    extra = {
+        "methods": list(config.methods),
+        "memory": memory_sizes(programs),
+        "field_metrics": field_metrics(replications, config.tasks, config.methods),
+    }
+    metrics = build_metrics(config.tasks, replications, extra=extra)
     write_json_atomic(out / "metrics.json", metrics)
     rows = metrics_rows(config.tasks, metrics["replications"])
     write_text_atomic(out / METRICS_CSV, metrics_csv_text(rows))
@@ -435,7 +461,14 @@ def _run_stages(
     track_figures(tracker, out, figures)
     write_json_atomic(out / "metrics.json", run.metrics)
     run.timings["total"] = time.perf_counter() - started
-    write_json_atomic(out / "timings.json", {**run.timings, "machine": machine_record(config)})
+    write_json_atomic(
+        out / "timings.json",
+        {
+            **run.timings,
+            "seconds_per_group_epoch": seconds_per_epoch(out),
+            "machine": machine_record(config),
+        },
+    )
     notes = [
         (
             f"C trained for {config.a2c.frames_per_exposure:,} frames per exposure "

@@ -82,6 +82,31 @@ def make_mdn_train_step(
     return jax.jit(train_step)
 
 
+def make_penalized_train_step(
+    model: Any, optimizer: optax.GradientTransformation, penalty_grad: Callable[..., Any]
+) -> Callable[..., tuple[MDNTrainState, dict[str, jax.Array], Any]]:
+    """`train_step(state, batch, key, *penalty_args) -> (state, metrics, grads)`: the step of
+    `make_mdn_train_step` with `penalty_grad(params, *penalty_args)` (the gradient of a penalty
+    on the parameters, e.g. EWC's) added to the loss's gradient before the clip and Adam. The
+    metrics are M's loss terms alone; `grads` is the loss's own gradient (for EWC's Fisher)."""
+    loss_fn = functools.partial(mdn_loss, model=model)
+
+    def train_step(state: MDNTrainState, batch: MDNBatch, key: jax.Array, *penalty_args):
+        z = _draw_z(batch.mu, batch.logvar, key)
+
+        def objective(params: Any) -> tuple[jax.Array, dict[str, jax.Array]]:
+            return loss_fn(params, z, batch.actions, batch.rewards, batch.dones, batch.mask)
+
+        (loss, terms), grads = jax.value_and_grad(objective, has_aux=True)(state.params)
+        total = jax.tree.map(jnp.add, grads, penalty_grad(state.params, *penalty_args))
+        updates, opt_state = optimizer.update(total, state.opt_state, state.params)
+        params = optax.apply_updates(state.params, updates)
+        metrics = {"loss": loss, **terms, "grad_norm": optax.tree.norm(grads)}
+        return MDNTrainState(params, opt_state, state.step + 1), metrics, grads
+
+    return train_step
+
+
 def make_mdn_evaluator(
     model: Any, chunk_size: int = 128
 ) -> Callable[[Any, MDNBatch, jax.Array | None], dict[str, jax.Array]]:

@@ -1,0 +1,258 @@
+"""The field's metrics of several methods (`wmjax.analysis.field_metrics`) against numbers worked
+out by hand and an independent numpy recomputation, the verdict rules on constructed methods,
+NaN handling, JSON, and the figures and report section of `plots_methods`."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from wmjax.analysis.field_metrics import field_metrics
+from wmjax.analysis.plots_methods import (
+    format_bytes,
+    methods_report_section,
+    plot_method_curves,
+    plot_method_differences,
+)
+from wmjax.infra.io import json_text
+
+TASKS = ["A", "B"]
+SCHEDULE = [{"task": t, "epochs": 2} for t in "ABAB"]  # A: [0,2) [4,6); B: [2,4) [6,8)
+HAND_CURVES = {  # per method, (task A's curve, task B's curve) over 8 epochs
+    "with_rehearsal": ([5, 3, 3.5, 4, 2, 1.5, 2, 2.5], [6, 0.5, 4, 3, 3.5, 4, 2, 1]),
+    "without_rehearsal": ([5, 3, 4, 5, 2, 1.5, 3, 4], [6, 6, 4, 3, 4, 5, 2, 1]),
+    "real_replay": ([5, 3, 3, 3, 2, 1.5, 1.5, 1.5], [6, 6, 4, 3, 3, 3, 2, 1]),
+}
+METHODS = list(HAND_CURVES)
+
+
+def record(schedule, curves: dict, untrained) -> dict:
+    """A replication as the run records it, from per-method (E, tasks) arrays."""
+    return {
+        "schedule": schedule,
+        "test_loss": {m: np.asarray(c, dtype=float).tolist() for m, c in curves.items()},
+        "untrained_loss": list(untrained),
+        "other_key": "ignored",
+    }
+
+
+def hand_replication() -> dict:
+    curves = {m: np.array(c, dtype=float).T for m, c in HAND_CURVES.items()}
+    return record(SCHEDULE, curves, [6.0, 7.0])
+
+
+def test_hand_case_every_metric():
+    field = field_metrics([hand_replication()], TASKS, METHODS)
+    with_ = {k: v[0] for k, v in field["per_member"]["with_rehearsal"].items()}
+    assert with_["final_loss"] == [2.5, 1.0]
+    assert with_["forgetting"] == [1.0, 0.0]  # A: 2.5 - 1.5; B: its best since epoch 2 (not 0.5)
+    assert with_["backward_transfer"] == [1.0, 0.0]  # A: 2.5 - L[5]; B's last exposure ends it
+    assert math.isnan(with_["forward_transfer"][0]) and with_["forward_transfer"][1] == 6.5
+    assert with_["integrated_loss"] == [23.5, 24.0]
+    assert with_["final_mean_loss"] == 1.75
+    assert with_["percent_integrated_loss"] == pytest.approx([100 * 23.5 / 51, 100 * 24 / 55])
+    assert with_["integrated_loss_difference"] == [-4.0, -7.0]
+    assert with_["gap_closed"] == pytest.approx([4 / 7, 7 / 3])
+    per = field["per_member"]
+    assert per["real_replay"]["gap_closed"] == [[1.0, 1.0]]
+    assert per["without_rehearsal"]["gap_closed"] == [[0.0, 0.0]]
+    assert per["without_rehearsal"]["percent_integrated_loss"] == [[50.0, 50.0]]
+    assert per["without_rehearsal"]["forgetting"] == [[2.5, 0.0]]  # A: 4 - 1.5
+    assert per["real_replay"]["backward_transfer"] == [[0.0, 0.0]]
+    # One replication: means without a CI, and too few replications for a verdict.
+    summary = field["summary"]["with_rehearsal"]["integrated_loss"]["A"]
+    assert summary["mean"] == 23.5 and summary["n"] == 1 and all(map(math.isnan, summary["ci95"]))
+    assert field["verdicts"]["real_replay"]["verdict"] == "too few replications to tell"
+    assert field["vs_without"]["with_rehearsal"]["integrated_loss"]["B"]["mean"] == -7.0
+
+
+def test_gap_closed_only_with_real_replay():
+    rep = hand_replication()
+    field = field_metrics([rep], TASKS, ["with_rehearsal", "without_rehearsal"])
+    assert "gap_closed" not in field["per_member"]["with_rehearsal"]
+    assert "gap_closed" not in field["definitions"]
+    assert set(field["vs_with"]) == {"without_rehearsal"}
+    assert set(field["vs_without"]) == {"with_rehearsal"}
+
+
+def random_replications(rng, n_reps=5, n_tasks=3, methods=("with_rehearsal", "without_rehearsal")):
+    """Replications of `n_tasks` tasks, two exposures each in a shuffled order (the first task
+    first), random curves and untrained losses."""
+    tasks = [f"t{j}" for j in range(n_tasks)]
+    reps = []
+    for _ in range(n_reps):
+        order = [tasks[0]] + list(rng.permutation([*tasks[1:], *tasks]))
+        schedule = [{"task": str(t), "epochs": int(rng.integers(1, 4))} for t in order]
+        n_epochs = sum(e["epochs"] for e in schedule)
+        curves = {m: rng.uniform(0.5, 3.0, (n_epochs, n_tasks)) for m in methods}
+        reps.append(record(schedule, curves, rng.uniform(3, 4, n_tasks)))
+    return tasks, reps
+
+
+def expected_member(rep: dict, method: str, tasks) -> dict:
+    """The metrics by their definitions, from an epoch-by-epoch list of the task in training."""
+    curve = np.array(rep["test_loss"][method])
+    training = np.concatenate([[e["task"]] * e["epochs"] for e in rep["schedule"]])
+    out = {k: [] for k in ("final_loss", "forgetting", "backward_transfer", "forward_transfer")}
+    for j, task in enumerate(tasks):
+        epochs = np.flatnonzero(training == task)
+        first, last = epochs[0], epochs[-1]
+        out["final_loss"].append(curve[-1, j])
+        out["forgetting"].append(curve[-1, j] - curve[first:, j].min())
+        out["backward_transfer"].append(curve[-1, j] - curve[last, j])
+        out["forward_transfer"].append(
+            rep["untrained_loss"][j] - curve[first - 1, j] if first else np.nan
+        )
+    out["integrated_loss"] = curve.sum(axis=0)
+    return out
+
+
+def test_random_case_against_numpy():
+    rng = np.random.default_rng(3)
+    methods = ["with_rehearsal", "without_rehearsal", "real_replay", "ewc"]
+    tasks, reps = random_replications(rng, methods=methods)
+    field = field_metrics(reps, tasks, methods)
+    for r, rep in enumerate(reps):
+        expected = {m: expected_member(rep, m, tasks) for m in methods}
+        area = {m: np.asarray(expected[m]["integrated_loss"]) for m in methods}
+        for m in methods:
+            got = {k: v[r] for k, v in field["per_member"][m].items()}
+            for name, values in expected[m].items():
+                np.testing.assert_allclose(got[name], values, err_msg=f"{m} {name}")
+            np.testing.assert_allclose(got["final_mean_loss"], np.mean(expected[m]["final_loss"]))
+            without = area["without_rehearsal"]
+            share = 100 * area[m] / (area[m] + without)
+            np.testing.assert_allclose(got["percent_integrated_loss"], share)
+            np.testing.assert_allclose(got["integrated_loss_difference"], area[m] - without)
+            gap = (without - area[m]) / (without - area["real_replay"])
+            np.testing.assert_allclose(got["gap_closed"], gap)
+
+
+def test_summaries_are_student_t_intervals():
+    rng = np.random.default_rng(4)
+    methods = ["with_rehearsal", "without_rehearsal", "ewc"]
+    tasks, reps = random_replications(rng, n_reps=6, methods=methods)
+    field = field_metrics(reps, tasks, methods)
+    per = field["per_member"]
+    for m in methods:
+        for j, task in enumerate(tasks):
+            x = np.array(per[m]["forgetting"])[:, j]
+            lo, hi = stats.t.interval(0.95, len(x) - 1, loc=x.mean(), scale=stats.sem(x))
+            got = field["summary"][m]["forgetting"][task]
+            assert got["n"] == 6 and got["mean"] == pytest.approx(x.mean())
+            assert got["ci95"] == pytest.approx([lo, hi])
+    d = np.array(per["ewc"]["integrated_loss"]) - np.array(per["with_rehearsal"]["integrated_loss"])
+    lo, hi = stats.t.interval(0.95, 5, loc=d[:, 1].mean(), scale=stats.sem(d[:, 1]))
+    assert field["vs_with"]["ewc"]["integrated_loss"]["t1"]["ci95"] == pytest.approx([lo, hi])
+    f = np.array(per["ewc"]["final_mean_loss"]) - np.array(
+        per["without_rehearsal"]["final_mean_loss"]
+    )
+    assert field["vs_without"]["ewc"]["final_mean_loss"]["mean"] == pytest.approx(f.mean())
+    verdict = field["verdicts"]["ewc"]["difference"]
+    assert verdict["mean"] == pytest.approx(d.mean(axis=1).mean())
+
+
+def test_verdicts_of_constructed_methods():
+    rng = np.random.default_rng(5)
+    tasks, reps = random_replications(rng, n_reps=6)
+    offsets = {"better": -1.0, "worse": 1.0}
+    for r, rep in enumerate(reps):
+        base = np.array(rep["test_loss"]["with_rehearsal"])
+        noise = rng.normal(0, 0.01, base.shape)
+        for name, offset in offsets.items():
+            rep["test_loss"][name] = (base + offset + noise).tolist()
+        sign = 1.0 if r % 2 else -1.0  # area differences of +-0.5 per task: a mean of 0
+        rep["test_loss"]["same"] = (base + sign * 0.5 / len(base)).tolist()
+    methods = ["with_rehearsal", "without_rehearsal", "better", "worse", "same"]
+    verdicts = field_metrics(reps, tasks, methods)["verdicts"]
+    assert verdicts["better"]["verdict"] == "significantly better than pseudo-rehearsal"
+    assert verdicts["worse"]["verdict"] == "significantly worse than pseudo-rehearsal"
+    assert verdicts["same"]["verdict"] == "no difference from pseudo-rehearsal at this scale"
+    assert verdicts["with_rehearsal"]["verdict"] == "the reference (the paper's pseudo-rehearsal)"
+    assert verdicts["better"]["against"] == "with_rehearsal"
+    assert verdicts["better"]["measure"] == "mean over tasks of the integrated loss"
+    n_epochs = [len(rep["test_loss"]["better"]) for rep in reps]
+    assert verdicts["better"]["difference"]["mean"] == pytest.approx(-np.mean(n_epochs), abs=0.1)
+    assert verdicts["same"]["difference"]["mean"] == pytest.approx(0.0, abs=1e-12)
+
+
+def test_negative_area_gives_no_share_but_a_difference():
+    rep = hand_replication()
+    rep["test_loss"]["negative"] = (-np.array(HAND_CURVES["with_rehearsal"]).T).tolist()
+    field = field_metrics([rep], TASKS, [*METHODS, "negative"])
+    negative = field["per_member"]["negative"]
+    assert all(math.isnan(v) for v in negative["percent_integrated_loss"][0])
+    assert negative["integrated_loss_difference"] == [[-23.5 - 27.5, -24.0 - 31.0]]
+    assert math.isnan(field["summary"]["negative"]["percent_integrated_loss"]["A"]["mean"])
+
+
+def test_zero_gap_denominator_is_nan():
+    rep = hand_replication()
+    rep["test_loss"]["real_replay"] = rep["test_loss"]["without_rehearsal"]
+    gaps = field_metrics([rep], TASKS, METHODS)["per_member"]["with_rehearsal"]["gap_closed"]
+    assert all(math.isnan(v) for v in gaps[0])
+
+
+@pytest.mark.parametrize(
+    ("methods", "drop", "message"),
+    [
+        (["with_rehearsal", "real_replay"], None, "'without_rehearsal'"),
+        (["without_rehearsal"], None, "'with_rehearsal'"),
+        (METHODS, "real_replay", "'real_replay' has no test-loss curve"),
+    ],
+)
+def test_missing_methods_raise(methods, drop, message):
+    rep = hand_replication()
+    if drop:
+        del rep["test_loss"][drop]
+    with pytest.raises(ValueError, match=message):
+        field_metrics([rep], TASKS, methods)
+
+
+def plain(value) -> bool:
+    """Only dicts with str keys, lists, str, bool, int and float (no numpy scalar types)."""
+    if isinstance(value, dict):
+        return all(isinstance(k, str) and plain(v) for k, v in value.items())
+    if isinstance(value, list):
+        return all(plain(v) for v in value)
+    return type(value) in (str, bool, int, float)
+
+
+def test_output_is_json_ready():
+    rng = np.random.default_rng(6)
+    methods = ["with_rehearsal", "without_rehearsal", "real_replay"]
+    tasks, reps = random_replications(rng, n_reps=3, methods=methods)
+    field = field_metrics(reps, tasks, methods)
+    assert set(field) == {
+        "definitions",
+        "per_member",
+        "summary",
+        "vs_without",
+        "vs_with",
+        "verdicts",
+    }
+    assert plain(field)
+    assert json.loads(json.dumps(field, allow_nan=True))["verdicts"].keys() == set(methods)
+    assert "Chaudhry" in field["definitions"]["forgetting"]
+
+
+def test_figures_and_report(tmp_path):
+    rep = hand_replication()
+    rep["test_loss"]["ewc"] = (np.array(rep["test_loss"]["with_rehearsal"]) + 0.2).tolist()
+    reps = [rep, hand_replication() | {"test_loss": dict(rep["test_loss"])}]
+    reps[1]["test_loss"]["ewc"] = (np.array(rep["test_loss"]["ewc"]) + 0.01).tolist()
+    methods = [*METHODS, "ewc"]
+    field = json.loads(json_text(field_metrics(reps, TASKS, methods)))  # NaN as null
+    for name in ("differences.png", "differences.pdf"):
+        assert plot_method_differences(field, TASKS, tmp_path / name).stat().st_size > 0
+    assert plot_method_curves(reps, TASKS, methods, tmp_path / "curves.png").stat().st_size > 0
+    section = methods_report_section(
+        field, TASKS, methods, memory={"real_replay": 3 * 2**20}, seconds_per_epoch={"ewc": 1.5}
+    )
+    assert "| real replay | -7 [-7, -7] | -3 [-3, -3] |" in section  # identical replications
+    assert "3.0 MiB" in section and "| 1.5 |" in section and "n/a" in section
+    assert section.count("\n- **") == len(methods)
+    assert "**ewc**: significantly worse than pseudo-rehearsal" in section
+    assert format_bytes(512) == "512 B" and format_bytes(None) == "n/a"

@@ -1,0 +1,286 @@
+"""The baselines of the methods harness (`wmjax.continual.methods`, `wmjax.continual.epoch`):
+reservoir sampling against algorithm R and its inclusion probability, the memory matching's
+arithmetic, the penalty and the online Fisher against numpy, the epoch variants, and the
+config's refusals."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy import stats
+
+from wmjax.config import METHODS, ConfigError, ExperimentConfig
+from wmjax.config.presets import preset
+from wmjax.continual.core import build_loop_programs
+from wmjax.continual.methods import (
+    SPECS,
+    Variant,
+    empty_fisher,
+    empty_reservoir,
+    epoch_variant,
+    fisher_accumulate,
+    fisher_consolidate,
+    penalty_grad,
+    penalty_value,
+    replay_rows,
+    reservoir_add,
+)
+from wmjax.continual.plan import plan_member
+from wmjax.continual.schedule import Exposure, Member
+from wmjax.continual.state import memory_sizes
+from wmjax.world_model.batches import MDNBatch
+
+
+def _segments(ids: np.ndarray, t: int = 3) -> MDNBatch:
+    """Segments whose every field carries the segment's id (so a slot's content is readable)."""
+    n = len(ids)
+    f = np.repeat(ids[:, None], t, 1).astype(np.float32)
+    return MDNBatch(
+        mu=np.repeat(f[..., None], 2, -1).astype(np.float16),
+        logvar=np.zeros((n, t, 2), np.float16),
+        actions=f.astype(np.int32),
+        rewards=f,
+        dones=np.zeros((n, t), np.float32),
+        mask=np.ones((n, t), np.float32),
+    )
+
+
+def _algorithm_r(capacity: int, chunks: list[np.ndarray], draws: list[np.ndarray]) -> list[int]:
+    """Vitter's algorithm R item by item, with the given uniform draws in [0, t] per item."""
+    slots, t = [-1] * capacity, 0
+    for chunk, drawn in zip(chunks, draws, strict=True):
+        for item, j in zip(chunk, drawn, strict=True):
+            if t < capacity:
+                slots[t] = int(item)
+            elif j < capacity:
+                slots[j] = int(item)
+            t += 1
+    return slots
+
+
+def test_reservoir_add_equals_algorithm_r_item_by_item():
+    capacity, chunks = 5, [np.arange(0, 4), np.arange(4, 11), np.arange(11, 19)]
+    reservoir = empty_reservoir(jax.tree.map(lambda x: x[0], _segments(np.zeros(1))), capacity)
+    draws, seen = [], 0
+    for i, chunk in enumerate(chunks):
+        key = jax.random.key(i)
+        t = seen + np.arange(len(chunk))
+        draws.append(np.asarray(jax.random.randint(key, (len(chunk),), 0, jnp.asarray(t) + 1)))
+        reservoir = jax.jit(reservoir_add)(reservoir, _segments(chunk), key)
+        seen += len(chunk)
+    expected = _algorithm_r(capacity, chunks, draws)
+    assert np.asarray(reservoir.buffer.actions[:, 0]).tolist() == expected
+    assert int(reservoir.seen) == 19
+    assert np.asarray(reservoir.buffer.mu[:, 0, 0]).tolist() == expected  # every field moves
+
+
+def test_reservoir_keeps_every_segment_seen_with_equal_probability():
+    """4,000 seeded streams of 24 segments in three epochs into 6 slots: each segment is kept
+    with probability 6/24; a chi-square test of the counts against that (and the fill phase:
+    while filling, segment i sits in slot i)."""
+    capacity, n, runs = 6, 24, 4000
+    chunks = [np.arange(0, 8), np.arange(8, 16), np.arange(16, 24)]
+    template = jax.tree.map(lambda x: x[0], _segments(np.zeros(1)))
+
+    def stream(key):
+        reservoir = empty_reservoir(template, capacity)
+        for i, chunk in enumerate(chunks):
+            reservoir = reservoir_add(reservoir, _segments(chunk), jax.random.fold_in(key, i))
+        return reservoir.buffer.actions[:, 0]
+
+    kept = np.asarray(jax.jit(jax.vmap(stream))(jax.random.split(jax.random.key(7), runs)))
+    assert all(len(set(row)) == capacity for row in kept)  # no segment twice
+    counts = np.bincount(kept.ravel(), minlength=n)
+    expected = runs * capacity / n
+    assert stats.chisquare(counts, np.full(n, expected)).pvalue > 1e-3
+    assert np.all(np.abs(counts / runs - capacity / n) < 0.04)
+
+    first = empty_reservoir(template, capacity)
+    first = reservoir_add(first, _segments(np.arange(4)), jax.random.key(0))
+    assert np.asarray(first.buffer.actions[:4, 0]).tolist() == [0, 1, 2, 3]
+
+
+def test_replay_rows_draw_filled_segments_without_replacement():
+    template = jax.tree.map(lambda x: x[0], _segments(np.zeros(1)))
+    reservoir = reservoir_add(
+        empty_reservoir(template, 10), _segments(np.arange(100, 106)), jax.random.key(0)
+    )
+    for seed in range(20):
+        rows = replay_rows(reservoir, jax.random.key(seed), 4)
+        ids = np.asarray(rows.actions[:, 0])
+        assert len(set(ids)) == 4 and set(ids) <= set(range(100, 106))
+        assert rows.mu.dtype == jnp.float16 or rows.mu.dtype == jnp.float32
+    short = replay_rows(reservoir, jax.random.key(1), 8)  # 6 filled: the last 2 rows masked
+    assert np.asarray(short.mask).sum(axis=1).tolist() == [3.0] * 6 + [0.0] * 2
+
+
+def test_memory_matching_arithmetic():
+    config = preset("smoke")
+    programs = build_loop_programs(config)
+    params = programs.model.init(
+        jax.random.key(0),
+        jnp.zeros((1, config.mdn.seq_len, config.vae.latent_dim)),
+        jnp.zeros((1, config.mdn.seq_len), jnp.int32),
+    )
+    m_bytes = sum(np.asarray(x).nbytes for x in jax.tree.leaves(params))
+    c_bytes = sum(
+        np.asarray(x).nbytes
+        for x in jax.tree.leaves(programs.controller.init(jax.random.key(0)).params)
+    )
+    t, latent = config.mdn.seq_len, config.vae.latent_dim
+    segment = 2 * t * latent * 2 + 4 * t * 4  # μ, log σ² float16; actions, rewards, dones, mask
+    sizes = memory_sizes(programs)
+    assert sizes["snapshot_bytes"] == m_bytes + c_bytes  # M* and C*
+    assert sizes["segment_bytes"] == segment
+    assert sizes["replay_capacity"] == (m_bytes + c_bytes) // segment
+    offered = 3 * config.schedule.epochs_per_task * config.mdn.batches_per_epoch * 4
+    assert sizes["segments_offered"] == offered
+
+    def sized(**changes):
+        changed = dataclasses.replace(
+            config, baselines=dataclasses.replace(config.baselines, **changes)
+        )
+        return memory_sizes(build_loop_programs(changed))
+
+    assert sized(replay_bytes=10 * segment + 1)["replay_capacity"] == 10
+    assert sized(replay_segments=7)["replay_capacity"] == 7
+    assert sized(replay_unbounded=True)["replay_capacity"] == offered
+    with pytest.raises(ConfigError, match="baselines.replay_bytes"):
+        sized(replay_bytes=segment - 1)
+    m_only = dataclasses.replace(config, a2c=dataclasses.replace(config.a2c, enabled=False))
+    m_sizes = memory_sizes(build_loop_programs(m_only))
+    assert m_sizes["snapshot_bytes"] == m_bytes
+    assert m_sizes["stored_bytes"] == {"with_rehearsal": m_bytes, "without_rehearsal": 0}
+
+
+def _tree(rng, scale=1.0):
+    return {"a": rng.standard_normal((3, 4)) * scale, "b": {"c": rng.standard_normal(5) * scale}}
+
+
+def test_penalty_value_and_grad_against_numpy_under_jit():
+    rng = np.random.default_rng(0)
+    params, anchor, fisher = _tree(rng), _tree(rng), jax.tree.map(np.abs, _tree(rng))
+    leaves = lambda t: [t["a"].ravel(), t["b"]["c"]]  # noqa: E731
+    p, a, f = (np.concatenate(leaves(t)) for t in (params, anchor, fisher))
+    value = jax.jit(penalty_value)(params, anchor, fisher, 3.0)
+    np.testing.assert_allclose(value, 0.5 * 3.0 * np.sum(f * (p - a) ** 2), rtol=1e-5)
+    l2 = jax.jit(lambda x, y, s: penalty_value(x, y, None, s))(params, anchor, 3.0)
+    np.testing.assert_allclose(l2, 0.5 * 3.0 * np.sum((p - a) ** 2), rtol=1e-5)
+    grad = jax.jit(penalty_grad)(params, anchor, fisher, 3.0)
+    np.testing.assert_allclose(np.concatenate(leaves(grad)), 3.0 * f * (p - a), rtol=1e-5)
+    autodiff = jax.grad(penalty_value)(params, anchor, fisher, 3.0)
+    for x, y in zip(jax.tree.leaves(grad), jax.tree.leaves(autodiff), strict=True):
+        np.testing.assert_allclose(x, y, rtol=1e-5)
+
+
+def test_online_fisher_against_numpy():
+    """Exposure 1: grads g1, g2; exposure 2: g3. F = γ · mean(g1², g2²) + g3² after two
+    consolidations; the exposure's sum restarts at each."""
+    rng = np.random.default_rng(1)
+    grads = [_tree(rng) for _ in range(3)]
+    gamma = 0.7
+    fisher = empty_fisher(grads[0])
+    fisher = fisher_accumulate(fisher_accumulate(fisher, grads[0]), grads[1])
+    fisher = jax.jit(fisher_consolidate, static_argnums=1)(fisher, gamma)
+    assert float(fisher.steps) == 0.0
+    fisher = fisher_consolidate(fisher_accumulate(fisher, grads[2]), gamma)
+    for path in (("a",), ("b", "c")):
+
+        def leaf(t, path=path):
+            for k in path:
+                t = t[k]
+            return np.asarray(t)
+
+        first = (leaf(grads[0]) ** 2 + leaf(grads[1]) ** 2) / 2
+        np.testing.assert_allclose(
+            leaf(fisher.total), gamma * first + leaf(grads[2]) ** 2, rtol=1e-5
+        )
+        np.testing.assert_allclose(leaf(fisher.exposure_sum), 0.0)
+
+
+def test_variants_and_plans_of_each_method():
+    off, on = np.array([False]), np.array([True])
+    expected = {
+        "with_rehearsal": (Variant(), Variant("pool")),
+        "without_rehearsal": (Variant(), Variant()),
+        "real_replay": (Variant(records=True), Variant("replay", records=True)),
+        "noise_rehearsal": (Variant(), Variant("pool")),
+        "ewc": (Variant(penalty="ewc"), Variant(penalty="ewc")),
+        "l2_snapshot": (Variant(), Variant(penalty="l2")),
+    }
+    assert set(expected) == set(METHODS) == set(SPECS)
+    for method, (before, after) in expected.items():
+        spec = SPECS[method]
+        assert epoch_variant([spec], off) == before, method
+        assert epoch_variant([spec, spec], np.array([False, True])) == after, method
+    with pytest.raises(ValueError, match="one method"):
+        epoch_variant([SPECS["ewc"], SPECS["real_replay"]], on)
+    schedule = [Exposure("a", 2), Exposure("b", 2)]
+    kw = dict(first_epoch=0, on_demand=False)
+    noise = plan_member(schedule, Member(0, "noise_rehearsal"), 2, **kw)
+    assert (noise.freezes, noise.rehearses, noise.regenerates, noise.remembers) == (0, 1, 1, 1)
+    replay = plan_member(schedule, Member(0, "real_replay"), 2, **kw)
+    assert (replay.freezes, replay.rehearses, replay.regenerates) == (1, 1, 0)
+    ewc = plan_member(schedule, Member(0, "ewc"), 2, **kw)
+    assert (ewc.freezes, ewc.rehearses, ewc.remembers) == (1, 0, 1)
+    first = plan_member(schedule, Member(0, "ewc"), 0, **kw)
+    assert not first.remembers
+
+
+def test_config_refuses_unknown_methods_and_what_is_not_built():
+    base = preset("smoke")
+    for methods, match in [
+        (("with_rehearsal", "without_rehearsal", "magic"), "names among"),
+        (("with_rehearsal", "real_replay"), "includes with_rehearsal and without_rehearsal"),
+        (("with_rehearsal", "without_rehearsal", "ewc", "ewc"), "at most once"),
+    ]:
+        with pytest.raises(ConfigError, match=match):
+            dataclasses.replace(base, methods=methods)
+    with pytest.raises(ConfigError, match="a2c.enabled"):
+        dataclasses.replace(base, methods=METHODS)  # C's side of the baselines is not built
+    m_only = dataclasses.replace(base.a2c, enabled=False)
+    with pytest.raises(ConfigError, match="grouping"):
+        dataclasses.replace(base, methods=METHODS, a2c=m_only, grouping="replication")
+    assert isinstance(dataclasses.replace(base, methods=METHODS, a2c=m_only), ExperimentConfig)
+
+
+def test_penalized_step_at_zero_strength_is_the_plain_step_and_pulls_toward_the_anchor():
+    from wmjax.world_model.batches import exact_batch
+    from wmjax.world_model.train_mdn import (
+        init_mdn_state,
+        make_mdn_optimizer,
+        make_mdn_train_step,
+        make_penalized_train_step,
+    )
+
+    config = preset("smoke")
+    model = build_loop_programs(config).model
+    optimizer = make_mdn_optimizer(1e-2, 1.0)
+    state = init_mdn_state(model, optimizer, jax.random.key(0), 8)
+    rng = np.random.default_rng(0)
+    batch = exact_batch(
+        rng.standard_normal((4, 8, config.vae.latent_dim)).astype(np.float32),
+        rng.integers(0, 6, (4, 8)).astype(np.int32),
+        np.zeros((4, 8), np.float32),
+        np.zeros((4, 8), np.float32),
+        np.ones((4, 8), np.float32),
+    )
+    plain, _ = make_mdn_train_step(model, optimizer)(state, batch, jax.random.key(1))
+    step = jax.jit(make_penalized_train_step(model, optimizer, penalty_grad))
+    anchor = jax.tree.map(lambda x: x + 1.0, state.params)
+    zero, _, grads = step(state, batch, jax.random.key(1), anchor, None, 0.0)
+    for x, y in zip(jax.tree.leaves(plain.params), jax.tree.leaves(zero.params), strict=True):
+        np.testing.assert_allclose(x, y, rtol=1e-6, atol=1e-7)
+    assert jax.tree.structure(grads) == jax.tree.structure(state.params)
+    strong, _, _ = step(state, batch, jax.random.key(1), anchor, None, 1e6)
+    moved = jax.tree.map(
+        lambda new, old, a: np.sign(new - old) == np.sign(a - old),
+        strong.params,
+        state.params,
+        anchor,
+    )
+    assert all(np.all(m) for m in jax.tree.leaves(moved))  # every parameter steps toward θ*

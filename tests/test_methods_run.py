@@ -1,0 +1,150 @@
+"""End-to-end: `--experiment methods --preset smoke` (every method, M only) from the reference
+run's data, V and latents; its field metrics recomputed from the recorded per-epoch test losses
+(metrics.csv) by this file's own code."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+
+import numpy as np
+import pytest
+from cli_helpers import before_the_loop, run_cli
+from scipy import stats
+
+from wmjax.analysis import field_metrics
+from wmjax.config import METHODS
+
+TASK_METRICS = (*field_metrics.TASK_METRICS, "gap_closed")
+
+
+@pytest.fixture(scope="module")
+def methods_run(smoke_run, tmp_path_factory):
+    out = before_the_loop(smoke_run, tmp_path_factory.mktemp("methods") / "run")
+    (out / "config.json").unlink()  # another experiment in the same folder: a new config
+    result = run_cli(out, smoke_run / "data", "--experiment", "methods")
+    assert result.returncode == 0, result.stderr[-3000:]
+    return out
+
+
+def _curves(out):
+    """{(replication, method): (epochs, tasks) array} and per replication the epoch → trained
+    task list, read from metrics.csv alone."""
+    rows = list(csv.DictReader((out / "metrics.csv").open()))
+    tasks = list(dict.fromkeys(r["task"] for r in rows))
+    curves, trained = {}, {}
+    for r in rows:
+        key = (int(r["replication"]), r["condition"])
+        curves.setdefault(key, {})[(int(r["epoch"]), tasks.index(r["task"]))] = float(
+            r["test_loss"]
+        )
+        trained.setdefault(int(r["replication"]), {})[int(r["epoch"])] = r["trained_task"]
+    arrays = {}
+    for key, values in curves.items():
+        n = max(e for e, _ in values) + 1
+        arrays[key] = np.array([[values[(e, j)] for j in range(len(tasks))] for e in range(n)])
+    order = {rep: [t for _, t in sorted(d.items())] for rep, d in trained.items()}
+    return tasks, arrays, order
+
+
+def _expected(curve, order, task, untrained):
+    """This test's own reading of the definitions (docs/methods.md)."""
+    epochs = [e for e, t in enumerate(order) if t == task]
+    first = epochs[0]
+    last_end = epochs[-1] + 1
+    final = curve[-1]
+    return {
+        "final_loss": final,
+        "forgetting": final - curve[first:].min(),
+        "backward_transfer": final - curve[last_end - 1],
+        "forward_transfer": untrained - curve[first - 1] if first > 0 else math.nan,
+        "integrated_loss": curve.sum(),
+    }
+
+
+def _ci(values):
+    x = np.asarray(values, float)
+    x = x[np.isfinite(x)]
+    half = stats.t.ppf(0.975, len(x) - 1) * x.std(ddof=1) / np.sqrt(len(x))
+    return x.mean(), x.mean() - half, x.mean() + half
+
+
+def test_every_method_and_metric_recomputed_from_the_recorded_losses(methods_run):
+    metrics = json.loads((methods_run / "metrics.json").read_text())
+    field = metrics["field_metrics"]
+    tasks, curves, order = _curves(methods_run)
+    assert metrics["methods"] == list(METHODS)
+    reps = sorted(order)
+    assert len(reps) == 2
+    for method in METHODS:
+        for j, task in enumerate(tasks):
+            per_rep = []
+            for r in reps:
+                untrained = metrics["replications"][r]["untrained_loss"][j]
+                mine = _expected(curves[(r, method)][:, j], order[r], task, untrained)
+                base = curves[(r, "without_rehearsal")][:, j].sum()
+                replay = curves[(r, "real_replay")][:, j].sum()
+                area = mine["integrated_loss"]
+                mine["integrated_loss_difference"] = area - base
+                mine["percent_integrated_loss"] = 100 * area / (area + base)
+                mine["gap_closed"] = (base - area) / (base - replay) if base != replay else math.nan
+                per_rep.append(mine)
+                for name in mine:
+                    got = field["per_member"][method][name][r][j]
+                    got = math.nan if got is None else got
+                    assert got == pytest.approx(mine[name], rel=1e-6, abs=1e-9, nan_ok=True), (
+                        method,
+                        task,
+                        name,
+                    )
+            for name in TASK_METRICS:
+                summary = field["summary"][method][name][task]
+                values = [p[name] for p in per_rep]
+                if not all(math.isfinite(v) for v in values):
+                    continue
+                mean, lo, hi = _ci(values)
+                assert summary["mean"] == pytest.approx(mean, rel=1e-6, abs=1e-9)
+                assert summary["ci95"] == pytest.approx([lo, hi], rel=1e-6, abs=1e-9)
+    for method in METHODS:
+        if method != "without_rehearsal":
+            d = field["vs_without"][method]["integrated_loss"]
+            assert set(d) == set(tasks) and all("ci95" in d[t] for t in tasks)
+        assert field["verdicts"][method]["verdict"]
+
+
+def test_methods_share_data_and_start_but_differ_after_the_first_exposure(methods_run):
+    _, curves, order = _curves(methods_run)
+    metrics = json.loads((methods_run / "metrics.json").read_text())
+    for r in order:
+        first_exposure = metrics["replications"][r]["schedule"][0]["epochs"]
+        reference = curves[(r, "without_rehearsal")]
+        for method in METHODS:
+            # the first exposure keeps nothing yet: every method is fine-tuning there (EWC's
+            # penalty is 0 until its first M*)
+            np.testing.assert_allclose(
+                curves[(r, method)][:first_exposure],
+                reference[:first_exposure],
+                rtol=1e-6,
+                err_msg=method,
+            )
+        for method in ("with_rehearsal", "real_replay", "noise_rehearsal", "ewc", "l2_snapshot"):
+            assert not np.allclose(curves[(r, method)], reference, rtol=0, atol=0), method
+
+
+def test_memory_is_matched_and_reported(methods_run):
+    metrics = json.loads((methods_run / "metrics.json").read_text())
+    memory = metrics["memory"]
+    stored = memory["stored_bytes"]
+    assert (
+        stored["real_replay"]
+        <= stored["with_rehearsal"]
+        < stored["real_replay"] + memory["segment_bytes"]
+    )
+    assert stored["without_rehearsal"] == 0
+    timings = json.loads((methods_run / "timings.json").read_text())
+    assert set(timings["seconds_per_group_epoch"]) == set(METHODS)
+    report = (methods_run / "report.md").read_text()
+    assert "## Methods compared" in report and "Verdicts against pseudo-rehearsal" in report
+    for name in ("method_differences.png", "method_curves.png"):
+        assert (methods_run / "figures" / name).stat().st_size > 1000

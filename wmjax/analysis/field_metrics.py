@@ -1,0 +1,266 @@
+"""The field's continual-learning metrics for several methods of one run, beside the paper's
+percent integrated loss: final loss, forgetting, backward and forward transfer, integrated loss,
+the share and difference against no rehearsal, and the gap closed towards real replay.
+
+A *method* is a named condition of the run ("with_rehearsal", "without_rehearsal", and others
+such as "real_replay", "ewc"); each replication records one test-loss curve per method,
+L[e][j] = loss of task j after epoch e, and the untrained initial M's loss U[j] per task.
+Everything is in loss units (lower is better), so the signs of the accuracy-based metrics of the
+field flip: a positive backward transfer here means the task got worse after its last exposure.
+
+Pure numpy: plain dicts in, a JSON-ready dict (lists and floats, NaN allowed) out.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+
+from wmjax.analysis.metrics import integrate, mean_ci95, share_undefined_reason
+from wmjax.continual.schedule import CONDITIONS, Exposure, exposure_spans
+
+WITH, WITHOUT = CONDITIONS
+REAL_REPLAY = "real_replay"
+
+TASK_METRICS = (
+    "final_loss",
+    "forgetting",
+    "backward_transfer",
+    "forward_transfer",
+    "integrated_loss",
+    "percent_integrated_loss",
+    "integrated_loss_difference",
+)
+"""Metrics with one value per task; `gap_closed` joins them when real replay was run."""
+
+DEFINITIONS = {
+    "final_loss": "L[E-1][j]: the task's test loss after the last epoch",
+    "forgetting": (
+        "L[E-1][j] - min_{s_j <= e < E} L[e][j]: final minus the best loss since the task was "
+        "first trained, >= 0 (Chaudhry et al. 2018 (forgetting), in loss units)"
+    ),
+    "backward_transfer": (
+        "L[E-1][j] - L[end_j - 1][j]: final minus the loss at the end of the task's last "
+        "exposure; positive = worse since (Lopez-Paz & Ranzato 2017 (GEM: BWT/FWT); their "
+        "accuracy-based BWT has the opposite sign)"
+    ),
+    "forward_transfer": (
+        "U[j] - L[s_j - 1][j]: the untrained loss minus the loss just before the task's first "
+        "exposure; positive = earlier tasks helped it; NaN for the task trained first "
+        "(Lopez-Paz & Ranzato 2017 (GEM: BWT/FWT), in loss units)"
+    ),
+    "integrated_loss": "I = sum_e L[e][j]: the area under the test-loss curve (Ketz et al. 2019)",
+    "percent_integrated_loss": (
+        "100 * I_m / (I_m + I_without) of the same replication; NaN where an area is <= 0 "
+        "(Ketz et al. 2019 (percent integrated loss))"
+    ),
+    "integrated_loss_difference": "I_m - I_without of the same replication, in loss units",
+    "gap_closed": (
+        "(I_without - I_m) / (I_without - I_real_replay): 0 = no rehearsal, 1 = real replay; "
+        "NaN where the denominator is 0 (gap closed: this project's)"
+    ),
+    "final_mean_loss": "mean over tasks of final_loss",
+}
+
+
+# ---- one member: a method's curve in one replication ----------------------------------------
+
+
+def task_epochs(
+    schedule: Sequence[dict], tasks: Sequence[str], n_epochs: int
+) -> tuple[list[int | None], list[int | None]]:
+    """Per task, (s_j, end_j): the first epoch of its first exposure and the end epoch
+    (exclusive, clipped to the curve's `n_epochs`) of its last one; None where the task has no
+    exposure within the curve."""
+    spans = exposure_spans([Exposure(e["task"], int(e["epochs"])) for e in schedule])
+    starts, ends = [], []
+    for task in tasks:
+        own = [(start, end) for t, start, end in spans if t == task and start < n_epochs]
+        starts.append(own[0][0] if own else None)
+        ends.append(min(own[-1][1], n_epochs) if own else None)
+    return starts, ends
+
+
+def curve_metrics(
+    curve: np.ndarray,
+    untrained: Sequence[float] | None,
+    starts: Sequence[int | None],
+    ends: Sequence[int | None],
+) -> dict[str, list[float]]:
+    """The per-task metrics of one member that need only its own curve (E, tasks): final loss,
+    forgetting, backward and forward transfer, integrated loss (NaN where a task never trained,
+    or, for forward transfer, trained first or without an untrained loss)."""
+    final = curve[-1]
+    out: dict[str, list[float]] = {k: [] for k in TASK_METRICS[:5]}
+    for j, (start, end) in enumerate(zip(starts, ends, strict=True)):
+        trained = start is not None
+        out["final_loss"].append(float(final[j]))
+        out["forgetting"].append(float(final[j] - curve[start:, j].min()) if trained else math.nan)
+        out["backward_transfer"].append(
+            float(final[j] - curve[end - 1, j]) if trained else math.nan
+        )
+        before = untrained is not None and trained and start > 0
+        out["forward_transfer"].append(
+            float(untrained[j] - curve[start - 1, j]) if before else math.nan
+        )
+        out["integrated_loss"].append(integrate(curve[:, j]))
+    return out
+
+
+def _share(area: float, area_without: float) -> float:
+    if share_undefined_reason(area, area_without) is not None:
+        return math.nan
+    return 100.0 * area / (area + area_without)
+
+
+def _gap(area: float, area_without: float, area_real: float) -> float:
+    denominator = area_without - area_real
+    return math.nan if denominator == 0 else (area_without - area) / denominator
+
+
+def paired_metrics(areas: dict[str, list[float]]) -> dict[str, dict[str, list[float]]]:
+    """Per method, the per-task metrics paired with the same replication's other methods from
+    their integrated losses {method: [I per task]}: percent share and difference against
+    without_rehearsal, and the gap closed towards real replay where it was run."""
+    without = areas[WITHOUT]
+    out = {}
+    for method, area in areas.items():
+        pairs = list(zip(area, without, strict=True))
+        out[method] = {
+            "percent_integrated_loss": [_share(a, w) for a, w in pairs],
+            "integrated_loss_difference": [float(a - w) for a, w in pairs],
+        }
+        if REAL_REPLAY in areas:
+            triples = zip(area, without, areas[REAL_REPLAY], strict=True)
+            out[method]["gap_closed"] = [_gap(a, w, r) for a, w, r in triples]
+    return out
+
+
+def replication_metrics(
+    rep: dict, tasks: Sequence[str], methods: Sequence[str]
+) -> dict[str, dict[str, list[float] | float]]:
+    """{method: {metric: [value per task], final_mean_loss: value}} of one replication."""
+    untrained = rep.get("untrained_loss")
+    out = {}
+    for m in methods:
+        curve = _curve(rep, m, len(tasks))
+        starts, ends = task_epochs(rep["schedule"], tasks, curve.shape[0])
+        out[m] = curve_metrics(curve, untrained, starts, ends)
+    paired = paired_metrics({m: out[m]["integrated_loss"] for m in methods})
+    for m in methods:
+        out[m].update(paired[m])
+        out[m]["final_mean_loss"] = float(np.mean(out[m]["final_loss"]))
+    return out
+
+
+def _curve(rep: dict, method: str, n_tasks: int) -> np.ndarray:
+    curve = np.asarray(rep["test_loss"].get(method, []), dtype=np.float64)
+    if curve.ndim != 2 or curve.shape[0] == 0 or curve.shape[1] != n_tasks:
+        raise ValueError(
+            f"method {method!r} has no test-loss curve of shape (epochs, {n_tasks}) "
+            f"in a replication (got shape {curve.shape})"
+        )
+    return curve
+
+
+# ---- over replications ------------------------------------------------------------------------
+
+
+def _check(replications: Sequence[dict], tasks: Sequence[str], methods: Sequence[str]) -> None:
+    missing = [m for m in CONDITIONS if m not in methods]
+    if missing:
+        raise ValueError(f"methods={list(methods)!r} is invalid: allowed lists with {missing[0]!r}")
+    if not replications or not tasks:
+        raise ValueError("field_metrics needs at least one replication and one task")
+    for r, rep in enumerate(replications):
+        absent = [m for m in methods if m not in rep.get("test_loss", {})]
+        if absent:
+            raise ValueError(f"replication {r}: method {absent[0]!r} has no test-loss curve")
+
+
+def metric_names(methods: Sequence[str]) -> tuple[str, ...]:
+    """The per-task metrics reported for these methods (gap_closed only with real replay)."""
+    return TASK_METRICS + (("gap_closed",) if REAL_REPLAY in methods else ())
+
+
+def _per_member(replications, tasks, methods) -> dict:
+    """{method: {metric: [[value per task] per replication], final_mean_loss: [per rep]}}."""
+    reps = [replication_metrics(rep, tasks, methods) for rep in replications]
+    names = (*metric_names(methods), "final_mean_loss")
+    return {m: {k: [rep[m][k] for rep in reps] for k in names} for m in methods}
+
+
+def _summarize(values: list, tasks: Sequence[str]) -> dict:
+    """mean_ci95 per task of [[value per task] per replication], or of [value per rep]."""
+    if values and isinstance(values[0], list):
+        columns = np.asarray(values, dtype=np.float64).T
+        return {task: mean_ci95(column) for task, column in zip(tasks, columns, strict=True)}
+    return mean_ci95(values)
+
+
+def _versus(per_member: dict, tasks: Sequence[str], reference: str) -> dict:
+    """{method: {metric: summary of the paired difference method - reference}} for every
+    method but the reference."""
+    out = {}
+    base = per_member[reference]
+    for method, metrics in per_member.items():
+        if method == reference:
+            continue
+        out[method] = {}
+        for name, values in metrics.items():
+            diff = np.asarray(values, dtype=np.float64) - np.asarray(base[name], dtype=np.float64)
+            out[method][name] = _summarize(diff.tolist(), tasks)
+    return out
+
+
+def verdict(method: str, areas: list, areas_with: list) -> dict:
+    """Whether `method` beats pseudo-rehearsal: the 95% CI over replications of the mean over
+    tasks of its integrated loss minus with_rehearsal's, in the same replication."""
+    diff = np.asarray(areas, dtype=np.float64) - np.asarray(areas_with, dtype=np.float64)
+    difference = mean_ci95(diff.mean(axis=1))
+    lo, hi = difference["ci95"]
+    if method == WITH:
+        text = "the reference (the paper's pseudo-rehearsal)"
+    elif difference["n"] < 2:
+        text = "too few replications to tell"
+    elif hi < 0:
+        text = "significantly better than pseudo-rehearsal"
+    elif lo > 0:
+        text = "significantly worse than pseudo-rehearsal"
+    else:
+        text = "no difference from pseudo-rehearsal at this scale"
+    measure = "mean over tasks of the integrated loss"
+    return {"verdict": text, "against": WITH, "measure": measure, "difference": difference}
+
+
+def field_metrics(
+    replications: Sequence[dict], tasks: Sequence[str], methods: Sequence[str]
+) -> dict:
+    """The field's metrics of every method, for a report and a figure.
+
+    `replications`: the run's records, {schedule: [{task, epochs}], test_loss: {method:
+    [[loss per task] per epoch]}, untrained_loss: [loss per task]} (other keys ignored).
+    Returns {definitions: {metric: formula and source},
+    per_member: {method: {metric: [[value per task] per rep], final_mean_loss: [per rep]}},
+    summary: {method: {metric: {task: mean_ci95}, final_mean_loss: mean_ci95}},
+    vs_without / vs_with: {method: the same summaries of the paired difference method -
+    reference, per replication}, for every method but the reference,
+    verdicts: {method: {verdict, against, measure, difference: mean_ci95}}}.
+    ValueError if with_rehearsal or without_rehearsal is missing or a method has no curve."""
+    tasks, methods = list(tasks), list(methods)
+    _check(replications, tasks, methods)
+    per_member = _per_member(replications, tasks, methods)
+    areas_with = per_member[WITH]["integrated_loss"]
+    names = (*metric_names(methods), "final_mean_loss")
+    return {
+        "definitions": {name: DEFINITIONS[name] for name in names},
+        "per_member": per_member,
+        "summary": {
+            m: {k: _summarize(v, tasks) for k, v in per_member[m].items()} for m in methods
+        },
+        "vs_without": _versus(per_member, tasks, WITHOUT),
+        "vs_with": _versus(per_member, tasks, WITH),
+        "verdicts": {m: verdict(m, per_member[m]["integrated_loss"], areas_with) for m in methods},
+    }

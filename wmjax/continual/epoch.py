@@ -1,0 +1,115 @@
+"""One member's epoch of M for every method (`wmjax.continual.methods.Variant`): a `lax.scan`
+over its training steps, each batch the real segments followed by the method's extra rows
+(simulated rollouts of its pool, or segments of its reservoir; masked out where its memory is
+not in use), each step with the method's penalty toward M* when it has one; afterwards the
+epoch's real segments are offered to the reservoir of a replay method.
+
+`Memory` is what a method keeps besides M's train state, per member: M* (the penalty's anchor),
+the reservoir and EWC's Fisher; a field is None where the group's method has none.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from wmjax.config import BaselinesConfig
+from wmjax.continual.methods import (
+    Fisher,
+    Reservoir,
+    Variant,
+    fisher_accumulate,
+    penalty_grad,
+    replay_rows,
+    reservoir_add,
+)
+from wmjax.models.mdn_rnn import MDNRNN
+from wmjax.world_model.batches import MDNBatch
+from wmjax.world_model.rehearsal import Rollouts, make_rehearsal_batch
+from wmjax.world_model.train_mdn import (
+    MDNTrainState,
+    make_mdn_train_step,
+    make_penalized_train_step,
+)
+
+_BATCH_DTYPES = MDNBatch(*(jnp.float32,) * 2, jnp.int32, *(jnp.float32,) * 3)
+
+
+class Memory(NamedTuple):
+    """What a member's method keeps (module docstring); None fields are unused."""
+
+    snapshot: Any = None  # M*'s parameters: the anchor of a penalty
+    reservoir: Reservoir | None = None
+    fisher: Fisher | None = None
+
+
+def _replay_batch(real: MDNBatch, reservoir: Reservoir, key: jax.Array, n_rows: int) -> MDNBatch:
+    """The real segments followed by `n_rows` replayed ones, float32 (actions int32)."""
+    rows = replay_rows(reservoir, key, n_rows)
+    return jax.tree.map(
+        lambda a, b, dtype: jnp.concatenate([a.astype(dtype), b.astype(dtype)]),
+        real,
+        rows,
+        _BATCH_DTYPES,
+    )
+
+
+def _strength(variant: Variant, baselines: BaselinesConfig) -> float:
+    return {"ewc": baselines.ewc_lambda, "l2": baselines.l2_lambda}.get(variant.penalty, 0.0)
+
+
+def make_member_epoch(
+    model: MDNRNN,
+    optimizer: Any,
+    variant: Variant,
+    *,
+    n_real: int,
+    n_extra: int,
+    baselines: BaselinesConfig,
+) -> Callable:
+    """`(state, memory, real, pool, use_mem, key, record_key) -> (state, memory, losses)` of one
+    member's epoch (module docstring). `pool` is read by pool variants, `record_key` by
+    recording ones (pass None otherwise); `use_mem` (0 or 1) masks the extra rows and scales
+    the penalty. The paper's two conditions are `Variant("pool")` and `Variant()`."""
+    plain_step = make_mdn_train_step(model, optimizer)
+    penalized_step = make_penalized_train_step(model, optimizer, penalty_grad)
+    strength = _strength(variant, baselines)
+
+    def batch_of(real_step: MDNBatch, memory: Memory, pool: Rollouts, use_mem, key) -> MDNBatch:
+        if variant.rows == "none":
+            return real_step
+        if variant.rows == "pool":
+            batch = make_rehearsal_batch(real_step, pool, key, n_sim=n_extra)
+        else:
+            batch = _replay_batch(real_step, memory.reservoir, key, n_extra)
+        return batch._replace(mask=batch.mask.at[n_real:].multiply(use_mem))
+
+    def member_epoch(state: MDNTrainState, memory: Memory, real, pool, use_mem, key, record_key):
+        def body(carry, inputs):
+            state, fisher = carry
+            real_step, step_key = inputs
+            pick_key, z_key = jax.random.split(step_key)
+            batch = batch_of(real_step, memory, pool, use_mem, pick_key)
+            if variant.penalty == "none":
+                state, metrics = plain_step(state, batch, z_key)
+                return (state, fisher), metrics["loss"]
+            weights = fisher.total if variant.penalty == "ewc" else None
+            state, metrics, grads = penalized_step(
+                state, batch, z_key, memory.snapshot, weights, strength * use_mem
+            )
+            if variant.penalty == "ewc":
+                fisher = fisher_accumulate(fisher, grads)
+            return (state, fisher), metrics["loss"]
+
+        keys = jax.random.split(key, real.actions.shape[0])
+        (state, fisher), losses = jax.lax.scan(body, (state, memory.fisher), (real, keys))
+        memory = memory._replace(fisher=fisher)
+        if variant.records:
+            flat = jax.tree.map(lambda x: x.reshape(-1, *x.shape[2:]), real)
+            memory = memory._replace(reservoir=reservoir_add(memory.reservoir, flat, record_key))
+        return state, memory, losses
+
+    return member_epoch

@@ -1,0 +1,223 @@
+"""A group's initial state, the keys and pools of each epoch, and the memory sizes of the
+methods: the parts of the continual core that build inputs rather than compile programs
+(`wmjax.continual.core`)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from wmjax.config import ExperimentConfig
+from wmjax.continual.core import EarlyStopping, GroupState, LoopPrograms, stack_members
+from wmjax.continual.epoch import Memory
+from wmjax.continual.methods import (
+    empty_fisher,
+    empty_reservoir,
+    replay_capacity,
+    segment_bytes,
+    tree_bytes,
+)
+from wmjax.continual.plan import MemberPlan
+from wmjax.continual.schedule import Member
+from wmjax.continual.segments import segment_template
+from wmjax.infra.rng import EpochStream, ReplicationStream, epoch_key, replication_seed
+from wmjax.world_model.batches import MDNBatch
+from wmjax.world_model.rehearsal import Rollouts, Snapshot
+from wmjax.world_model.train_mdn import init_mdn_state
+
+
+def initial_state(programs: LoopPrograms, members: Sequence[Member]) -> GroupState:
+    """The group's state before its first epoch: both conditions of a replication start from
+    the same M (and C) parameters, drawn from the replication's seed."""
+    config = programs.config
+    keys = [jax.random.PRNGKey(replication_seed(config.seed, m.replication)) for m in members]
+    train = stack_members(
+        [init_mdn_state(programs.model, programs.optimizer, k, config.mdn.seq_len) for k in keys]
+    )
+    stopping = EarlyStopping.fresh(len(members))
+    memory = _initial_memory(programs, members, train.params)
+    if programs.controller is None:
+        return GroupState(
+            train=train,
+            snapshot=train.params,
+            stopping=stopping,
+            reservoir=memory.reservoir,
+            fisher=memory.fisher,
+        )
+    controller = stack_members(
+        [
+            programs.controller.init(
+                jax.random.fold_in(
+                    jax.random.key(replication_seed(config.seed, m.replication)),
+                    ReplicationStream.CONTROLLER_INIT,
+                )
+            )
+            for m in members
+        ]
+    )
+    return GroupState(
+        train,
+        train.params,
+        controller,
+        controller.params,
+        stopping,
+        memory.reservoir,
+        memory.fisher,
+    )
+
+
+def _initial_memory(programs: LoopPrograms, members: Sequence[Member], params: Any) -> Memory:
+    """The group method's empty reservoir or zero Fisher (None fields where it has none)."""
+    specs = {m.spec for m in members}
+    reservoir = fisher = None
+    if any(spec.rows == "replay" for spec in specs):
+        config = programs.config
+        template = segment_template(config.mdn.seq_len, config.vae.latent_dim)
+        capacity = memory_sizes(programs)["replay_capacity"]
+        one = empty_reservoir(template, capacity)
+        reservoir = stack_members([one] * len(members))
+    if any(spec.penalty == "ewc" for spec in specs):
+        fisher = jax.vmap(empty_fisher)(params)
+    return Memory(reservoir=reservoir, fisher=fisher)
+
+
+def memory_sizes(programs: LoopPrograms) -> dict[str, int]:
+    """The bytes each method keeps between tasks, and the reservoir's size: `snapshot_bytes`
+    (M*, and C* with the controller: what pseudo-rehearsal stores), `segment_bytes` (one real
+    segment), `replay_capacity` (segments; memory-matched unless `baselines` says otherwise),
+    `segments_offered` (every real segment a member trains on over the run) and
+    `stored_bytes` per method."""
+    config = programs.config
+    m_bytes = tree_bytes(param_template(programs))
+    c_params = controller_template(programs)
+    snapshot = m_bytes + (0 if c_params is None else tree_bytes(c_params))
+    one = segment_bytes(segment_template(config.mdn.seq_len, config.vae.latent_dim))
+    offered = (
+        config.schedule.epochs_per_task
+        * len(config.tasks)
+        * config.mdn.batches_per_epoch
+        * config.rehearsal.real_per_batch
+    )
+    capacity = replay_capacity(config, snapshot, one, offered)
+    stored = {
+        "with_rehearsal": snapshot,
+        "without_rehearsal": 0,
+        "real_replay": capacity * one,
+        "noise_rehearsal": snapshot,
+        "ewc": 2 * m_bytes,  # θ* and F
+        "l2_snapshot": m_bytes,  # θ*
+    }
+    return {
+        "snapshot_bytes": snapshot,
+        "segment_bytes": one,
+        "replay_capacity": capacity,
+        "segments_offered": offered,
+        "stored_bytes": {m: stored[m] for m in config.methods},
+    }
+
+
+def untrained_losses(programs: LoopPrograms, test_segments: MDNBatch) -> list[list[float]]:
+    """Per replication, every task's test loss of M's initial parameters (shared by all its
+    methods): the reference of forward transfer."""
+    config = programs.config
+    members = [Member(r, "without_rehearsal") for r in range(config.replications)]
+    params = initial_state(programs, members).train.params
+    losses = np.asarray(programs.score(params, test_segments)["loss"])
+    return [[float(x) for x in row] for row in losses]
+
+
+def param_template(programs: LoopPrograms) -> Any:
+    """A pytree shaped like one member's M parameters (to restore saved parameters into)."""
+    key = jax.random.PRNGKey(0)
+    state = init_mdn_state(programs.model, programs.optimizer, key, programs.config.mdn.seq_len)
+    return state.params
+
+
+def controller_template(programs: LoopPrograms) -> Any:
+    """A pytree shaped like one member's C parameters (None without the controller)."""
+    if programs.controller is None:
+        return None
+    return programs.controller.init(jax.random.key(0)).params
+
+
+def pool_key(config: ExperimentConfig, replication: int, exposure: int, draw: int) -> jax.Array:
+    """The key of the pool M*/C* generate for `exposure` of `replication` (draw 0 when stored,
+    the epoch in the exposure with on-demand generation)."""
+    return epoch_key(config.seed, replication, exposure, draw, EpochStream.POOL)
+
+
+def pseudo_samples(
+    programs: LoopPrograms,
+    snapshot_params: Any,
+    replication: int,
+    exposure: int,
+    draw: int = 0,
+    controller_params: Any = None,
+) -> Rollouts:
+    """The simulated rollouts (all fields) M* (acting with C* when `controller_params` are
+    given, else the random data policy) generates for `exposure`: exactly the pool the
+    with-rehearsal member trained on, as the same key regenerates it."""
+    rehearsal = programs.config.rehearsal
+    return programs.generate(
+        Snapshot(snapshot_params, controller_params),
+        pool_key(programs.config, replication, exposure, draw),
+        rehearsal.n_rollouts,
+        rehearsal.length,
+        temperature=rehearsal.temperature,
+    )
+
+
+def empty_pools(config: ExperimentConfig, members: Sequence[Member]) -> Rollouts:
+    """Zero pools for a group (one rollout each where no member's method has a pool: never
+    read)."""
+    n = config.rehearsal.n_rollouts if any(m.spec.rows == "pool" for m in members) else 1
+    t, latent = config.rehearsal.length, config.vae.latent_dim
+    zeros = jnp.zeros((len(members), n, t), jnp.float32)
+    empty = jnp.zeros((len(members), n, t, 0), jnp.float32)
+    return Rollouts(
+        z=jnp.zeros((len(members), n, t, latent), jnp.float32),
+        actions=jnp.zeros((len(members), n, t), jnp.int32),
+        rewards=zeros,
+        dones=zeros,
+        policy_logits=empty,
+        h=empty,
+        mask=zeros,
+    )
+
+
+def pool_keys(
+    config: ExperimentConfig, members: Sequence[Member], plans: Sequence[MemberPlan]
+) -> jax.Array:
+    """Every member's pool key for this epoch (member axis first)."""
+    return jnp.stack(
+        [
+            pool_key(config, m.replication, p.position.exposure, p.draw)
+            for m, p in zip(members, plans, strict=True)
+        ]
+    )
+
+
+def train_keys(
+    config: ExperimentConfig,
+    members: Sequence[Member],
+    plans: Sequence[MemberPlan],
+    stream: EpochStream = EpochStream.M_TRAIN,
+) -> jax.Array:
+    """Every member's key for M's training steps this epoch (member axis first), or of another
+    epoch `stream` (the reservoir's)."""
+    return jnp.stack(
+        [
+            epoch_key(
+                config.seed,
+                m.replication,
+                p.position.exposure,
+                p.position.epoch_in_exposure,
+                stream,
+            )
+            for m, p in zip(members, plans, strict=True)
+        ]
+    )
