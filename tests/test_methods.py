@@ -284,3 +284,28 @@ def test_penalized_step_at_zero_strength_is_the_plain_step_and_pulls_toward_the_
         anchor,
     )
     assert all(np.all(m) for m in jax.tree.leaves(moved))  # every parameter steps toward θ*
+
+
+def test_a_penalty_method_may_name_its_strength():
+    from wmjax.config.methods import method_base, method_strength
+    from wmjax.continual.state import memory_weights
+
+    base = preset("smoke")
+    m_only = dataclasses.replace(base.a2c, enabled=False)
+    methods = ("with_rehearsal", "without_rehearsal", "ewc@1000", "l2_snapshot@0.5", "ewc")
+    config = dataclasses.replace(base, methods=methods, a2c=m_only)
+    assert [method_base(m) for m in methods][2:] == ["ewc", "l2_snapshot", "ewc"]
+    assert method_strength("ewc@1000", config.baselines) == 1000.0
+    assert method_strength("ewc", config.baselines) == config.baselines.ewc_lambda
+    assert method_strength("with_rehearsal", config.baselines) == 0.0
+    for bad in ("with_rehearsal@1", "ewc@lots", "ewc@-1"):
+        with pytest.raises(ConfigError, match="ewc@λ"):
+            dataclasses.replace(base, methods=(*methods[:2], bad), a2c=m_only)
+    schedule = [Exposure("a", 2), Exposure("b", 2)]
+    members = [Member(0, m) for m in methods]
+    default = config.baselines.ewc_lambda
+    for epoch, expected in ((1, [0, 0, 0, 0, 0]), (2, [1, 0, 1000, 0.5, default])):
+        plans = [plan_member(schedule, m, epoch, first_epoch=0, on_demand=False) for m in members]
+        assert np.asarray(memory_weights(config, members, plans)).tolist() == pytest.approx(
+            expected
+        )

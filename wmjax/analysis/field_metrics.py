@@ -264,3 +264,23 @@ def field_metrics(
         "vs_with": _versus(per_member, tasks, WITH),
         "verdicts": {m: verdict(m, per_member[m]["integrated_loss"], areas_with) for m in methods},
     }
+
+
+def best_strengths(field: dict) -> dict:
+    """The λ sweep's choice: per penalty method named with strengths (`ewc@λ`), every
+    strength's mean integrated test loss (over tasks and replications) and the strength with
+    the lowest, beside fine-tuning's and pseudo-rehearsal's means for scale."""
+
+    def mean_area(method: str) -> float:
+        values = np.asarray(field["per_member"][method]["integrated_loss"], dtype=float)
+        return float(np.nanmean(values))
+
+    sweep: dict = {"reference": {m: mean_area(m) for m in (WITH, WITHOUT)}}
+    for method in field["per_member"]:
+        base, at, value = method.partition("@")
+        if at:
+            sweep.setdefault(base, {"strengths": {}})["strengths"][value] = mean_area(method)
+    for base, entry in sweep.items():
+        if base != "reference":
+            entry["best"] = min(entry["strengths"], key=entry["strengths"].get)
+    return sweep

@@ -264,6 +264,7 @@ def write_report(
         *_reward_sections(summary, metrics["replications"], tasks),
         *(supp1_section(metrics["supp1"]) if "supp1" in metrics else []),
         *_methods_section(out_dir, metrics),
+        *_sweep_section(metrics.get("sweep")),
         *_figure_section(figures),
     ]
     path = Path(out_dir) / "report.md"
@@ -284,6 +285,29 @@ def _methods_section(out_dir: str | os.PathLike, metrics: dict) -> list[str]:
         seconds_per_epoch=seconds_per_epoch(out_dir) or None,
     )
     return [section, ""]
+
+
+def _sweep_section(sweep: dict | None) -> list[str]:
+    """The λ sweep's table: each strength's mean integrated test loss, the best marked."""
+    if not sweep:
+        return []
+    lines = [
+        "## λ sweep of the penalty methods",
+        "",
+        "Mean integrated test loss over tasks and replications (lower is better); "
+        + ", ".join(f"{m}: {_fmt_g(v)}" for m, v in sweep["reference"].items())
+        + ".",
+        "",
+        "| method | λ | mean integrated loss | chosen |",
+        "|---|---|---|---|",
+    ]
+    for method, entry in sweep.items():
+        if method == "reference":
+            continue
+        for strength, value in entry["strengths"].items():
+            chosen = "**yes**" if strength == entry["best"] else ""
+            lines.append(f"| {method} | {strength} | {_fmt_g(value)} | {chosen} |")
+    return [*lines, ""]
 
 
 def _header(config: dict, metrics: dict) -> list[str]:

@@ -12,6 +12,9 @@ paired. The paper's two conditions are the first two; the others are the field's
   does the effect need a learned world model, or any extra sequences?);
 - `ewc`: online EWC toward M* (diagonal Fisher accumulated with a decay);
 - `l2_snapshot`: the same penalty with F = 1.
+
+A penalty method may name its own λ, `ewc@1000` or `l2_snapshot@0.1` (else `baselines` gives
+it), so one run can hold several strengths side by side (the λ sweep, docs/methods.md).
 """
 
 from __future__ import annotations
@@ -27,10 +30,42 @@ METHODS = PAPER_METHODS + ("real_replay", "noise_rehearsal", "ewc", "l2_snapshot
 """Every method wmjax knows, in the order reports list them."""
 
 
+PENALTY_METHODS = ("ewc", "l2_snapshot")
+"""The methods whose strength λ a name may set (`ewc@λ`)."""
+
+
+def method_base(name: str) -> str:
+    """The method a name stands for: `ewc@1000` is `ewc`."""
+    return name.split("@", 1)[0]
+
+
+def method_strength(name: str, baselines: BaselinesConfig) -> float:
+    """λ of a penalty method's name (its `@λ`, else the `baselines` default); 0 for others."""
+    base, _, value = name.partition("@")
+    if value:
+        return float(value)
+    return {"ewc": baselines.ewc_lambda, "l2_snapshot": baselines.l2_lambda}.get(base, 0.0)
+
+
+def _known(name: str) -> bool:
+    base, at, value = name.partition("@")
+    if not at:
+        return base in METHODS
+    try:
+        return base in PENALTY_METHODS and float(value) >= 0
+    except ValueError:
+        return False
+
+
 def check_methods(methods: tuple[str, ...]) -> None:
     """`methods` must name known methods, each once, both of the paper's among them."""
-    unknown = [m for m in methods if m not in METHODS]
-    _check(not unknown, "methods", f"names among {' | '.join(METHODS)}", methods)
+    unknown = [m for m in methods if not _known(m)]
+    _check(
+        not unknown,
+        "methods",
+        f"names among {' | '.join(METHODS)} (a penalty method also as ewc@λ, l2_snapshot@λ)",
+        methods,
+    )
     _check(len(set(methods)) == len(methods), "methods", "each method at most once", methods)
     missing = [m for m in PAPER_METHODS if m not in methods]
     _check(

@@ -11,11 +11,11 @@ member-axis masks of the epoch's plan (`wmjax.continual.plan`):
 2. `make_pools(M*, C*, keys, regenerates, pools)`: the members' pools of simulated rollouts,
    regenerated from M*/C* where the plan says so (`jax.vmap` over members of the generator,
    itself a `vmap` over rollouts of a `lax.scan` over time);
-3. `train_and_score[variant](train, memory, real, pools, use_mem, keys, record_keys, active,
+3. `train_and_score[variant](train, memory, real, pools, weights, keys, record_keys, active,
    test_segments)`: one epoch of M for every active member (`wmjax.continual.epoch`: a
    `lax.scan` over its batches; with extra rows a batch is the real segments followed by
-   simulated rollouts or replayed segments, masked out where use_mem is 0; a penalty method
-   adds its penalty toward M*), then every member's test loss on every task; or
+   simulated rollouts or replayed segments, masked out where the memory weight is 0; a penalty
+   method adds its penalty toward M*, λ times the weight), then every member's test loss on every task; or
    `score(params, test_segments)` when no member trains. `variant` is the group's method at
    this epoch (`wmjax.continual.methods.Variant`); the paper's conditions are
    `Variant("pool")` and `Variant()`.
@@ -37,6 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from wmjax.config import ExperimentConfig, MDNConfig, RehearsalConfig
+from wmjax.config.methods import method_base
 from wmjax.continual.epoch import make_member_epoch
 from wmjax.continual.methods import (
     SPECS,
@@ -322,7 +323,7 @@ def run_variants(config: ExperimentConfig) -> list[Variant]:
     variants = []
     for method in config.methods:
         for on in (False, True):
-            variant = epoch_variant([SPECS[method]], np.array([on]))
+            variant = epoch_variant([SPECS[method_base(method)]], np.array([on]))
             if variant not in variants:
                 variants.append(variant)
     return variants
@@ -347,7 +348,7 @@ def make_train_and_score(
     trace_counts: Counter,
     variant: Variant,
 ) -> Callable:
-    """Jitted `train_and_score(train, memory, real, pools, use_mem, keys, record_keys, active,
+    """Jitted `train_and_score(train, memory, real, pools, weights, keys, record_keys, active,
     segments) -> (train, memory, losses, scores)`: one epoch of `variant`
     (`wmjax.continual.epoch.make_member_epoch`) of every member, kept where `active`, then
     `score_fn` of the new parameters (traces counted as `variant_name(variant)`)."""
@@ -358,15 +359,14 @@ def make_train_and_score(
         variant,
         n_real=rehearsal.real_per_batch,
         n_extra=rehearsal.sim_per_batch,
-        baselines=config.baselines,
     )
 
-    def train_and_score(train, memory, real, pools, use_mem, keys, record_keys, active, segments):
+    def train_and_score(train, memory, real, pools, weights, keys, record_keys, active, segments):
         axis = lambda x: None if x is None else 0  # noqa: E731
         in_axes = (0, 0, 0, axis(pools), 0, 0, axis(record_keys))
         epoch = jax.vmap(member_epoch, in_axes=in_axes)
         new_train, new_memory, losses = epoch(
-            train, memory, real, pools, use_mem, keys, record_keys
+            train, memory, real, pools, weights, keys, record_keys
         )
         new_train = select_members(active, new_train, train)
         new_memory = select_members(active, new_memory, memory)

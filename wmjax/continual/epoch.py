@@ -1,7 +1,8 @@
 """One member's epoch of M for every method (`wmjax.continual.methods.Variant`): a `lax.scan`
 over its training steps, each batch the real segments followed by the method's extra rows
 (simulated rollouts of its pool, or segments of its reservoir; masked out where its memory is
-not in use), each step with the method's penalty toward M* when it has one; afterwards the
+not in use), each step with the method's penalty toward M* when it has one (its λ an input, so
+one program serves every strength); afterwards the
 epoch's real segments are offered to the reservoir of a replay method.
 
 `Memory` is what a method keeps besides M's train state, per member: M* (the penalty's anchor),
@@ -16,7 +17,6 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from wmjax.config import BaselinesConfig
 from wmjax.continual.methods import (
     Fisher,
     Reservoir,
@@ -57,10 +57,6 @@ def _replay_batch(real: MDNBatch, reservoir: Reservoir, key: jax.Array, n_rows: 
     )
 
 
-def _strength(variant: Variant, baselines: BaselinesConfig) -> float:
-    return {"ewc": baselines.ewc_lambda, "l2": baselines.l2_lambda}.get(variant.penalty, 0.0)
-
-
 def make_member_epoch(
     model: MDNRNN,
     optimizer: Any,
@@ -68,37 +64,37 @@ def make_member_epoch(
     *,
     n_real: int,
     n_extra: int,
-    baselines: BaselinesConfig,
 ) -> Callable:
-    """`(state, memory, real, pool, use_mem, key, record_key) -> (state, memory, losses)` of one
+    """`(state, memory, real, pool, weight, key, record_key) -> (state, memory, losses)` of one
     member's epoch (module docstring). `pool` is read by pool variants, `record_key` by
-    recording ones (pass None otherwise); `use_mem` (0 or 1) masks the extra rows and scales
-    the penalty. The paper's two conditions are `Variant("pool")` and `Variant()`."""
+    recording ones (pass None otherwise). `weight` is the member's memory weight this epoch
+    (`wmjax.continual.state.memory_weights`): 0 where its memory is not in use, else 1 for the
+    extra rows (a mask) and λ for a penalty. The paper's two conditions are `Variant("pool")`
+    and `Variant()`."""
     plain_step = make_mdn_train_step(model, optimizer)
     penalized_step = make_penalized_train_step(model, optimizer, penalty_grad)
-    strength = _strength(variant, baselines)
 
-    def batch_of(real_step: MDNBatch, memory: Memory, pool: Rollouts, use_mem, key) -> MDNBatch:
+    def batch_of(real_step: MDNBatch, memory: Memory, pool: Rollouts, weight, key) -> MDNBatch:
         if variant.rows == "none":
             return real_step
         if variant.rows == "pool":
             batch = make_rehearsal_batch(real_step, pool, key, n_sim=n_extra)
         else:
             batch = _replay_batch(real_step, memory.reservoir, key, n_extra)
-        return batch._replace(mask=batch.mask.at[n_real:].multiply(use_mem))
+        return batch._replace(mask=batch.mask.at[n_real:].multiply(weight))
 
-    def member_epoch(state: MDNTrainState, memory: Memory, real, pool, use_mem, key, record_key):
+    def member_epoch(state: MDNTrainState, memory: Memory, real, pool, weight, key, record_key):
         def body(carry, inputs):
             state, fisher = carry
             real_step, step_key = inputs
             pick_key, z_key = jax.random.split(step_key)
-            batch = batch_of(real_step, memory, pool, use_mem, pick_key)
+            batch = batch_of(real_step, memory, pool, weight, pick_key)
             if variant.penalty == "none":
                 state, metrics = plain_step(state, batch, z_key)
                 return (state, fisher), metrics["loss"]
             weights = fisher.total if variant.penalty == "ewc" else None
             state, metrics, grads = penalized_step(
-                state, batch, z_key, memory.snapshot, weights, strength * use_mem
+                state, batch, z_key, memory.snapshot, weights, weight
             )
             if variant.penalty == "ewc":
                 fisher = fisher_accumulate(fisher, grads)

@@ -19,7 +19,7 @@ from typing import NamedTuple
 import numpy as np
 
 from wmjax.config import ConfigError, ExperimentConfig
-from wmjax.config.methods import PAPER_METHODS
+from wmjax.config.methods import PAPER_METHODS, method_base
 from wmjax.continual.methods import SPECS, MethodSpec
 from wmjax.infra.rng import first_exposure_entropy, replication_seed
 
@@ -197,7 +197,7 @@ class Member:
     @property
     def spec(self) -> MethodSpec:
         """How the member's method keeps earlier tasks (`wmjax.continual.methods`)."""
-        return SPECS[self.condition]
+        return SPECS[method_base(self.condition)]
 
     @property
     def rehearses(self) -> bool:

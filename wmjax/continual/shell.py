@@ -61,6 +61,7 @@ from wmjax.continual.segments import fixed_test_segments, real_epoch_batches
 from wmjax.continual.state import (
     empty_pools,
     initial_state,
+    memory_weights,
     pool_keys,
     train_keys,
     untrained_losses,
@@ -345,7 +346,7 @@ def _train_and_score(
     remembers = member_mask(plans, "remembers")
     n_steps = config.mdn.batches_per_epoch
 
-    def one(d, train, memory, real, pools, use_mem, keys, record_keys, active_d, segments):
+    def one(d, train, memory, real, pools, weights, keys, record_keys, active_d, segments):
         rows = placement.shard_range(d)
         if not active[rows].any():
             losses = jax.device_put(
@@ -358,7 +359,7 @@ def _train_and_score(
             memory,
             real,
             pools if variant.rows == "pool" else None,
-            use_mem,
+            weights,
             keys,
             record_keys if variant.records else None,
             active_d,
@@ -372,7 +373,7 @@ def _train_and_score(
         memory,
         _real_batches(loop, members, plans, state) if active.any() else None,
         pools,
-        jnp.asarray(remembers, jnp.float32),
+        memory_weights(config, members, plans),
         train_keys(config, members, plans),
         train_keys(config, members, plans, EpochStream.RESERVOIR),
         active,

@@ -12,6 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from wmjax.config import ExperimentConfig
+from wmjax.config.methods import method_base, method_strength
 from wmjax.continual.core import EarlyStopping, GroupState, LoopPrograms, stack_members
 from wmjax.continual.epoch import Memory
 from wmjax.continual.methods import (
@@ -116,7 +117,7 @@ def memory_sizes(programs: LoopPrograms) -> dict[str, int]:
         "segment_bytes": one,
         "replay_capacity": capacity,
         "segments_offered": offered,
-        "stored_bytes": {m: stored[m] for m in config.methods},
+        "stored_bytes": {m: stored[method_base(m)] for m in config.methods},
     }
 
 
@@ -221,3 +222,17 @@ def train_keys(
             for m, p in zip(members, plans, strict=True)
         ]
     )
+
+
+def memory_weights(
+    config: ExperimentConfig, members: Sequence[Member], plans: Sequence[MemberPlan]
+) -> jax.Array:
+    """Every member's memory weight this epoch (member axis first): 0 where its method's memory
+    is not in use (`plan.remembers`), else λ for a penalty method (`method_strength`) and 1 for
+    the others (the mask of the extra rows)."""
+    weights = [
+        (method_strength(m.condition, config.baselines) if m.spec.penalty != "none" else 1.0)
+        * p.remembers
+        for m, p in zip(members, plans, strict=True)
+    ]
+    return jnp.asarray(weights, jnp.float32)

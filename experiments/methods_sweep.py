@@ -1,0 +1,61 @@
+"""The λ sweep of the penalty baselines (docs/methods.md): online EWC and the L2 penalty toward
+M*, each at several strengths side by side in one run, on three games that are not the main
+experiment's, so the strengths the methods harness uses are not tuned on its own test data.
+
+M only, the main experiment's schedule at the preset's data size, 2 replications on the cpu
+preset. The strength with the lowest mean integrated test loss (mean over tasks and
+replications) becomes each method's default (`wmjax.config.methods.BaselinesConfig`); the
+report's methods table and `metrics["field_metrics"]` give every strength's numbers.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+from wmjax.analysis.field_metrics import best_strengths
+from wmjax.config import ExperimentConfig
+from wmjax.config.presets import preset
+from wmjax.pipeline.stages import Figures, FinishedRun, run_experiment
+
+GAMES = ("space_invaders", "ms_pacman", "seaquest")
+"""Three of the 13 games, none of the main experiment's."""
+
+EWC_LAMBDAS = (1e2, 1e3, 1e4, 1e5, 1e6)
+L2_LAMBDAS = (0.01, 0.1, 1.0, 10.0)
+REPLICATIONS = {"smoke": 1, "cpu": 2, "paper": 5}
+
+
+def sweep_methods() -> tuple[str, ...]:
+    """The paper's two conditions, then every strength of each penalty method (`ewc@λ`)."""
+    return (
+        "with_rehearsal",
+        "without_rehearsal",
+        *(f"ewc@{lam:g}" for lam in EWC_LAMBDAS),
+        *(f"l2_snapshot@{lam:g}" for lam in L2_LAMBDAS),
+    )
+
+
+def config(preset_name: str) -> ExperimentConfig:
+    """The main preset on GAMES (V too), M only, every strength of the sweep."""
+    base = preset(preset_name)
+    return dataclasses.replace(
+        base,
+        experiment="methods_sweep",
+        out=f"runs/{preset_name}_methods_sweep/seed{{seed}}",
+        tasks=GAMES,
+        vae_games=GAMES,
+        methods=sweep_methods(),
+        replications=REPLICATIONS[preset_name],
+        a2c=dataclasses.replace(base.a2c, enabled=False),
+    )
+
+
+def analyze(run: FinishedRun) -> Figures:
+    """The best strength of each penalty method (`metrics["sweep"]`); no figures."""
+    run.metrics["sweep"] = best_strengths(run.metrics["field_metrics"])
+    return []
+
+
+def run(config: ExperimentConfig, *, log=print, progress: bool = True) -> dict:
+    """Every stage, then `analyze`; returns the metrics."""
+    return run_experiment(config, analyze, log=log, progress=progress)
