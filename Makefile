@@ -12,7 +12,7 @@ ARGS ?=
 
 LOCK   := constraints.txt
 
-.PHONY: install lock experiment supp1 supp2 smoke test bench lint format clean
+.PHONY: install lock experiment supp1 supp2 methods methods-sweep smoke test bench lint format clean
 
 # Every package at the exact version of the lock (constraints.txt: the versions tested).
 $(STAMP): pyproject.toml $(LOCK)
@@ -48,6 +48,14 @@ supp1: $(STAMP)
 
 supp2: $(STAMP)
 	$(BIN)/python -m wmjax.run --preset cpu --experiment supp2 $(ARGS)
+
+# World-model pseudo-rehearsal against the field's baselines (docs/methods.md), M only.
+methods: $(STAMP)
+	$(BIN)/python -m wmjax.run --preset cpu --experiment methods $(ARGS)
+
+# The λ sweep that chose the penalty baselines' defaults, on three games outside the main ones.
+methods-sweep: $(STAMP)
+	$(BIN)/python -m wmjax.run --preset cpu --experiment methods_sweep $(ARGS)
 
 smoke: $(STAMP)
 	$(BIN)/python -m wmjax.run --preset smoke $(ARGS)

@@ -20,12 +20,17 @@ import jax.numpy as jnp
 import numpy as np
 
 from bench.common import time_call
+from wmjax.config import METHODS
 from wmjax.config.presets import preset
 from wmjax.continual import build_loop_programs, initial_state, pseudo_samples
 from wmjax.continual.core import member_slice, slim, stack_members
+from wmjax.continual.epoch import Memory
+from wmjax.continual.methods import epoch_variant
 from wmjax.continual.placement import Placement
-from wmjax.continual.schedule import CONDITIONS, Member, Position
+from wmjax.continual.plan import plan_member
+from wmjax.continual.schedule import Exposure, Member, Position
 from wmjax.continual.segments import fixed_test_segments, real_epoch_batches
+from wmjax.continual.state import memory_weights
 from wmjax.data.latents import Latents
 
 REPLICATIONS = 3
@@ -44,18 +49,22 @@ def _latents(rng: np.random.Generator, n_rollouts: int = 20, length: int = 200) 
 
 
 def _setup():
-    """(programs, epoch_of): the loop's programs at cpu sizes and `epoch_of(n, with_sim)`, a
-    blocking call of one epoch of n members (its arguments in `.args`)."""
+    """(programs, epoch_of): the loop's programs at cpu sizes with every method, and
+    `epoch_of(n, with_sim, method=None)`, a blocking call of one epoch of n members of a
+    method after the first exposure (default: with or without rehearsal; its arguments in
+    `.args`, its program in `.fn`)."""
     cpu = preset("cpu")
     # M's epochs only: C (on by default in `cpu`) is timed in the controller section
     config = dataclasses.replace(
-        cpu, replications=REPLICATIONS, a2c=dataclasses.replace(cpu.a2c, enabled=False)
+        cpu,
+        replications=REPLICATIONS,
+        methods=METHODS,
+        a2c=dataclasses.replace(cpu.a2c, enabled=False),
     )
     rng = np.random.default_rng(0)
     latents = {t: _latents(rng) for t in config.tasks}
     programs = build_loop_programs(config)
-    members = [Member(r, c) for r in range(REPLICATIONS) for c in CONDITIONS]
-    state = initial_state(programs, members)
+    state = initial_state(programs, [Member(0, "with_rehearsal")])
     pool = slim(pseudo_samples(programs, member_slice(state.snapshot, 0), 0, 1))
     pos = Position(1, 0, config.tasks[0])
     mdn = config.mdn
@@ -75,19 +84,31 @@ def _setup():
         ]
     )
 
-    def epoch_of(n_members: int, with_sim: bool):
+    def epoch_of(n_members: int, with_sim: bool = True, *, method: str | None = None):
+        method = method or ("with_rehearsal" if with_sim else "without_rehearsal")
+        members = [Member(r, method) for r in range(n_members)]
+        plans = [
+            plan_member([Exposure(pos.task, 2)] * 2, m, 2, first_epoch=0, on_demand=False)
+            for m in members
+        ]
+        start = initial_state(programs, members)
+        variant = epoch_variant([m.spec for m in members], np.ones(n_members, bool))
         args = (
-            jax.tree.map(lambda x: x[:n_members], state.train),
+            start.train,
+            Memory(start.snapshot, start.reservoir, start.fisher),
             stack_members([real] * n_members),
-            stack_members([pool] * n_members) if with_sim else None,
-            jnp.full((n_members,), float(with_sim)),
+            stack_members([pool] * n_members) if variant.rows == "pool" else None,
+            memory_weights(config, members, plans),
             jnp.stack([jax.random.PRNGKey(i) for i in range(n_members)]),
+            jnp.stack([jax.random.PRNGKey(100 + i) for i in range(n_members)])
+            if variant.records
+            else None,
             jnp.ones((n_members,), bool),
             test_segments,
         )
-        fn = programs.train_and_score[with_sim]
+        fn = programs.train_and_score[variant]
         call = lambda: jax.block_until_ready(fn(*args))  # noqa: E731
-        call.args = args
+        call.args, call.fn = args, fn
         return call
 
     return programs, epoch_of
@@ -148,8 +169,21 @@ def run(report) -> None:
     report("epoch_s_vmapped_R3", vmapped, "s")
     report("vmapped_vs_sequential_R3", sequential / vmapped, "x")
     _fraction_of_peak(report, programs.config, with_one, without_one)
+    _methods(report, epoch_of, with_one)
     _members_in_parallel(report, programs, epoch_of)
     _one_member_ceiling(report)
+
+
+def _methods(report, epoch_of, with_s: float) -> None:
+    """Each baseline's epoch (one member, after the first exposure: its memory in use)
+    against the paper's pseudo-rehearsal in the same run (`epoch_<method>_vs_with_rehearsal`;
+    below 1: cheaper)."""
+    for method in METHODS:
+        if method == "with_rehearsal":
+            continue
+        _, seconds = time_call(epoch_of(1, method=method), repeats=3)
+        report(f"epoch_s_{method}", seconds, "s")
+        report(f"epoch_{method}_vs_with_rehearsal", seconds / with_s, "x")
 
 
 def _fraction_of_peak(report, config, with_s: float, without_s: float) -> None:
@@ -177,7 +211,7 @@ def _members_in_parallel(report, programs, epoch_of) -> None:
     placement = Placement(tuple(devices[:2]))
     one_member = {w: epoch_of(1, w) for w in (True, False)}
     args = {w: one_member[w].args for w in (True, False)}
-    fns = programs.train_and_score
+    fns = {w: one_member[w].fn for w in (True, False)}
 
     def sequential(conditions):  # members one after another, one device
         return lambda: jax.block_until_ready([fns[w](*args[w]) for w in conditions])

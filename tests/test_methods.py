@@ -309,3 +309,14 @@ def test_a_penalty_method_may_name_its_strength():
         assert np.asarray(memory_weights(config, members, plans)).tolist() == pytest.approx(
             expected
         )
+
+
+def test_seconds_per_epoch_is_the_median_and_survives_a_damaged_file(tmp_path):
+    from wmjax.continual.results import seconds_per_epoch
+
+    (tmp_path / "epoch_seconds0.json").write_text('{"ewc": [9.0, 1.0, 2.0], "l2_snapshot": [3]}')
+    (tmp_path / "epoch_seconds1.json").write_text('{"ewc": [4.0, 5.0]}')
+    (tmp_path / "epoch_seconds2.json").write_text('{"ewc": [1.0, ')  # torn
+    (tmp_path / "epoch_seconds3.json").write_text('{"ewc": "fast"}')  # not numbers
+    assert seconds_per_epoch(tmp_path) == {"ewc": 4.0, "l2_snapshot": 3.0}
+    assert seconds_per_epoch(tmp_path / "nothing") == {}

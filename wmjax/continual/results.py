@@ -53,14 +53,15 @@ def read_rewards(out_dir: str | os.PathLike) -> dict[tuple[int, str, int], dict]
 
 def seconds_per_epoch(out_dir: str | os.PathLike) -> dict[str, float]:
     """Per method, the median wall seconds of its group-epochs in the last invocation (every
-    process's `epoch_seconds<k>.json`; the median leaves out the epochs that compiled)."""
+    process's `epoch_seconds<k>.json`; the median leaves out the epochs that compiled). A
+    timing is not a result: a damaged file only loses its times."""
     times: dict[str, list[float]] = {}
     for path in sorted(Path(out_dir).glob("epoch_seconds*.json")):
         try:
             for method, values in json.loads(path.read_text()).items():
-                times.setdefault(method, []).extend(values)
-        except (OSError, ValueError, AttributeError):
-            continue  # a timing is not a result: a damaged file only loses its times
+                times.setdefault(method, []).extend(float(v) for v in values)
+        except (OSError, ValueError, TypeError, AttributeError):
+            continue
     return {m: float(np.median(v)) for m, v in times.items() if v}
 
 
