@@ -1,11 +1,15 @@
 """The continual-learning loop (design §5, §6), by level:
 
 - `plan`: what each member does in an epoch, from the schedules alone (no JAX);
+- `methods`: what each method keeps (the reservoir, the penalty, the Fisher), `epoch`: one
+  member's epoch of M for each method;
 - `core`: the member-stacked group state and the compiled programs over the member axis,
-  built once per run by `build_loop_programs`;
+  built once per run by `build_loop_programs`; `state`: initial states, keys, pools and the
+  methods' memory sizes;
 - `segments`: the host-side real and test segments;
 - `phases`: the exposure phases that step real emulators (C's training, agent data);
-- `shell`: restore, loop, logs, checkpoints, progress (`run_continual`);
+- `shell`: restore, loop, logs, checkpoints, progress (`run_continual`); `records`: the
+  epoch's log record and the checks on it;
 - `results`: the per-replication curves read back from the run directory.
 """
 
