@@ -148,3 +148,50 @@ def test_memory_is_matched_and_reported(methods_run):
     assert "## Methods compared" in report and "Verdicts against pseudo-rehearsal" in report
     for name in ("method_differences.png", "method_curves.png"):
         assert (methods_run / "figures" / name).stat().st_size > 1000
+
+
+def test_each_group_kept_what_its_method_says(methods_run):
+    """From the run's last checkpoints: the reservoir saw every real segment trained on and
+    holds real segments of every task (each found, exactly, in one task's encoded training
+    data), without labels; the noise control's M* is still the initial M; EWC's Fisher is
+    positive; the paper's M* moved."""
+    import jax
+
+    from wmjax.config import ExperimentConfig
+    from wmjax.continual import build_loop_programs
+    from wmjax.continual.schedule import member_groups
+    from wmjax.continual.state import initial_state
+    from wmjax.infra.checkpoint import restore_latest_verified
+    from wmjax.pipeline.stages import load_task_latents
+
+    config = ExperimentConfig.from_dict(json.loads((methods_run / "config.json").read_text()))
+    programs = build_loop_programs(config)
+    layout = json.loads((methods_run / "layout.json").read_text())
+    final = {}
+    for index, members in enumerate(
+        member_groups(config, layout["devices"] * layout["per_device"])
+    ):
+        template = initial_state(programs, members)
+        found = restore_latest_verified(methods_run / "checkpoints" / f"group{index}", template)
+        final[members[0].condition] = (template, found[1])
+    epochs = config.schedule.epochs_per_task * len(config.tasks)
+    offered = epochs * config.mdn.batches_per_epoch * config.rehearsal.real_per_batch
+
+    replay = final["real_replay"][1].reservoir
+    assert np.asarray(replay.seen).tolist()[: config.replications] == [offered] * 2
+    owner = {}
+    for task, latents in load_task_latents(methods_run, config.tasks, "train").items():
+        owner.update({row.tobytes(): task for row in np.asarray(latents.mu)})
+    stored = np.asarray(replay.buffer.mu)[0]  # replication 0: (K, T, L) float16
+    tasks = {owner.get(segment[0].tobytes()) for segment in stored}
+    assert tasks == set(config.tasks)  # real segments of every task, and nothing else
+
+    start, noise = final["noise_rehearsal"]
+    for a, b in zip(jax.tree.leaves(start.snapshot), jax.tree.leaves(noise.snapshot), strict=True):
+        np.testing.assert_array_equal(a, b)  # M* never left the untrained initial M
+    fisher = final["ewc"][1].fisher.total
+    total = np.concatenate([np.ravel(x) for x in jax.tree.leaves(fisher)])
+    assert np.all(np.isfinite(total)) and np.all(total >= 0) and total.max() > 0
+    start, paper = final["with_rehearsal"]
+    pairs = zip(jax.tree.leaves(start.snapshot), jax.tree.leaves(paper.snapshot), strict=True)
+    assert any(np.any(np.asarray(a) != np.asarray(b)) for a, b in pairs)

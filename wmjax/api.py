@@ -142,11 +142,10 @@ class Run:
         return self._exposures("exposure_controller", template)
 
     def _exposures(self, folder: str, template: Any) -> dict[str, list[Any]]:
-        from wmjax.continual.schedule import CONDITIONS
         from wmjax.infra.checkpoint import restore_checkpoint
 
         restored: dict[str, list[Any]] = {}
-        for condition in CONDITIONS:
+        for condition in self.config.methods:
             restored[condition] = []
             for exposure in range(len(self.schedule)):
                 step = restore_checkpoint(self.path / folder / condition, template, exposure)
