@@ -22,8 +22,8 @@ from wmjax.config import METHODS, ExperimentConfig
 from wmjax.config.presets import preset
 from wmjax.pipeline.stages import Figures, FinishedRun, run_experiment
 
-REPLICATIONS = {"smoke": 2, "cpu": 10, "paper": 10}
-"""cpu: 10 replications, the paper's count, fit about two hours here (docs/methods.md)."""
+REPLICATIONS = {"smoke": 2, "cpu": 6, "paper": 10}
+"""cpu: 6 replications, as `make experiment` (its measured time in docs/methods.md)."""
 
 
 def config(preset_name: str) -> ExperimentConfig:

@@ -10,9 +10,10 @@ import numpy as np
 import pytest
 
 import wmjax.continual.shell as shell
-from wmjax.config import ConfigError, ScheduleConfig
+from wmjax.config import METHODS, PAPER_METHODS, ConfigError, ScheduleConfig
 from wmjax.config.presets import preset
 from wmjax.continual import build_loop_programs, run_continual
+from wmjax.continual.core import run_variants, variant_name
 from wmjax.continual.schedule import schedules_for
 from wmjax.infra import distributed
 
@@ -210,12 +211,14 @@ def test_early_stopped_epochs_train_nothing(setup, run, tmp_path):
     assert stopped_somewhere, "no exposure stopped early: the test checks nothing"
 
 
-def test_entry_points_trace_once_across_exposures(setup, tmp_path, monkeypatch):
-    """Nine exposures (three per task) of both groups, killed and resumed from the checkpoint
-    on disk: every compiled entry point of the loop (epoch train-and-score, evaluation, pool
-    generation, freeze) is traced once."""
+@pytest.mark.parametrize("methods", [PAPER_METHODS, METHODS], ids=["paper", "every_method"])
+def test_entry_points_trace_once_across_exposures(setup, tmp_path, monkeypatch, methods):
+    """Nine exposures (three per task) of every group, killed and resumed from the checkpoint
+    on disk: every compiled entry point of the loop (each method's epoch train-and-score,
+    evaluation, pool generation, freeze) is traced once; the baselines' reservoir and Fisher
+    resume from the checkpoint too."""
     config, train, test = setup
-    config = dataclasses.replace(config, replications=1)
+    config = dataclasses.replace(config, replications=1, methods=methods)
     programs = build_loop_programs(config)
 
     def run_once():
@@ -232,4 +235,7 @@ def test_entry_points_trace_once_across_exposures(setup, tmp_path, monkeypatch):
     assert {name: counts.get(name) for name in once} == dict.fromkeys(once, 1)
     # without rehearsal (and in the first exposure): one trace, whatever the group's pools
     assert counts["train_and_score[with_sim=False]"] == 1
+    epochs = {name for name in counts if name.startswith("train_and_score")}
+    assert epochs == {variant_name(v) for v in run_variants(config)}
+    assert all(counts[name] == 1 for name in epochs), counts
     assert counts.get("score", 0) <= 1  # only traced when early stopping leaves no member

@@ -320,3 +320,55 @@ def test_seconds_per_epoch_is_the_median_and_survives_a_damaged_file(tmp_path):
     (tmp_path / "epoch_seconds3.json").write_text('{"ewc": "fast"}')  # not numbers
     assert seconds_per_epoch(tmp_path) == {"ewc": 4.0, "l2_snapshot": 3.0}
     assert seconds_per_epoch(tmp_path / "nothing") == {}
+
+
+def test_ewc_epoch_accumulates_the_squared_gradients_of_its_own_steps():
+    """One EWC epoch of the smoke M (memory weight 0: the first exposure): the Fisher's
+    exposure sum equals Σ_s g_s² with g_s the loss gradient at step s, re-derived here step by
+    step with the plain train step and jax.grad, summed in numpy."""
+    import functools
+
+    from wmjax.continual.epoch import Memory, make_member_epoch
+    from wmjax.models.losses import mdn_loss
+    from wmjax.world_model.train_mdn import init_mdn_state, make_mdn_train_step, sample_z
+
+    config = preset("smoke")
+    programs = build_loop_programs(config)
+    model, optimizer = programs.model, programs.optimizer
+    state = init_mdn_state(model, optimizer, jax.random.key(0), config.mdn.seq_len)
+    rng = np.random.default_rng(0)
+    steps, batch, t, latent = 3, 4, config.mdn.seq_len, config.vae.latent_dim
+    real = MDNBatch(
+        mu=rng.standard_normal((steps, batch, t, latent)).astype(np.float16),
+        logvar=np.full((steps, batch, t, latent), -2.0, np.float16),
+        actions=rng.integers(0, 6, (steps, batch, t)).astype(np.int32),
+        rewards=rng.choice([0.0, 1.0], (steps, batch, t)).astype(np.float32),
+        dones=np.zeros((steps, batch, t), np.float32),
+        mask=np.ones((steps, batch, t), np.float32),
+    )
+    epoch = make_member_epoch(model, optimizer, Variant(penalty="ewc"), n_real=4, n_extra=4)
+    memory = Memory(snapshot=state.params, fisher=empty_fisher(state.params))
+    key = jax.random.key(5)
+    _, memory, _ = jax.jit(epoch)(state, memory, real, None, 0.0, key, None)
+
+    plain = make_mdn_train_step(model, optimizer)
+    loss = functools.partial(mdn_loss, model=model)
+    expected, current = None, state
+    for s, step_key in enumerate(jax.random.split(key, steps)):
+        _, z_key = jax.random.split(step_key)
+        step = jax.tree.map(lambda x, s=s: x[s], real)
+        z = sample_z(step.mu, step.logvar, z_key)
+        grads = jax.grad(
+            lambda p, step=step, z=z: loss(p, z, step.actions, step.rewards, step.dones, step.mask)[
+                0
+            ]
+        )(current.params)
+        squares = [np.square(np.asarray(g, np.float64)) for g in jax.tree.leaves(grads)]
+        expected = (
+            squares if expected is None else [a + b for a, b in zip(expected, squares, strict=True)]
+        )
+        current, _ = plain(current, step, z_key)
+    got = jax.tree.leaves(memory.fisher.exposure_sum)
+    for g, e in zip(got, expected, strict=True):
+        np.testing.assert_allclose(np.asarray(g), e, rtol=2e-4, atol=1e-12)
+    assert float(memory.fisher.steps) == steps

@@ -28,6 +28,44 @@ def methods_run(smoke_run, tmp_path_factory):
     return out
 
 
+@pytest.fixture(scope="module")
+def main_m_only(smoke_run, tmp_path_factory):
+    """The main experiment, M only, on the same data and V: the paper's two conditions alone."""
+    out = before_the_loop(smoke_run, tmp_path_factory.mktemp("main_m_only") / "run")
+    (out / "config.json").unlink()
+    result = run_cli(out, smoke_run / "data", "--a2c.no-enabled")
+    assert result.returncode == 0, result.stderr[-3000:]
+    return out
+
+
+def _differences(old, new, path=""):
+    """The paths where `old`'s leaves are missing from `new` or differ (extra keys of `new`
+    are allowed)."""
+    if isinstance(old, dict):
+        if not isinstance(new, dict):
+            return [path]
+        return [d for k in old for d in _differences(old[k], new.get(k, KeyError), f"{path}/{k}")]
+    if isinstance(old, list):
+        if not isinstance(new, list) or len(old) != len(new):
+            return [path]
+        return [
+            d
+            for i, (a, b) in enumerate(zip(old, new, strict=True))
+            for d in _differences(a, b, f"{path}[{i}]")
+        ]
+    return [] if old == new else [f"{path}: {old!r} != {new!r}"]
+
+
+def test_the_paper_conditions_numbers_do_not_change_beside_the_baselines(main_m_only, methods_run):
+    """Every value of the M-only main run's metrics.json is the same, key by key, in the run
+    that adds the four baselines (members train independently; only the list of methods and
+    the memory of the new ones are new)."""
+    main = json.loads((main_m_only / "metrics.json").read_text())
+    methods = json.loads((methods_run / "metrics.json").read_text())
+    main.pop("methods")
+    assert _differences(main, methods) == []
+
+
 def _curves(out):
     """{(replication, method): (epochs, tasks) array} and per replication the epoch → trained
     task list, read from metrics.csv alone."""
