@@ -88,12 +88,12 @@ class BaselinesConfig:
     snapshot's)."""
     replay_unbounded: bool = False
     """Keep every real segment trained on (the ceiling of replay; overrides the two above)."""
-    ewc_lambda: float = 100.0
-    """λ of EWC's penalty λ/2 · Σ F (θ − θ*)² (chosen by the sweep of docs/methods.md)."""
+    ewc_lambda: float = 1e6
+    """λ of EWC's penalty λ/2 · Σ F (θ − θ*)²: the best of the sweep in docs/methods.md."""
     ewc_decay: float = 0.9
     """γ of online EWC: F ← γ F + F_exposure at each exposure boundary."""
     l2_lambda: float = 0.01
-    """λ of l2_snapshot's penalty λ/2 · Σ (θ − θ*)² (chosen by the same sweep)."""
+    """λ of l2_snapshot's penalty λ/2 · Σ (θ − θ*)²: the best of the same sweep."""
 
     def __post_init__(self) -> None:
         for name in ("replay_segments", "replay_bytes"):
