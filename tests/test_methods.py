@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -161,20 +162,25 @@ def _tree(rng, scale=1.0):
     return {"a": rng.standard_normal((3, 4)) * scale, "b": {"c": rng.standard_normal(5) * scale}}
 
 
-def test_penalty_value_and_grad_against_numpy_under_jit():
-    rng = np.random.default_rng(0)
-    params, anchor, fisher = _tree(rng), _tree(rng), jax.tree.map(np.abs, _tree(rng))
-    leaves = lambda t: [t["a"].ravel(), t["b"]["c"]]  # noqa: E731
-    p, a, f = (np.concatenate(leaves(t)) for t in (params, anchor, fisher))
-    value = jax.jit(penalty_value)(params, anchor, fisher, 3.0)
-    np.testing.assert_allclose(value, 0.5 * 3.0 * np.sum(f * (p - a) ** 2), rtol=1e-5)
-    l2 = jax.jit(lambda x, y, s: penalty_value(x, y, None, s))(params, anchor, 3.0)
-    np.testing.assert_allclose(l2, 0.5 * 3.0 * np.sum((p - a) ** 2), rtol=1e-5)
-    grad = jax.jit(penalty_grad)(params, anchor, fisher, 3.0)
-    np.testing.assert_allclose(np.concatenate(leaves(grad)), 3.0 * f * (p - a), rtol=1e-5)
-    autodiff = jax.grad(penalty_value)(params, anchor, fisher, 3.0)
-    for x, y in zip(jax.tree.leaves(grad), jax.tree.leaves(autodiff), strict=True):
-        np.testing.assert_allclose(x, y, rtol=1e-5)
+class PenaltyTest(chex.TestCase):
+    @chex.variants(with_jit=True, without_jit=True)
+    def test_value_and_grad_against_numpy(self) -> None:
+        rng = np.random.default_rng(0)
+        params, anchor, fisher = _tree(rng), _tree(rng), jax.tree.map(np.abs, _tree(rng))
+        leaves = lambda t: [t["a"].ravel(), t["b"]["c"]]  # noqa: E731
+        p, a, f = (np.concatenate(leaves(t)) for t in (params, anchor, fisher))
+        value = self.variant(penalty_value)(params, anchor, fisher, 3.0)
+        np.testing.assert_allclose(value, 0.5 * 3.0 * np.sum(f * (p - a) ** 2), rtol=1e-5)
+        l2 = self.variant(lambda x, y, s: penalty_value(x, y, None, s))(params, anchor, 3.0)
+        np.testing.assert_allclose(l2, 0.5 * 3.0 * np.sum((p - a) ** 2), rtol=1e-5)
+        grad = self.variant(penalty_grad)(params, anchor, fisher, 3.0)
+        np.testing.assert_allclose(np.concatenate(leaves(grad)), 3.0 * f * (p - a), rtol=1e-5)
+        autodiff = jax.grad(penalty_value)(params, anchor, fisher, 3.0)
+        for x, y in zip(jax.tree.leaves(grad), jax.tree.leaves(autodiff), strict=True):
+            np.testing.assert_allclose(x, y, rtol=1e-5)
+        # the anchor is a constant: no gradient reaches it
+        to_anchor = jax.grad(penalty_value, argnums=1)(params, anchor, fisher, 3.0)
+        assert all(np.all(np.asarray(x) == 0) for x in jax.tree.leaves(to_anchor))
 
 
 def test_online_fisher_against_numpy():

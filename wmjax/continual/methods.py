@@ -194,7 +194,9 @@ def fisher_consolidate(fisher: Fisher, decay: float) -> Fisher:
 
 
 def penalty_value(params: Any, anchor: Any, weights: Any, strength: jax.Array) -> jax.Array:
-    """λ/2 · Σ F (θ − θ*)² (`weights` F; None for F = 1), with λ = `strength`."""
+    """λ/2 · Σ F (θ − θ*)² (`weights` F; None for F = 1), with λ = `strength`; the anchor θ*
+    and F are constants (`stop_gradient`): only θ learns."""
+    anchor, weights = jax.lax.stop_gradient((anchor, weights))
     if weights is None:
         weights = jax.tree.map(lambda _: 1.0, params)
     terms = jax.tree.map(lambda p, a, f: jnp.sum(f * jnp.square(p - a)), params, anchor, weights)
