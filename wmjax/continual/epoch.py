@@ -15,7 +15,6 @@ from collections.abc import Callable
 from typing import Any, NamedTuple
 
 import jax
-import jax.numpy as jnp
 
 from wmjax.continual.methods import (
     Fisher,
@@ -27,15 +26,13 @@ from wmjax.continual.methods import (
     reservoir_add,
 )
 from wmjax.models.mdn_rnn import MDNRNN
-from wmjax.world_model.batches import MDNBatch
+from wmjax.world_model.batches import MDNBatch, concat_rows
 from wmjax.world_model.rehearsal import Rollouts, make_rehearsal_batch
 from wmjax.world_model.train_mdn import (
     MDNTrainState,
     make_mdn_train_step,
     make_penalized_train_step,
 )
-
-_BATCH_DTYPES = MDNBatch(*(jnp.float32,) * 2, jnp.int32, *(jnp.float32,) * 3)
 
 
 class Memory(NamedTuple):
@@ -47,14 +44,8 @@ class Memory(NamedTuple):
 
 
 def _replay_batch(real: MDNBatch, reservoir: Reservoir, key: jax.Array, n_rows: int) -> MDNBatch:
-    """The real segments followed by `n_rows` replayed ones, float32 (actions int32)."""
-    rows = replay_rows(reservoir, key, n_rows)
-    return jax.tree.map(
-        lambda a, b, dtype: jnp.concatenate([a.astype(dtype), b.astype(dtype)]),
-        real,
-        rows,
-        _BATCH_DTYPES,
-    )
+    """The real segments followed by `n_rows` replayed ones."""
+    return concat_rows(real, replay_rows(reservoir, key, n_rows))
 
 
 def make_member_epoch(

@@ -36,3 +36,18 @@ def exact_batch(
     """A batch whose latents are exactly z (B, T, L): mu = z, logvar = −inf."""
     z = jnp.asarray(z, jnp.float32)
     return MDNBatch(z, jnp.full_like(z, EXACT_LOGVAR), actions, rewards, dones, mask)
+
+
+BATCH_DTYPES = MDNBatch(*(jnp.float32,) * 2, jnp.int32, *(jnp.float32,) * 3)
+"""The dtypes of every field of a training batch: one train-step compile serves them all."""
+
+
+def concat_rows(first: MDNBatch, second: MDNBatch) -> MDNBatch:
+    """One batch: `first`'s rows, then `second`'s (real segments, then the extra rows of a
+    method), in `BATCH_DTYPES`."""
+    return jax.tree.map(
+        lambda a, b, dtype: jnp.concatenate([a.astype(dtype), b.astype(dtype)]),
+        first,
+        second,
+        BATCH_DTYPES,
+    )

@@ -49,7 +49,7 @@ import numpy as np
 
 from wmjax.models.losses import clamp_log_sigma
 from wmjax.models.mdn_rnn import MDNRNN, MDNOutputs, zero_carry
-from wmjax.world_model.batches import EXACT_LOGVAR, MDNBatch
+from wmjax.world_model.batches import EXACT_LOGVAR, MDNBatch, concat_rows
 
 
 @flax.struct.dataclass
@@ -249,13 +249,7 @@ def make_rehearsal_batch(
         dones=sim.dones[index],
         mask=sim.mask[index],
     )
-    dtypes = MDNBatch(*(jnp.float32,) * 2, jnp.int32, *(jnp.float32,) * 3)
-    return jax.tree.map(
-        lambda real, fake, dtype: jnp.concatenate([real.astype(dtype), fake.astype(dtype)]),
-        real_batch,
-        simulated,
-        dtypes,
-    )
+    return concat_rows(real_batch, simulated)
 
 
 # ---- decoding and GIFs -------------------------------------------------------------------------
