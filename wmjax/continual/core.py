@@ -42,6 +42,7 @@ from wmjax.continual.epoch import make_member_epoch
 from wmjax.continual.methods import (
     SPECS,
     Variant,
+    epoch_variant,
     fisher_consolidate,
 )
 from wmjax.controller import ControllerTrainer, make_controller_trainer
@@ -318,8 +319,6 @@ def make_score(score_fn: Callable, trace_counts: Counter) -> Callable[[Any, MDNB
 def run_variants(config: ExperimentConfig) -> list[Variant]:
     """Every epoch variant the methods of `config` use (`wmjax.continual.methods.epoch_variant`
     before and after the first exposure)."""
-    from wmjax.continual.methods import epoch_variant
-
     variants = []
     for method in config.methods:
         for on in (False, True):

@@ -375,7 +375,10 @@ def _train_and_score(
         pools,
         memory_weights(config, members, plans),
         train_keys(config, members, plans),
-        train_keys(config, members, plans, EpochStream.RESERVOIR),
+        # the reservoir's keys, only where a member records (no key work on other groups)
+        train_keys(config, members, plans, EpochStream.RESERVOIR)
+        if any(m.spec.rows == "replay" for m in members)
+        else None,
         active,
         shared=loop.test_segments,
     )
