@@ -60,8 +60,9 @@ methods-sweep: $(STAMP)
 smoke: $(STAMP)
 	$(BIN)/python -m wmjax.run --preset smoke $(ARGS)
 
+# Two pytest-xdist workers, whole files to each (tests/conftest.py shares the session's runs).
 test: $(STAMP)
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest -n 2 --dist loadfile
 
 bench: $(BENCH_STAMP)
 	$(BIN)/python -m bench $(if $(SECTION),--section $(SECTION))

@@ -7,7 +7,9 @@ vs one vmapped group per condition. Then members in parallel on the XLA host dev
 same two one after another (R2), and the 20 members of 10 replications in groups by condition
 vs in sequence (R10), and grouped by replication instead (both conditions side by side); and
 the ceiling of the R2 ratio on this machine: one member's epoch pinned to one core against the
-same with both cores (`members_parallel_ceiling_R2`, `_one_member_ceiling`).
+same with both cores (`members_parallel_ceiling_R2`, `_one_member_ceiling`). The share of
+the cores' float32 FMA peak one member's epoch reaches (`fraction_of_peak_with`, `_without`)
+and a group-epoch as the run trains it, one member per device (`fraction_of_peak_group_*`).
 Synthetic latents: the cost does not depend on what the latents hold."""
 
 from __future__ import annotations
@@ -168,37 +170,43 @@ def run(report) -> None:
     report("epoch_s_sequential_R3", sequential, "s")
     report("epoch_s_vmapped_R3", vmapped, "s")
     report("vmapped_vs_sequential_R3", sequential / vmapped, "x")
-    _fraction_of_peak(report, programs.config, with_one, without_one)
-    _methods(report, epoch_of, with_one)
+    _fraction_of_peak(report, programs.config, {"with": with_one, "without": without_one})
+    _methods(report, epoch_of, with_one, {"without_rehearsal": without_one})
     _members_in_parallel(report, programs, epoch_of)
     _one_member_ceiling(report)
 
 
-def _methods(report, epoch_of, with_s: float) -> None:
+def _methods(report, epoch_of, with_s: float, measured: dict[str, float]) -> None:
     """Each baseline's epoch (one member, after the first exposure: its memory in use)
     against the paper's pseudo-rehearsal in the same run (`epoch_<method>_vs_with_rehearsal`;
-    below 1: cheaper)."""
+    below 1: cheaper); `measured` holds the seconds of methods timed already."""
     for method in METHODS:
         if method == "with_rehearsal":
             continue
-        _, seconds = time_call(epoch_of(1, method=method), repeats=3)
-        report(f"epoch_s_{method}", seconds, "s")
+        seconds = measured.get(method)
+        if seconds is None:
+            _, seconds = time_call(epoch_of(1, method=method), repeats=3)
+            report(f"epoch_s_{method}", seconds, "s")
         report(f"epoch_{method}_vs_with_rehearsal", seconds / with_s, "x")
 
 
-def _fraction_of_peak(report, config, with_s: float, without_s: float) -> None:
-    """The share of the cores' float32 FMA peak one member's epoch reaches (`bench/flops.py`
-    counts its matmul FLOPs from the shapes)."""
+def _fraction_of_peak(report, config, seconds: dict[str, float], *, members: int = 1) -> None:
+    """The share of the cores' float32 FMA peak that `members` members' epochs taking
+    `seconds` (keys "with", "without": with and without rehearsal) reach (`bench/flops.py`
+    counts the matmul FLOPs from the shapes); one member: `fraction_of_peak_<key>`, a group:
+    `fraction_of_peak_group_<key>`."""
     from bench.flops import clock_ghz, epoch_flops, fma_peak_flops
     from wmjax.infra.hardware import cpu_info
 
-    cpu = cpu_info()
-    peak = fma_peak_flops(cpu, clock_ghz())
-    report("peak_gflops_fp32_fma", peak / 1e9, "GFLOP/s")
-    for name, seconds, rehearsal in (("with", with_s, True), ("without", without_s, False)):
-        flops = epoch_flops(config, with_rehearsal=rehearsal)
-        report(f"epoch_gflop_{name}", flops / 1e9, "GFLOP")
-        report(f"fraction_of_peak_{name}", flops / seconds / peak, "x")
+    peak = fma_peak_flops(cpu_info(), clock_ghz())
+    prefix = "fraction_of_peak_" if members == 1 else "fraction_of_peak_group_"
+    if members == 1:
+        report("peak_gflops_fp32_fma", peak / 1e9, "GFLOP/s")
+    for name, s in seconds.items():
+        flops = members * epoch_flops(config, with_rehearsal=name == "with")
+        if members == 1:
+            report(f"epoch_gflop_{name}", flops / 1e9, "GFLOP")
+        report(f"{prefix}{name}", flops / s / peak, "x")
 
 
 def _members_in_parallel(report, programs, epoch_of) -> None:
@@ -231,9 +239,14 @@ def _members_in_parallel(report, programs, epoch_of) -> None:
     time_call(parallel([(True, True), (False, False)]), repeats=1)  # compile on device 1
     _, seq_r2 = time_call(sequential([True, True]), repeats=3)
     _, par_r2 = time_call(parallel([(True, True)]), repeats=3)
+    _, par_r2_without = time_call(parallel([(False, False)]), repeats=3)
     report("epoch_s_members_sequential_R2", seq_r2, "s")
     report("epoch_s_members_parallel_R2", par_r2, "s")
+    report("epoch_s_members_parallel_R2_without", par_r2_without, "s")
     report("members_parallel_vs_sequential_R2", seq_r2 / par_r2, "x")
+    # a group-epoch as the run trains it (`grouping` condition: one member per device)
+    seconds = {"with": par_r2, "without": par_r2_without}
+    _fraction_of_peak(report, programs.config, seconds, members=len(placement.devices))
     n = 10  # the paper's replications: 20 members
     _, seq_r10 = time_call(sequential([True, False] * n), repeats=1)
     by_condition = [(True, True)] * (n // 2) + [(False, False)] * (n // 2)

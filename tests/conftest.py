@@ -2,19 +2,30 @@
 compilation cache per session, so the CLI runs of the end-to-end tests (each a fresh process)
 reuse each other's compiles instead of repeating them (the cache starts empty every session).
 The tests (and their CLI subprocesses) see two XLA host devices, as the entry point gives this
-2-core machine, so the groups' members train sharded (`wmjax.continual.placement`)."""
+2-core machine, so the groups' members train sharded (`wmjax.continual.placement`).
+
+`make test` runs the suite in two pytest-xdist workers (`-n 2`, whole files to a worker): the
+session's cache and its session fixtures (the dataset, the reference smoke run) are made once,
+by whichever worker asks first, and shared with the other (`_made_once`)."""
 
 from __future__ import annotations
 
 import atexit
+import fcntl
 import os
 import shutil
 import tempfile
+from pathlib import Path
 
 import pytest
 
-_CACHE = tempfile.mkdtemp(prefix="wmjax-jax-cache-")
-atexit.register(shutil.rmtree, _CACHE, ignore_errors=True)
+_CACHE_OF_SESSION = "WMJAX_TEST_JAX_CACHE"
+if _CACHE_OF_SESSION in os.environ:  # an xdist worker: the controller made the session's cache
+    _CACHE = os.environ[_CACHE_OF_SESSION]
+else:
+    _CACHE = tempfile.mkdtemp(prefix="wmjax-jax-cache-")
+    os.environ[_CACHE_OF_SESSION] = _CACHE  # inherited by the xdist workers
+    atexit.register(shutil.rmtree, _CACHE, ignore_errors=True)
 os.environ["JAX_COMPILATION_CACHE_DIR"] = _CACHE  # inherited by the CLI subprocesses
 os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
 os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
@@ -33,13 +44,33 @@ from wmjax.data.latents import Latents  # noqa: E402
 TINY = dict(seed=0, min_len=20, max_len=40, rollouts_per_shard=2, n_envs=2, progress=False)
 
 
+def _made_once(tmp_path_factory, name: str, make) -> Path:
+    """`make(path)` for a fresh folder `name` of the session, once over every xdist worker:
+    the first to ask makes it under a lock, the others wait for it and get the same folder
+    (marked complete only when `make` returned, so a failed make is retried)."""
+    root = tmp_path_factory.getbasetemp()
+    if "PYTEST_XDIST_WORKER" in os.environ:  # the workers' basetemps share one parent
+        root = root.parent
+    path, done = root / name, root / f"{name}.done"
+    with open(root / f"{name}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not done.exists():
+            shutil.rmtree(path, ignore_errors=True)
+            path.mkdir()
+            make(path)
+            done.touch()
+    return path
+
+
 @pytest.fixture(scope="session")
 def tiny_dataset(tmp_path_factory):
     """Five rollouts of riverraid and tutankham (4 train, 1 test each), 20..40 steps."""
-    out = tmp_path_factory.mktemp("dataset")
-    for game in ("riverraid", "tutankham"):
-        collect(game, 5, out, **TINY)
-    return out
+
+    def make(out):
+        for game in ("riverraid", "tutankham"):
+            collect(game, 5, out, **TINY)
+
+    return _made_once(tmp_path_factory, "dataset", make)
 
 
 def _fake_latents(rng, offset, n_rollouts=5, length=24):
@@ -66,7 +97,9 @@ def fake_latents():
 def smoke_run(tmp_path_factory):
     """One uninterrupted CLI run of the smoke preset (`root/run`, dataset in `root/data`): the
     reference of every end-to-end test."""
-    root = tmp_path_factory.mktemp("smoke")
-    result = run_cli(root / "run", root / "data")
-    assert result.returncode == 0, result.stderr[-3000:]
-    return root
+
+    def make(root):
+        result = run_cli(root / "run", root / "data")
+        assert result.returncode == 0, result.stderr[-3000:]
+
+    return _made_once(tmp_path_factory, "smoke", make)

@@ -175,7 +175,9 @@ def progress_of(out: Path, data: Path, since: float) -> dict[str, int]:
 def test_chaos_sigkill_in_every_stage_then_resume(smoke_run, tmp_path):
     """SIGKILL the smoke run (fresh dataset) WMJAX_CHAOS_KILLS times (default 6: once in each
     stage, in order; more spread over the stages in order), each at a random moment after the
-    stage made progress, resuming each time: the final metrics equal an uninterrupted run's."""
+    stage made progress, resuming each time: the final metrics equal an uninterrupted run's
+    bit for bit (this is also the suite's check that a run SIGKILLed in the loop resumes
+    bit-identically)."""
     kills = int(os.environ.get("WMJAX_CHAOS_KILLS", "6"))
     rng = random.Random(kills)
     out, data = tmp_path / "run", tmp_path / "data"
@@ -206,6 +208,8 @@ def test_chaos_sigkill_in_every_stage_then_resume(smoke_run, tmp_path):
         process.send_signal(signal.SIGKILL)
         process.wait()
         killed_in.append(stage)
+        if stage in ("M", "C"):  # killed in the loop: nothing of the finished run yet
+            assert not (out / "metrics.json").exists()
     assert process.wait(timeout=600) == 0
     print(f"chaos: {len(killed_in)} kills, in {killed_in}")
     assert len(killed_in) == kills, killed_in  # every kill landed before the run could finish

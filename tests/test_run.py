@@ -4,13 +4,11 @@ import dataclasses
 import json
 import os
 import shutil
-import signal
 import subprocess
 import sys
-import time
 
 import pytest
-from cli_helpers import before_the_loop, run_cli
+from cli_helpers import run_cli
 
 from wmjax.config import ConfigError, FiguresConfig
 from wmjax.config.presets import preset
@@ -82,26 +80,6 @@ def test_outputs(smoke_run):
         "percent_loss.png" in report
         and json.loads((out / "config.json").read_text())["preset"] == "smoke"
     )
-
-
-def test_resume_after_kill_is_bit_identical(smoke_run, tmp_path):
-    reference = json.loads((smoke_run / "run" / "metrics.json").read_text())
-    out = before_the_loop(smoke_run, tmp_path / "run")
-    process = run_cli(out, smoke_run / "data", popen=True)
-    deadline = time.time() + 300
-    while time.time() < deadline and process.poll() is None:
-        log = out / "log.jsonl"
-        if log.exists() and len(log.read_text().splitlines()) >= 6:
-            break
-        time.sleep(0.05)
-    process.send_signal(signal.SIGKILL)
-    process.wait()
-    assert not (out / "metrics.json").exists()
-    result = run_cli(out, smoke_run / "data")
-    assert result.returncode == 0, result.stderr[-3000:]
-    resumed = json.loads((out / "metrics.json").read_text())
-    assert resumed["replications"] == reference["replications"]
-    assert resumed["summary"] == reference["summary"]
 
 
 def test_refuses_to_resume_under_a_changed_config(smoke_run):
