@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from wmjax.config import METHODS, ConfigError, ExperimentConfig
+from wmjax.config import METHODS, PAPER_METHODS, ConfigError, ExperimentConfig
 from wmjax.config.presets import preset
 from wmjax.continual.core import build_loop_programs
 from wmjax.continual.methods import (
@@ -247,7 +247,12 @@ def test_config_refuses_unknown_methods_and_what_is_not_built():
         with pytest.raises(ConfigError, match=match):
             dataclasses.replace(base, methods=methods)
     with pytest.raises(ConfigError, match="a2c.enabled"):
-        dataclasses.replace(base, methods=METHODS)  # C's side of the baselines is not built
+        dataclasses.replace(base, methods=METHODS)  # C's side of most baselines is not built
+    for method in ("real_replay", "ewc", "l2_snapshot", "ewc@1000"):
+        with pytest.raises(ConfigError, match="among with_rehearsal, without_rehearsal, noise"):
+            dataclasses.replace(base, methods=(*PAPER_METHODS, method))
+    with_c = dataclasses.replace(base, methods=(*PAPER_METHODS, "noise_rehearsal"))
+    assert with_c.a2c.enabled  # the noise control's C distils from its untrained C*
     m_only = dataclasses.replace(base.a2c, enabled=False)
     with pytest.raises(ConfigError, match="grouping"):
         dataclasses.replace(base, methods=METHODS, a2c=m_only, grouping="replication")

@@ -233,3 +233,64 @@ def test_each_group_kept_what_its_method_says(methods_run):
     start, paper = final["with_rehearsal"]
     pairs = zip(jax.tree.leaves(start.snapshot), jax.tree.leaves(paper.snapshot), strict=True)
     assert any(np.any(np.asarray(a) != np.asarray(b)) for a, b in pairs)
+
+
+def test_the_noise_control_with_c_distils_from_the_untrained_c_star(smoke_run, tmp_path):
+    """The noise control beside the paper's two with C on (`smoke`): its C distils from C* on
+    the noise pools after the first exposure, its C* stays the untrained C, its rewards are
+    summarised against fine-tuning, and the paper's two conditions keep the reference run's
+    numbers (M's and C's) bit for bit."""
+    import jax
+
+    from wmjax.config import ExperimentConfig
+    from wmjax.continual import build_loop_programs
+    from wmjax.continual.schedule import member_groups
+    from wmjax.continual.state import initial_state
+    from wmjax.infra.checkpoint import restore_latest_verified
+
+    out = before_the_loop(smoke_run, tmp_path / "run")
+    (out / "config.json").unlink()
+    methods = ("with_rehearsal", "without_rehearsal", "noise_rehearsal")
+    result = run_cli(out, smoke_run / "data", "--methods", *methods)
+    assert result.returncode == 0, result.stderr[-3000:]
+    distilled = [line for line in result.stdout.splitlines() if "(distilled from C*)" in line]
+    config = ExperimentConfig.from_dict(json.loads((out / "config.json").read_text()))
+    noise_lines = [line for line in distilled if ".noise_rehearsal exposure" in line]
+    with_lines = [line for line in distilled if ".with_rehearsal exposure" in line]
+    assert noise_lines and len(noise_lines) == len(with_lines)
+    assert not any(".noise_rehearsal exposure 1/" in line for line in noise_lines)
+
+    metrics = json.loads((out / "metrics.json").read_text())
+    reference = json.loads((smoke_run / "run" / "metrics.json").read_text())
+    for rep, ref in zip(metrics["replications"], reference["replications"], strict=True):
+        for condition in ("with_rehearsal", "without_rehearsal"):
+            assert rep["test_loss"][condition] == ref["test_loss"][condition]
+            assert rep["reward"][condition] == ref["reward"][condition]
+        assert "noise_rehearsal" in rep["reward"]
+    rewards = metrics["summary"]["percent_reward_methods"]
+    assert list(rewards) == ["noise_rehearsal"] and set(rewards["noise_rehearsal"]) == set(
+        config.tasks
+    )
+    assert "C's reward against fine-tuning" in (out / "report.md").read_text()
+
+    programs = build_loop_programs(config)
+    layout = json.loads((out / "layout.json").read_text())
+    groups = member_groups(config, layout["devices"] * layout["per_device"])
+    for index, members in enumerate(groups):
+        if members[0].condition != "noise_rehearsal":
+            continue
+        template = initial_state(programs, members)
+        _, final, _ = restore_latest_verified(out / "checkpoints" / f"group{index}", template)
+        pairs = zip(
+            jax.tree.leaves(template.controller_snapshot),
+            jax.tree.leaves(final.controller_snapshot),
+            strict=True,
+        )
+        for a, b in pairs:
+            np.testing.assert_array_equal(a, b)  # C* never left the untrained initial C
+        moved = zip(
+            jax.tree.leaves(template.controller.params),
+            jax.tree.leaves(final.controller.params),
+            strict=True,
+        )
+        assert any(np.any(np.asarray(a) != np.asarray(b)) for a, b in moved)  # C trained

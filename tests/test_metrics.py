@@ -10,6 +10,7 @@ from wmjax.analysis.metrics import (
     integrated_summary,
     mean_ci95,
     median_reward_windows,
+    method_reward_summary,
     paired_difference,
     percent_reward_summary,
     percent_shares,
@@ -105,6 +106,29 @@ def test_percent_reward_summary_by_hand():
     # shares with: 6/8 and 2/4; the all-zero replication has no share (NaN) and is left out
     assert summary["with_rehearsal"]["mean"] == pytest.approx((0.75 + 0.5) / 2)
     assert summary["paired_diff"]["mean"] == pytest.approx(((0.75 - 0.25) + 0.0) / 2)
+
+
+def test_method_reward_summary_by_hand():
+    """C's reward of a baseline against fine-tuning: the method's share and the paired
+    difference of the shares; the paper's two conditions get no entry of their own."""
+
+    def rep(noise_scores, without_scores):
+        return {
+            "reward": {
+                "noise_rehearsal": [{"task": "a", "median_raw_score": noise_scores}],
+                "with_rehearsal": [{"task": "a", "median_raw_score": [5.0, 5.0]}],
+                "without_rehearsal": [{"task": "a", "median_raw_score": without_scores}],
+            }
+        }
+
+    reps = [rep([1.0, 1.0], [3.0, 3.0]), rep([2.0, 2.0], [2.0, 2.0]), rep([0.0], [0.0])]
+    summary = method_reward_summary(reps, ["a"])
+    assert list(summary) == ["noise_rehearsal"]
+    a = summary["noise_rehearsal"]["a"]
+    # shares of the noise control: 2/8 and 4/8; the all-zero replication has none
+    assert a["share"]["mean"] == pytest.approx((0.25 + 0.5) / 2)
+    assert a["share"]["sem"] == pytest.approx(np.std([0.25, 0.5], ddof=1) / np.sqrt(2))
+    assert a["paired_diff"]["mean"] == pytest.approx(((0.25 - 0.75) + 0.0) / 2)
 
 
 def test_median_reward_windows_on_a_hand_made_log() -> None:

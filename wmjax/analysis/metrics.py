@@ -261,15 +261,37 @@ def percent_reward_summary(
     """Per task, the summary of percent integrated median reward (same shape as
     `percent_summary`); a share is NaN where both conditions' areas are 0 (no reward at all)
     or one is negative."""
+    return {
+        task: summarize_shares(_reward_shares(replications, task, WITH, field)) for task in tasks
+    }
+
+
+def _reward_shares(
+    replications: Sequence[dict], task: str, method: str, field: str
+) -> list[tuple[float, float]]:
+    """Per replication, the (method, fine-tuning) shares of `task`'s integrated reward."""
+    return [
+        percent_shares(
+            reward_curve(rep["reward"][method], task, field),
+            reward_curve(rep["reward"][WITHOUT], task, field),
+            allow_zero=True,
+        )
+        for rep in replications
+    ]
+
+
+def method_reward_summary(
+    replications: Sequence[dict], tasks: Sequence[str], *, field: str = "median_raw_score"
+) -> dict:
+    """C's side of the baselines (`a2c.enabled`): per method beyond the paper's two whose
+    rewards the run recorded, and per task, its percent integrated median reward against
+    fine-tuning, {"share": {mean, sem}, "paired_diff": {mean, ci95}} (its share minus
+    fine-tuning's, paired over the replications; shares as in `percent_reward_summary`)."""
+    methods = [m for m in replications[0]["reward"] if m not in CONDITIONS]
     summary = {}
-    for task in tasks:
-        shares = [
-            percent_shares(
-                reward_curve(rep["reward"][WITH], task, field),
-                reward_curve(rep["reward"][WITHOUT], task, field),
-                allow_zero=True,
-            )
-            for rep in replications
-        ]
-        summary[task] = summarize_shares(shares)
+    for method in methods:
+        summary[method] = {}
+        for task in tasks:
+            both = summarize_shares(_reward_shares(replications, task, method, field))
+            summary[method][task] = {"share": both[WITH], "paired_diff": both["paired_diff"]}
     return summary

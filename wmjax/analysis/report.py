@@ -15,6 +15,7 @@ from pathlib import Path
 from wmjax.analysis.metrics import (
     WINDOWS,
     integrated_summary,
+    method_reward_summary,
     percent_reward_summary,
     percent_summary,
     reward_areas,
@@ -61,6 +62,10 @@ def build_metrics(
         metrics["summary"]["percent_reward_clipped"] = percent_reward_summary(
             replications, tasks, field="median_clipped_return"
         )
+        if set(replications[0]["reward"]) - set(CONDITIONS):  # C's side of a baseline
+            metrics["summary"]["percent_reward_methods"] = method_reward_summary(
+                replications, tasks
+            )
     if extra:
         metrics.update(extra)
     return metrics
@@ -284,7 +289,32 @@ def _methods_section(out_dir: str | os.PathLike, metrics: dict) -> list[str]:
         memory=metrics.get("memory", {}).get("stored_bytes"),
         seconds_per_epoch=seconds_per_epoch(out_dir) or None,
     )
-    return [section, ""]
+    rewards = metrics["summary"].get("percent_reward_methods")
+    return [section, "", *(_method_reward_table(rewards, metrics["tasks"]) if rewards else [])]
+
+
+def _method_reward_table(rewards: dict, tasks: Sequence[str]) -> list[str]:
+    """C's percent integrated median reward of each baseline against fine-tuning."""
+    lines = [
+        "### C's reward against fine-tuning",
+        "",
+        "Percent integrated median reward of C, the method's share against fine-tuning's "
+        "(mean ± SEM), and the paired difference (method − fine-tuning, pp) with its 95% CI.",
+        "",
+        "| method | " + " | ".join(tasks) + " |",
+        "|---|" + "---|" * len(tasks),
+    ]
+    for method, per_task in rewards.items():
+        cells = []
+        for task in tasks:
+            share, diff = per_task[task]["share"], per_task[task]["paired_diff"]
+            lo, hi = (as_number(v) for v in diff["ci95"])
+            cells.append(
+                f"{_fmt(share['mean'])} ± {_fmt(share['sem'])}; "
+                f"{_fmt(diff['mean'])} [{_fmt(lo)}, {_fmt(hi)}]"
+            )
+        lines.append(f"| {method.replace('_', ' ')} | " + " | ".join(cells) + " |")
+    return [*lines, ""]
 
 
 def _sweep_section(sweep: dict | None) -> list[str]:

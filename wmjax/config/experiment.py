@@ -17,7 +17,13 @@ from wmjax.config.checks import (
     _check_run_dir_template,
     check_games,
 )
-from wmjax.config.methods import PAPER_METHODS, BaselinesConfig, check_methods
+from wmjax.config.methods import (
+    C_METHODS,
+    PAPER_METHODS,
+    BaselinesConfig,
+    check_methods,
+    method_base,
+)
 from wmjax.config.sections import (
     A2CConfig,
     AnalysisConfig,
@@ -107,9 +113,9 @@ class ExperimentConfig:
         _check(self.replications >= 1, "replications", "an integer >= 1", self.replications)
         check_methods(self.methods)
         _check(
-            not self.a2c.enabled or set(self.methods) == set(PAPER_METHODS),
+            not self.a2c.enabled or {method_base(m) for m in self.methods} <= set(C_METHODS),
             "methods",
-            f"only {' and '.join(PAPER_METHODS)} while a2c.enabled is on (C's side of the "
+            f"among {', '.join(C_METHODS)} while a2c.enabled is on (C's side of the other "
             "baselines is not built: --a2c.no-enabled compares them on M)",
             self.methods,
         )

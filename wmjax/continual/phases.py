@@ -6,8 +6,9 @@ C's phase, per member whose exposure ends with the epoch: train C on the exposur
 real envs (`wmjax.controller.train_controller`), acting on V's z and the just-trained M's h;
 with rehearsal (after the first exposure) C also distills from C* on the exposure's
 pseudo-samples, which M*/C* generated (the very rollouts M rehearsed on: the same key
-regenerates them, so the pool is never stored twice). Env seeds and action draws come from
-(seed, replication, exposure) alone, so the two conditions stay paired.
+regenerates them, so the pool is never stored twice); so does the noise control, from its
+untrained M*/C*. Env seeds and action draws come from (seed, replication, exposure) alone, so
+the methods stay paired.
 """
 
 from __future__ import annotations
@@ -56,7 +57,7 @@ def train_controllers(
             continue
         pos = plan.position
         pseudo = None
-        if plan.rehearses:  # M*/C*'s rollouts of this exposure
+        if plan.rehearses and member.spec.rows == "pool":  # M*/C*'s rollouts of this exposure
             pseudo = pseudo_samples(
                 programs,
                 member_slice(state.snapshot, i),
