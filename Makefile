@@ -60,9 +60,10 @@ methods-sweep: $(STAMP)
 smoke: $(STAMP)
 	$(BIN)/python -m wmjax.run --preset smoke $(ARGS)
 
-# Two pytest-xdist workers, whole files to each (tests/conftest.py shares the session's runs).
+# Two pytest-xdist workers, whole files to each, the long files first (tests/conftest.py: LONG_FILES,
+# and the session's shared runs).
 test: $(STAMP)
-	$(BIN)/python -m pytest -n 2 --dist loadfile
+	$(BIN)/python -m pytest -n 2 --dist loadfile --no-loadscope-reorder
 
 bench: $(BENCH_STAMP)
 	$(BIN)/python -m bench $(if $(SECTION),--section $(SECTION))

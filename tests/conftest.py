@@ -103,3 +103,27 @@ def smoke_run(tmp_path_factory):
         assert result.returncode == 0, result.stderr[-3000:]
 
     return _made_once(tmp_path_factory, "smoke", make)
+
+
+LONG_FILES = (
+    "test_reliability.py",  # builds the reference smoke run, then kills and resumes runs
+    "test_continual_shell.py",  # needs no smoke run: the other worker's first file
+    "test_methods_run.py",
+    "test_damage.py",
+    "test_distributed.py",
+    "test_tracking.py",
+    "test_run.py",
+    "test_supp.py",
+    "test_analysis.py",
+)
+"""The files of the end-to-end runs, longest first (`--durations` of `make test` on the AMD CPU).
+With two workers and whole files to a worker, a long file started last leaves one worker
+running it alone; xdist's own order (files by their number of tests, `loadscope-reorder`)
+started these few-test files last, so `make test` passes `--no-loadscope-reorder` and this
+hook puts them first. The first two alternate: one builds the smoke run every end-to-end file
+waits for, the other starts on a long file that does not need it."""
+
+
+def pytest_collection_modifyitems(items):
+    rank = {name: i for i, name in enumerate(LONG_FILES)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(LONG_FILES)))  # stable otherwise
