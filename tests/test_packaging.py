@@ -67,3 +67,14 @@ def test_this_environment_has_the_locked_versions():
         except metadata.PackageNotFoundError:
             pytest.fail(f"{name} is declared but not installed: run make install")
         assert installed == lock[name], f"{name}: installed {installed}, locked {lock[name]}"
+
+
+def test_the_long_files_run_first_in_make_test():
+    """`make test` keeps the suite's order (conftest's LONG_FILES first): every file named
+    there exists, once, and xdist is told not to re-sort the files by their number of tests."""
+    from conftest import LONG_FILES
+
+    assert len(set(LONG_FILES)) == len(LONG_FILES)
+    assert [name for name in LONG_FILES if not (ROOT / "tests" / name).is_file()] == []
+    test_recipe = re.search(r"^test:.*\n\t(.*)$", (ROOT / "Makefile").read_text(), re.M)
+    assert test_recipe and "--dist loadfile --no-loadscope-reorder" in test_recipe.group(1)
