@@ -116,7 +116,8 @@ LONG_FILES = (
     "test_supp.py",
     "test_analysis.py",
 )
-"""The files of the end-to-end runs, longest first (`--durations` of `make test` on the AMD CPU).
+"""The files of the end-to-end runs, roughly longest first (from one `make test`'s `--durations`
+on the AMD CPU; a later run measured test_supp.py's fixture at 170 s, the longest setup).
 With two workers and whole files to a worker, a long file started last leaves one worker
 running it alone; xdist's own order (files by their number of tests, `loadscope-reorder`)
 started these few-test files last, so `make test` passes `--no-loadscope-reorder` and this
