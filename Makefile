@@ -14,11 +14,12 @@ LOCK   := constraints.txt
 
 .PHONY: install lock experiment supp1 supp2 methods methods-sweep smoke test bench lint format clean
 
-# Every package at the exact version of the lock (constraints.txt: the versions tested).
+# Every package at the exact version of the lock (constraints.txt: the versions tested), installed
+# by uv (itself pinned by the lock): 10 s against pip's 46 s from a clean clone (docs/timings.md).
 $(STAMP): pyproject.toml $(LOCK)
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
-	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -c $(LOCK) -e '.[dev,analysis]'
+	$(BIN)/python -m pip install --quiet -c $(LOCK) uv
+	$(BIN)/python -m uv pip install --quiet --python $(BIN)/python -c $(LOCK) -e '.[dev,analysis]'
 	@touch $(STAMP)
 
 # The PyTorch reference of the benchmarks (CPU wheel; not needed to run or test wmjax).
