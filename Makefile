@@ -15,11 +15,14 @@ LOCK   := constraints.txt
 .PHONY: install lock experiment supp1 supp2 methods methods-sweep smoke test bench lint format clean
 
 # Every package at the exact version of the lock (constraints.txt: the versions tested), installed
-# by uv (itself pinned by the lock): 10 s against pip's 46 s from a clean clone (docs/timings.md).
+# by uv (itself pinned by the lock): 20 s against pip's 46 s from a clean clone (docs/timings.md).
+# --compile-bytecode as pip does: where PYTHONDONTWRITEBYTECODE is set, nothing compiles later,
+# and every process (the tests start hundreds) would compile jax's sources again, 2 s each.
 $(STAMP): pyproject.toml $(LOCK)
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet -c $(LOCK) uv
-	$(BIN)/python -m uv pip install --quiet --python $(BIN)/python -c $(LOCK) -e '.[dev,analysis]'
+	$(BIN)/python -m uv pip install --quiet --compile-bytecode --python $(BIN)/python \
+		-c $(LOCK) -e '.[dev,analysis]'
 	@touch $(STAMP)
 
 # The PyTorch reference of the benchmarks (CPU wheel; not needed to run or test wmjax).
