@@ -1,5 +1,5 @@
-"""C's compiled programs (wmjax.controller.programs): the distillation step, acting shapes
-and carry resets."""
+"""C's compiled programs (wmjax.controller.programs): the distillation step, the penalised A2C
+step of the EWC and L2 baselines, acting shapes and carry resets."""
 
 from __future__ import annotations
 
@@ -19,16 +19,22 @@ from controller_helpers import (
     L,
     controller_params,
     distill_pool,
+    features,
     tiny_world,
 )
 
 from wmjax.controller import (
+    A2CBatch,
+    A2CRollout,
     ActorCarry,
+    ControllerPenalty,
     ControllerState,
+    make_a2c_step,
     make_distill_step,
 )
-from wmjax.models.losses import controller_distillation_loss
+from wmjax.models.losses import a2c_loss, controller_distillation_loss, nstep_returns
 from wmjax.models.mdn_rnn import zero_carry
+from wmjax.models.penalty import empty_fisher
 from wmjax.models.vae import VAE
 
 # ---- distillation -------------------------------------------------------------------------------
@@ -48,6 +54,68 @@ def test_distillation_toward_a_fixed_teacher_reduces_the_loss() -> None:
     chex.assert_shape(metrics["loss"], (10,))
     assert float(after) < 0.5 * float(before), (float(before), float(after))
     assert distill._cache_size() == 1
+
+
+# ---- the penalty toward C* (EWC, L2 with C) ---------------------------------------------------
+
+
+def _rollout(seed: int, t: int = 5) -> A2CRollout:
+    rng = np.random.default_rng(seed)
+    z, h = features(seed, (t, N_ENVS))
+    return A2CRollout(
+        z,
+        h,
+        rng.integers(0, A, (t, N_ENVS)).astype(np.int32),
+        rng.choice([-1.0, 0.0, 1.0], (t, N_ENVS)).astype(np.float32),
+        (rng.uniform(size=(t, N_ENVS)) < 0.2).astype(np.float32),
+        np.ones((t, N_ENVS), np.float32),
+        rng.normal(size=N_ENVS).astype(np.float32),
+    )
+
+
+def test_penalized_a2c_step_is_the_plain_step_at_zero_strength_pulls_toward_c_star_and_sums_the_fisher():
+    """λ = 0 gives the plain step's parameters bit for bit; a large λ keeps C at C*; EWC's
+    exposure sum grows by the square of the loss's own gradient (numpy), not the penalty's."""
+    optimizer = optax.chain(optax.clip_by_global_norm(5.0), optax.rmsprop(1e-3, 0.99, 1e-5))
+    kw = dict(gamma=0.99, value_weight=0.5, entropy_weight=0.01)
+    plain = make_a2c_step(CONTROLLER, optimizer, **kw)
+    penalized = make_a2c_step(CONTROLLER, optimizer, **kw, penalized=True)
+    params, anchor = controller_params(0), controller_params(1)
+    state = ControllerState(params, optimizer.init(params), (), jnp.zeros((), jnp.int32))
+    rollout = _rollout(0)
+
+    expected, _ = plain(state, rollout)
+    zero, _ = penalized(state, rollout, ControllerPenalty(anchor, jnp.float32(0.0)))
+    chex.assert_trees_all_equal(expected.params, zero.params)
+
+    pulled = state
+    for seed in range(20):  # L2 (no Fisher) at a large λ: C moves toward C*
+        pulled, _ = penalized(pulled, _rollout(seed), ControllerPenalty(anchor, jnp.float32(1e3)))
+    free = state
+    for seed in range(20):
+        free, _ = plain(free, _rollout(seed))
+
+    def distance(p):
+        leaves = jax.tree.leaves(jax.tree.map(lambda a, b: jnp.sum((a - b) ** 2), p, anchor))
+        return float(sum(leaves))
+
+    assert distance(pulled.params) < 0.9 * distance(state.params) < distance(free.params)
+
+    fisher = empty_fisher(params)
+    fisher = fisher._replace(total=jax.tree.map(lambda x: jnp.full_like(x, 2.0), params))
+    ewc_state = state._replace(fisher=fisher)
+    after, _ = penalized(ewc_state, rollout, ControllerPenalty(anchor, jnp.float32(0.5)))
+    returns = nstep_returns(rollout.rewards, rollout.dones, rollout.bootstrap_value, 0.99)
+    batch = A2CBatch(rollout.z, rollout.h, rollout.actions, returns, rollout.mask)
+    loss_fn = functools.partial(a2c_loss, model=CONTROLLER, value_weight=0.5, entropy_weight=0.01)
+    grads = jax.grad(lambda p: loss_fn(p, batch)[0])(params)
+    for summed, g in zip(
+        jax.tree.leaves(after.fisher.exposure_sum), jax.tree.leaves(grads), strict=True
+    ):
+        np.testing.assert_allclose(summed, np.square(np.asarray(g)), rtol=1e-4, atol=1e-9)
+    assert float(after.fisher.steps) == 1.0
+    chex.assert_trees_all_equal(after.fisher.total, fisher.total)  # consolidated at boundaries
+    assert plain._cache_size() == 1
 
 
 # ---- acting ------------------------------------------------------------------------------------

@@ -14,26 +14,29 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from wmjax.config import METHODS, PAPER_METHODS, ConfigError, ExperimentConfig
+from wmjax.config import METHODS, ConfigError, ExperimentConfig
 from wmjax.config.presets import preset
 from wmjax.continual.core import build_loop_programs
 from wmjax.continual.methods import (
     SPECS,
     Variant,
-    empty_fisher,
     empty_reservoir,
     epoch_variant,
-    fisher_accumulate,
-    fisher_consolidate,
-    penalty_grad,
-    penalty_value,
     replay_rows,
     reservoir_add,
 )
 from wmjax.continual.plan import plan_member
 from wmjax.continual.schedule import Exposure, Member
 from wmjax.continual.state import memory_sizes
+from wmjax.models.penalty import (
+    empty_fisher,
+    fisher_accumulate,
+    fisher_consolidate,
+    penalty_grad,
+    penalty_value,
+)
 from wmjax.world_model.batches import MDNBatch
+from wmjax.world_model.train_mdn import init_mdn_state
 
 
 def _segments(ids: np.ndarray, t: int = 3) -> MDNBatch:
@@ -156,6 +159,11 @@ def test_memory_matching_arithmetic():
     m_sizes = memory_sizes(build_loop_programs(m_only))
     assert m_sizes["snapshot_bytes"] == m_bytes
     assert m_sizes["stored_bytes"] == {"with_rehearsal": m_bytes, "without_rehearsal": 0}
+    for c_on, snapshot in ((False, m_bytes), (True, m_bytes + c_bytes)):  # M's (and C's) θ*, F
+        every = dataclasses.replace(config if c_on else m_only, methods=METHODS)
+        stored = memory_sizes(build_loop_programs(every))["stored_bytes"]
+        assert stored["ewc"] == 2 * snapshot and stored["l2_snapshot"] == snapshot
+        assert stored["noise_rehearsal"] == stored["with_rehearsal"] == snapshot
 
 
 def _tree(rng, scale=1.0):
@@ -237,7 +245,7 @@ def test_variants_and_plans_of_each_method():
     assert not first.remembers
 
 
-def test_config_refuses_unknown_methods_and_what_is_not_built():
+def test_config_refuses_unknown_methods_and_takes_every_method_with_c():
     base = preset("smoke")
     for methods, match in [
         (("with_rehearsal", "without_rehearsal", "magic"), "names among"),
@@ -246,13 +254,8 @@ def test_config_refuses_unknown_methods_and_what_is_not_built():
     ]:
         with pytest.raises(ConfigError, match=match):
             dataclasses.replace(base, methods=methods)
-    with pytest.raises(ConfigError, match="a2c.enabled"):
-        dataclasses.replace(base, methods=METHODS)  # C's side of most baselines is not built
-    for method in ("real_replay", "ewc", "l2_snapshot", "ewc@1000"):
-        with pytest.raises(ConfigError, match="among with_rehearsal, without_rehearsal, noise"):
-            dataclasses.replace(base, methods=(*PAPER_METHODS, method))
-    with_c = dataclasses.replace(base, methods=(*PAPER_METHODS, "noise_rehearsal"))
-    assert with_c.a2c.enabled  # the noise control's C distils from its untrained C*
+    with_c = dataclasses.replace(base, methods=METHODS)  # C takes part in every method
+    assert with_c.a2c.enabled
     m_only = dataclasses.replace(base.a2c, enabled=False)
     with pytest.raises(ConfigError, match="grouping"):
         dataclasses.replace(base, methods=METHODS, a2c=m_only, grouping="replication")
@@ -383,3 +386,46 @@ def test_ewc_epoch_accumulates_the_squared_gradients_of_its_own_steps():
     for g, e in zip(got, expected, strict=True):
         np.testing.assert_allclose(np.asarray(g), e, rtol=2e-4, atol=1e-12)
     assert float(memory.fisher.steps) == steps
+
+
+def test_replay_teachers_targets_are_m_star_h_and_c_star_logits_on_stored_segments():
+    """Real replay's C distils on reservoir segments: only filled slots count (the rest masked
+    out), h is M*'s LSTM stepped over the stored μ from h = 0, the logits are C*'s on [z, h]."""
+    config = preset("smoke")
+    programs = build_loop_programs(config)
+    t, latent = config.mdn.seq_len, config.vae.latent_dim
+    rng = np.random.default_rng(0)
+    segments = MDNBatch(
+        mu=rng.normal(size=(3, t, latent)).astype(np.float16),
+        logvar=np.zeros((3, t, latent), np.float16),
+        actions=rng.integers(0, 6, (3, t)).astype(np.uint8),
+        rewards=rng.normal(size=(3, t)).astype(np.float32),
+        dones=np.zeros((3, t), np.float32),
+        mask=np.ones((3, t), np.float32),
+    )
+    template = jax.tree.map(lambda x: x[0], segments)
+    reservoir = reservoir_add(empty_reservoir(template, 5), segments, jax.random.PRNGKey(1))
+    m_params = init_mdn_state(programs.model, programs.optimizer, jax.random.PRNGKey(2), t).params
+    c_params = programs.controller.init(jax.random.key(3)).params
+    out = programs.replay_teacher(m_params, c_params, reservoir, jax.random.PRNGKey(4))
+
+    n_rows = min(5, config.rehearsal.n_rollouts)
+    assert out.z.shape == (n_rows, t, latent) and out.h.shape == (n_rows, t, config.mdn.hidden_size)
+    valid = np.asarray(out.mask).max(axis=1) > 0
+    assert valid.sum() == 3  # the three stored segments, each once; the empty slots masked out
+    stored = {segments.mu[i].astype(np.float32).tobytes(): i for i in range(3)}
+    drawn = sorted(stored[np.asarray(z).tobytes()] for z in np.asarray(out.z)[valid])
+    assert drawn == [0, 1, 2]
+
+    model, c_model = programs.model, programs.controller.controller_model
+    for z, h, logits in zip(out.z, out.h, out.policy_logits, strict=True):
+        carry = (jnp.zeros((config.mdn.hidden_size,)), jnp.zeros((config.mdn.hidden_size,)))
+        hs = []
+        for step in range(t):
+            carry = model.apply(m_params, carry, z[step], method=model.lstm_step)
+            hs.append(carry[1])
+        np.testing.assert_allclose(h, np.stack(hs), rtol=1e-4, atol=1e-5)
+        np.testing.assert_allclose(
+            logits, c_model.apply(c_params, z, jnp.stack(hs)).logits, rtol=1e-4, atol=1e-5
+        )
+    assert programs.trace_counts["replay_teacher"] == 1

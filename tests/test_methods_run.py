@@ -21,21 +21,24 @@ TASK_METRICS = (*field_metrics.TASK_METRICS, "gap_closed")
 
 @pytest.fixture(scope="module")
 def methods_run(smoke_run, tmp_path_factory):
+    """The methods experiment on the reference run's data and V, with C on (`--a2c.enabled`;
+    the experiment's own default is M only, `test_the_methods_experiment_is_m_only`), so that
+    one run shows both sides of every method and compares, key by key, with the reference run
+    of the paper's two conditions (C on). Its stdout is kept as `stdout.txt`."""
     out = before_the_loop(smoke_run, tmp_path_factory.mktemp("methods") / "run")
     (out / "config.json").unlink()  # another experiment in the same folder: a new config
-    result = run_cli(out, smoke_run / "data", "--experiment", "methods")
+    result = run_cli(out, smoke_run / "data", "--experiment", "methods", "--a2c.enabled")
     assert result.returncode == 0, result.stderr[-3000:]
+    (out / "stdout.txt").write_text(result.stdout)
     return out
 
 
-@pytest.fixture(scope="module")
-def main_m_only(smoke_run, tmp_path_factory):
-    """The main experiment, M only, on the same data and V: the paper's two conditions alone."""
-    out = before_the_loop(smoke_run, tmp_path_factory.mktemp("main_m_only") / "run")
-    (out / "config.json").unlink()
-    result = run_cli(out, smoke_run / "data", "--a2c.no-enabled")
-    assert result.returncode == 0, result.stderr[-3000:]
-    return out
+def test_the_methods_experiment_is_m_only():
+    from wmjax.pipeline.experiments import load_experiment
+
+    for name in ("smoke", "cpu", "paper"):
+        config = load_experiment("methods").config(name)
+        assert config.methods == METHODS and not config.a2c.enabled
 
 
 def _differences(old, new, path=""):
@@ -56,11 +59,11 @@ def _differences(old, new, path=""):
     return [] if old == new else [f"{path}: {old!r} != {new!r}"]
 
 
-def test_the_paper_conditions_numbers_do_not_change_beside_the_baselines(main_m_only, methods_run):
-    """Every value of the M-only main run's metrics.json is the same, key by key, in the run
-    that adds the four baselines (members train independently; only the list of methods and
-    the memory of the new ones are new)."""
-    main = json.loads((main_m_only / "metrics.json").read_text())
+def test_the_paper_conditions_numbers_do_not_change_beside_the_baselines(smoke_run, methods_run):
+    """Every value of the reference (main, smoke) run's metrics.json, M's and C's, is the same,
+    key by key, in the run that adds the four baselines (members train independently; only the
+    list of methods and the memory of the new ones are new)."""
+    main = json.loads((smoke_run / "run" / "metrics.json").read_text())
     methods = json.loads((methods_run / "metrics.json").read_text())
     main.pop("methods")
     assert _differences(main, methods) == []
@@ -235,11 +238,12 @@ def test_each_group_kept_what_its_method_says(methods_run):
     assert any(np.any(np.asarray(a) != np.asarray(b)) for a, b in pairs)
 
 
-def test_the_noise_control_with_c_distils_from_the_untrained_c_star(smoke_run, tmp_path):
-    """The noise control beside the paper's two with C on (`smoke`): its C distils from C* on
-    the noise pools after the first exposure, its C* stays the untrained C, its rewards are
-    summarised against fine-tuning, and the paper's two conditions keep the reference run's
-    numbers (M's and C's) bit for bit."""
+def test_every_method_with_c_keeps_c_star_its_own_way(methods_run):
+    """Every baseline beside the paper's two with C on (`smoke`): the noise control's and real
+    replay's C distil from C* after the first exposure (the noise pools; the reservoir's
+    segments), EWC's and L2's C take a penalty toward C* instead, and EWC's C accumulates a
+    Fisher; the noise control's C* stays the untrained C, the others' follow C; every method's
+    rewards are summarised against fine-tuning."""
     import jax
 
     from wmjax.config import ExperimentConfig
@@ -248,36 +252,37 @@ def test_the_noise_control_with_c_distils_from_the_untrained_c_star(smoke_run, t
     from wmjax.continual.state import initial_state
     from wmjax.infra.checkpoint import restore_latest_verified
 
-    out = before_the_loop(smoke_run, tmp_path / "run")
-    (out / "config.json").unlink()
-    methods = ("with_rehearsal", "without_rehearsal", "noise_rehearsal")
-    result = run_cli(out, smoke_run / "data", "--methods", *methods)
-    assert result.returncode == 0, result.stderr[-3000:]
-    distilled = [line for line in result.stdout.splitlines() if "(distilled from C*)" in line]
+    out = methods_run
     config = ExperimentConfig.from_dict(json.loads((out / "config.json").read_text()))
-    noise_lines = [line for line in distilled if ".noise_rehearsal exposure" in line]
-    with_lines = [line for line in distilled if ".with_rehearsal exposure" in line]
-    assert noise_lines and len(noise_lines) == len(with_lines)
-    assert not any(".noise_rehearsal exposure 1/" in line for line in noise_lines)
+    stdout = (out / "stdout.txt").read_text()
+    c_lines = [line for line in stdout.splitlines() if line.startswith("[C] ")]
+    with_lines = [line for line in c_lines if ".with_rehearsal exposure" in line]
+    for method, mark in [
+        ("with_rehearsal", "(distilled from C*)"),
+        ("noise_rehearsal", "(distilled from C*)"),
+        ("real_replay", "(distilled from C*)"),
+        ("ewc", "(penalty toward C*)"),
+        ("l2_snapshot", "(penalty toward C*)"),
+        ("without_rehearsal", None),
+    ]:
+        lines = [line for line in c_lines if f".{method} exposure" in line]
+        assert len(lines) == len(with_lines) > 1
+        marked = [line for line in lines if mark is not None and mark in line]
+        assert len(marked) == (len(lines) - config.replications if mark else 0)  # not the 1st
+        assert not any(f".{method} exposure 1/" in line for line in marked)
 
     metrics = json.loads((out / "metrics.json").read_text())
-    reference = json.loads((smoke_run / "run" / "metrics.json").read_text())
-    for rep, ref in zip(metrics["replications"], reference["replications"], strict=True):
-        for condition in ("with_rehearsal", "without_rehearsal"):
-            assert rep["test_loss"][condition] == ref["test_loss"][condition]
-            assert rep["reward"][condition] == ref["reward"][condition]
-        assert "noise_rehearsal" in rep["reward"]
+    assert all(set(rep["reward"]) == set(METHODS) for rep in metrics["replications"])
     rewards = metrics["summary"]["percent_reward_methods"]
-    assert list(rewards) == ["noise_rehearsal"] and set(rewards["noise_rehearsal"]) == set(
-        config.tasks
-    )
+    assert set(rewards) == set(METHODS) - {"with_rehearsal", "without_rehearsal"}
+    assert all(set(rewards[m]) == set(config.tasks) for m in rewards)
     assert "C's reward against fine-tuning" in (out / "report.md").read_text()
 
     programs = build_loop_programs(config)
     layout = json.loads((out / "layout.json").read_text())
     groups = member_groups(config, layout["devices"] * layout["per_device"])
     for index, members in enumerate(groups):
-        if members[0].condition != "noise_rehearsal":
+        if members[0].condition in ("with_rehearsal", "without_rehearsal"):
             continue
         template = initial_state(programs, members)
         _, final, _ = restore_latest_verified(out / "checkpoints" / f"group{index}", template)
@@ -286,11 +291,21 @@ def test_the_noise_control_with_c_distils_from_the_untrained_c_star(smoke_run, t
             jax.tree.leaves(final.controller_snapshot),
             strict=True,
         )
-        for a, b in pairs:
-            np.testing.assert_array_equal(a, b)  # C* never left the untrained initial C
+        same = [np.array_equal(a, b) for a, b in pairs]
+        if members[0].condition == "noise_rehearsal":
+            assert all(same)  # C* never left the untrained initial C
+        else:
+            assert not all(same)  # C* is frozen from C at each boundary
         moved = zip(
             jax.tree.leaves(template.controller.params),
             jax.tree.leaves(final.controller.params),
             strict=True,
         )
         assert any(np.any(np.asarray(a) != np.asarray(b)) for a, b in moved)  # C trained
+        if members[0].condition == "ewc":  # the Fisher of C's loss, consolidated and >= 0
+            total = np.concatenate(
+                [np.ravel(x) for x in jax.tree.leaves(final.controller.fisher.total)]
+            )
+            assert np.all(np.isfinite(total)) and np.all(total >= 0) and total.max() > 0
+        else:
+            assert final.controller.fisher is None

@@ -18,11 +18,9 @@ from wmjax.config.checks import (
     check_games,
 )
 from wmjax.config.methods import (
-    C_METHODS,
     PAPER_METHODS,
     BaselinesConfig,
     check_methods,
-    method_base,
 )
 from wmjax.config.sections import (
     A2CConfig,
@@ -112,13 +110,6 @@ class ExperimentConfig:
         )
         _check(self.replications >= 1, "replications", "an integer >= 1", self.replications)
         check_methods(self.methods)
-        _check(
-            not self.a2c.enabled or {method_base(m) for m in self.methods} <= set(C_METHODS),
-            "methods",
-            f"among {', '.join(C_METHODS)} while a2c.enabled is on (C's side of the other "
-            "baselines is not built: --a2c.no-enabled compares them on M)",
-            self.methods,
-        )
         _check(
             self.grouping == "condition" or set(self.methods) == set(PAPER_METHODS),
             "grouping",

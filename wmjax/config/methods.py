@@ -30,11 +30,6 @@ METHODS = PAPER_METHODS + ("real_replay", "noise_rehearsal", "ewc", "l2_snapshot
 """Every method wmjax knows, in the order reports list them."""
 
 
-C_METHODS = PAPER_METHODS + ("noise_rehearsal",)
-"""The methods C takes part in (`a2c.enabled`): C distils from C* on the simulated rollouts of
-the pool methods (the noise control's C* is the untrained C); the others' side of C is not
-built."""
-
 PENALTY_METHODS = ("ewc", "l2_snapshot")
 """The methods whose strength λ a name may set (`ewc@λ`)."""
 

@@ -41,13 +41,16 @@ from wmjax.config.methods import method_base
 from wmjax.continual.epoch import make_member_epoch
 from wmjax.continual.methods import (
     SPECS,
+    Reservoir,
     Variant,
     epoch_variant,
-    fisher_consolidate,
+    replay_rows,
+    replay_teacher,
 )
 from wmjax.controller import ControllerTrainer, make_controller_trainer
 from wmjax.infra.guards import finite_per_member
 from wmjax.models.mdn_rnn import MDNRNN
+from wmjax.models.penalty import fisher_consolidate
 from wmjax.world_model.batches import MDNBatch
 from wmjax.world_model.rehearsal import Rollouts, Snapshot, make_generate_fn, make_generator
 from wmjax.world_model.train_mdn import (
@@ -191,6 +194,7 @@ class LoopPrograms:
     score: Callable[[Any, MDNBatch], dict]
     finite_per_member: Callable[[Any], jax.Array]  # (members,) bool: all values finite
     trace_counts: Counter  # traces of each compiled entry point so far (a retrace shows here)
+    replay_teacher: Callable[..., Rollouts] | None = None  # real replay's C* targets (with C)
 
 
 def build_loop_programs(
@@ -224,6 +228,9 @@ def build_loop_programs(
         score=make_score(score_fn, trace_counts),
         finite_per_member=make_finite_per_member(trace_counts),
         trace_counts=trace_counts,
+        replay_teacher=None
+        if controller is None
+        else make_replay_teacher(model, controller_model, config.rehearsal, trace_counts),
     )
 
 
@@ -269,6 +276,25 @@ def make_begin_epoch(
     """Jitted `begin_epoch(state, freezes, new_exposure)` with EWC's decay `ewc_decay` (traces
     counted as "begin_epoch")."""
     return _traced(trace_counts, "begin_epoch", functools.partial(begin_epoch, ewc_decay=ewc_decay))
+
+
+def make_replay_teacher(
+    model: MDNRNN, controller_model: Any, rehearsal: RehearsalConfig, trace_counts: Counter
+) -> Callable[..., Rollouts]:
+    """Jitted `replay_teacher(mdn_params, controller_params, reservoir, key) -> Rollouts`: what
+    real replay's C distils on at the end of an exposure, one member's `rehearsal.n_rollouts`
+    segments (at most the reservoir's capacity) drawn without replacement from its reservoir
+    (`replay_rows`: unfilled slots masked out), with M*'s h and C*'s logits (`replay_teacher` of
+    `wmjax.continual.methods`; traces counted as "replay_teacher")."""
+
+    def teacher(
+        mdn_params: Any, controller_params: Any, reservoir: Reservoir, key: jax.Array
+    ) -> Rollouts:
+        n_rows = min(reservoir.buffer.actions.shape[0], rehearsal.n_rollouts)
+        rows = replay_rows(reservoir, key, n_rows)
+        return replay_teacher(model, controller_model, mdn_params, controller_params, rows)
+
+    return _traced(trace_counts, "replay_teacher", teacher)
 
 
 def make_pools_program(
@@ -382,18 +408,32 @@ def make_finite_per_member(trace_counts: Counter) -> Callable[[Any], jax.Array]:
 def begin_epoch(
     state: GroupState, freezes: jax.Array, new_exposure: jax.Array, ewc_decay: float = 1.0
 ) -> GroupState:
-    """Freeze M*, C* := M, C where `freezes` (and consolidate EWC's Fisher with `ewc_decay`);
-    restart early stopping where `new_exposure`."""
+    """Freeze M*, C* := M, C where `freezes` (and consolidate EWC's Fishers, M's and C's, with
+    `ewc_decay`); restart early stopping where `new_exposure`."""
     snapshot = select_members(freezes, state.train.params, state.snapshot)
     c_snapshot = state.controller_snapshot
     if state.controller is not None:
         c_snapshot = select_members(freezes, state.controller.params, c_snapshot)
     n = freezes.shape[0]
     stopping = select_members(new_exposure, EarlyStopping.fresh(n), state.stopping)
-    fisher = state.fisher
-    if fisher is not None:
-        consolidated = jax.vmap(lambda f: fisher_consolidate(f, ewc_decay))(fisher)
-        fisher = select_members(freezes, consolidated, fisher)
+    fisher = _consolidated(state.fisher, freezes, ewc_decay)
+    controller = state.controller
+    if controller is not None and controller.fisher is not None:  # EWC's C
+        controller = controller._replace(
+            fisher=_consolidated(controller.fisher, freezes, ewc_decay)
+        )
     return state._replace(
-        snapshot=snapshot, controller_snapshot=c_snapshot, stopping=stopping, fisher=fisher
+        snapshot=snapshot,
+        controller=controller,
+        controller_snapshot=c_snapshot,
+        stopping=stopping,
+        fisher=fisher,
     )
+
+
+def _consolidated(fisher: Any, freezes: jax.Array, ewc_decay: float) -> Any:
+    """Each member's Fisher consolidated (`fisher_consolidate`) where `freezes`; None stays."""
+    if fisher is None:
+        return None
+    consolidated = jax.vmap(lambda f: fisher_consolidate(f, ewc_decay))(fisher)
+    return select_members(freezes, consolidated, fisher)

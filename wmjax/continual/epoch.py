@@ -16,16 +16,9 @@ from typing import Any, NamedTuple
 
 import jax
 
-from wmjax.continual.methods import (
-    Fisher,
-    Reservoir,
-    Variant,
-    fisher_accumulate,
-    penalty_grad,
-    replay_rows,
-    reservoir_add,
-)
+from wmjax.continual.methods import Reservoir, Variant, replay_rows, reservoir_add
 from wmjax.models.mdn_rnn import MDNRNN
+from wmjax.models.penalty import Fisher, fisher_accumulate, penalty_grad
 from wmjax.world_model.batches import MDNBatch, concat_rows
 from wmjax.world_model.rehearsal import Rollouts, make_rehearsal_batch
 from wmjax.world_model.train_mdn import (

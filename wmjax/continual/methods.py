@@ -17,10 +17,14 @@ real segments of a reservoir), or adds a penalty toward M* to M's loss (`penalty
   the mean squared gradient of M's loss over the exposure's own training steps (the
   minibatch-gradient Fisher, accumulated while training, as EWC++ does: no extra pass); the
   penalty is λ/2 · Σ F (θ − θ*)² toward the M* frozen at that boundary. `l2_snapshot`: F = 1.
+
+With C (`a2c.enabled`), real replay's C distils from C* on segments of the reservoir as the
+pool methods' C does on simulated rollouts: `replay_teacher` gives them M*'s h and C*'s logits.
 """
 
 from __future__ import annotations
 
+import functools
 from typing import Any, NamedTuple
 
 import jax
@@ -30,6 +34,7 @@ import numpy as np
 from wmjax.config import ConfigError, ExperimentConfig
 from wmjax.config.methods import METHODS
 from wmjax.world_model.batches import MDNBatch
+from wmjax.world_model.rehearsal import Rollouts
 
 
 class MethodSpec(NamedTuple):
@@ -159,52 +164,26 @@ def replay_rows(reservoir: Reservoir, key: jax.Array, n_rows: int) -> MDNBatch:
     return rows._replace(mask=rows.mask.astype(jnp.float32) * valid[:, None])
 
 
-# ---- the penalty -----------------------------------------------------------------------------
-
-
-class Fisher(NamedTuple):
-    """One member's online-EWC Fisher: `total` (F, consolidated at the boundaries), and the
-    current exposure's sum of squared gradients over `steps` training steps."""
-
-    total: Any
-    exposure_sum: Any
-    steps: jax.Array
-
-
-def empty_fisher(params: Any) -> Fisher:
-    zeros = jax.tree.map(jnp.zeros_like, params)
-    return Fisher(zeros, zeros, jnp.zeros((), jnp.float32))
-
-
-def fisher_accumulate(fisher: Fisher, grads: Any) -> Fisher:
-    """The exposure's sum after one more training step with gradient `grads`."""
-    summed = jax.tree.map(
-        lambda s, g: s + jnp.square(g.astype(jnp.float32)), fisher.exposure_sum, grads
+def replay_teacher(
+    mdn_model: Any, controller_model: Any, mdn_params: Any, controller_params: Any, rows: MDNBatch
+) -> Rollouts:
+    """C*'s targets on replayed real segments (`rows` (N, T, ...)), in the fields of simulated
+    rollouts, so C distils from C* on them as it does on a pool (`distill_pool`): z = the stored
+    μ (what C acts on for a real frame), h = M*'s LSTM over z from h = 0 at the segment start
+    (M's training semantics), policy_logits = C*([z, h]); actions, rewards, dones and mask as
+    stored (float32)."""
+    z = rows.mu.astype(jnp.float32)
+    actions = rows.actions.astype(jnp.int32)
+    _, h = mdn_model.apply(mdn_params, z, actions)
+    h = h.astype(jnp.float32)
+    logits = controller_model.apply(controller_params, z, h).logits.astype(jnp.float32)
+    as_float = functools.partial(jnp.asarray, dtype=jnp.float32)
+    return Rollouts(
+        z=z,
+        actions=actions,
+        rewards=as_float(rows.rewards),
+        dones=as_float(rows.dones),
+        policy_logits=logits,
+        h=h,
+        mask=as_float(rows.mask),
     )
-    return fisher._replace(exposure_sum=summed, steps=fisher.steps + 1)
-
-
-def fisher_consolidate(fisher: Fisher, decay: float) -> Fisher:
-    """At an exposure boundary: F ← γ F + (the exposure's mean squared gradient); the exposure's
-    sum restarts."""
-    mean = jax.tree.map(lambda s: s / jnp.maximum(fisher.steps, 1.0), fisher.exposure_sum)
-    total = jax.tree.map(lambda f, m: decay * f + m, fisher.total, mean)
-    zeros = jax.tree.map(jnp.zeros_like, fisher.exposure_sum)
-    return Fisher(total, zeros, jnp.zeros((), jnp.float32))
-
-
-def penalty_value(params: Any, anchor: Any, weights: Any, strength: jax.Array) -> jax.Array:
-    """λ/2 · Σ F (θ − θ*)² (`weights` F; None for F = 1), with λ = `strength`; the anchor θ*
-    and F are constants (`stop_gradient`): only θ learns."""
-    anchor, weights = jax.lax.stop_gradient((anchor, weights))
-    if weights is None:
-        weights = jax.tree.map(lambda _: 1.0, params)
-    terms = jax.tree.map(lambda p, a, f: jnp.sum(f * jnp.square(p - a)), params, anchor, weights)
-    return 0.5 * strength * sum(jax.tree.leaves(terms))
-
-
-def penalty_grad(params: Any, anchor: Any, weights: Any, strength: jax.Array) -> Any:
-    """The gradient of `penalty_value` in θ: λ F (θ − θ*)."""
-    if weights is None:
-        return jax.tree.map(lambda p, a: strength * (p - a), params, anchor)
-    return jax.tree.map(lambda p, a, f: strength * f * (p - a), params, anchor, weights)

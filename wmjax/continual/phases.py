@@ -7,7 +7,10 @@ real envs (`wmjax.controller.train_controller`), acting on V's z and the just-tr
 with rehearsal (after the first exposure) C also distills from C* on the exposure's
 pseudo-samples, which M*/C* generated (the very rollouts M rehearsed on: the same key
 regenerates them, so the pool is never stored twice); so does the noise control, from its
-untrained M*/C*. Env seeds and action draws come from (seed, replication, exposure) alone, so
+untrained M*/C*, and real replay on segments of its reservoir as the exposure leaves it (M*'s h,
+C*'s logits: `wmjax.continual.methods.replay_teacher`). The penalty methods' C adds the pull
+toward C* to its A2C loss instead (`ControllerPenalty`: EWC with the Fisher of C's own loss, L2
+with F = 1), with the strength λ of M's. Env seeds and action draws come from (seed, replication, exposure) alone, so
 the methods stay paired.
 """
 
@@ -17,15 +20,17 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+import jax.numpy as jnp
 import numpy as np
 
+from wmjax.config.methods import method_strength
 from wmjax.continual.agent_data import collect_agent_latents
 from wmjax.continual.core import GroupState, LoopPrograms, member_slice, set_member
 from wmjax.continual.plan import MemberPlan
 from wmjax.continual.results import REWARDS_LOG, read_rewards
 from wmjax.continual.schedule import Member
-from wmjax.continual.state import pseudo_samples
-from wmjax.controller import train_controller
+from wmjax.continual.state import pseudo_samples, replayed_samples
+from wmjax.controller import ControllerPenalty, train_controller
 from wmjax.controller.reward import median_reward_windows
 from wmjax.data.latents import Latents
 from wmjax.infra.guards import Diverged
@@ -56,16 +61,8 @@ def train_controllers(
         if not plan.ends_exposure or member.padding:
             continue
         pos = plan.position
-        pseudo = None
-        if plan.rehearses and member.spec.rows == "pool":  # M*/C*'s rollouts of this exposure
-            pseudo = pseudo_samples(
-                programs,
-                member_slice(state.snapshot, i),
-                member.replication,
-                pos.exposure,
-                0,
-                member_slice(state.controller_snapshot, i),
-            )
+        pseudo = _teacher_samples(programs, member, plan, state, i)
+        penalty = _controller_penalty(programs, member, plan, state, i)
         try:
             c_state, episodes = train_controller(
                 programs.controller,
@@ -77,6 +74,7 @@ def train_controllers(
                     config.seed, member.replication, pos.exposure, ExposureStream.CONTROLLER
                 ),
                 pseudo_samples=pseudo,
+                penalty=penalty,
                 progress=progress,
             )
         except Diverged as error:
@@ -91,9 +89,46 @@ def train_controllers(
         log(
             f"[C] {member.name} exposure {pos.exposure + 1}/{n_exposures(member)} {pos.task}: "
             f"{config.a2c.frames_per_exposure:,} frames, {len(episodes.frame)} episodes, "
-            f"median raw score {shown}" + (" (distilled from C*)" if pseudo is not None else "")
+            f"median raw score {shown}"
+            + (" (distilled from C*)" if pseudo is not None else "")
+            + (" (penalty toward C*)" if penalty is not None and plan.remembers else "")
         )
     return state._replace(controller=controller)
+
+
+def _teacher_samples(
+    programs: LoopPrograms, member: Member, plan: MemberPlan, state: GroupState, index: int
+) -> Any:
+    """What member `index`'s C distils from C* on at the end of this exposure (module
+    docstring): M*/C*'s rollouts for the pool methods, reservoir segments for real replay;
+    None before the method keeps anything, and for the other methods."""
+    if not plan.rehearses:
+        return None
+    snapshot = member_slice(state.snapshot, index)
+    teacher = member_slice(state.controller_snapshot, index)
+    pos = plan.position
+    if member.spec.rows == "pool":  # the very rollouts M rehearsed on in this exposure
+        return pseudo_samples(programs, snapshot, member.replication, pos.exposure, 0, teacher)
+    if member.spec.rows == "replay":
+        reservoir = member_slice(state.reservoir, index)
+        return replayed_samples(
+            programs, reservoir, snapshot, teacher, member.replication, pos.exposure
+        )
+    return None
+
+
+def _controller_penalty(
+    programs: LoopPrograms, member: Member, plan: MemberPlan, state: GroupState, index: int
+) -> ControllerPenalty | None:
+    """The pull toward C* on member `index`'s A2C loss for the penalty methods, None for the
+    others: EWC's in every exposure (its Fisher of C's loss accumulates from the first on, and
+    is 0 until the first boundary, as M's), L2's once C* is a trained C (as M's)."""
+    penalty = member.spec.penalty
+    if penalty == "none" or (penalty == "l2" and not plan.remembers):
+        return None
+    strength = method_strength(member.condition, programs.config.baselines)
+    anchor = member_slice(state.controller_snapshot, index)
+    return ControllerPenalty(anchor, jnp.asarray(strength, jnp.float32))
 
 
 def reward_entry(programs: LoopPrograms, member: Member, plan: MemberPlan, episodes) -> dict:

@@ -16,7 +16,6 @@ from wmjax.config.methods import method_base, method_strength
 from wmjax.continual.core import EarlyStopping, GroupState, LoopPrograms, stack_members
 from wmjax.continual.epoch import Memory
 from wmjax.continual.methods import (
-    empty_fisher,
     empty_reservoir,
     replay_capacity,
     segment_bytes,
@@ -25,7 +24,15 @@ from wmjax.continual.methods import (
 from wmjax.continual.plan import MemberPlan
 from wmjax.continual.schedule import Member
 from wmjax.continual.segments import segment_template
-from wmjax.infra.rng import EpochStream, ReplicationStream, epoch_key, replication_seed
+from wmjax.infra.rng import (
+    EpochStream,
+    ExposureStream,
+    ReplicationStream,
+    epoch_key,
+    exposure_seed,
+    replication_seed,
+)
+from wmjax.models.penalty import empty_fisher
 from wmjax.world_model.batches import MDNBatch
 from wmjax.world_model.rehearsal import Rollouts, Snapshot
 from wmjax.world_model.train_mdn import init_mdn_state
@@ -60,6 +67,8 @@ def initial_state(programs: LoopPrograms, members: Sequence[Member]) -> GroupSta
             for m in members
         ]
     )
+    if memory.fisher is not None:  # EWC's C keeps a Fisher of its A2C loss too
+        controller = controller._replace(fisher=jax.vmap(empty_fisher)(controller.params))
     return GroupState(
         train,
         train.params,
@@ -91,7 +100,8 @@ def memory_sizes(programs: LoopPrograms) -> dict[str, int]:
     (M*, and C* with the controller: what pseudo-rehearsal stores), `segment_bytes` (one real
     segment), `replay_capacity` (segments; memory-matched unless `baselines` says otherwise),
     `segments_offered` (every real segment a member trains on over the run) and
-    `stored_bytes` per method."""
+    `stored_bytes` per method (with C, the penalty methods keep C*'s parameters too, and EWC
+    C's Fisher)."""
     config = programs.config
     m_bytes = tree_bytes(param_template(programs))
     c_params = controller_template(programs)
@@ -109,8 +119,8 @@ def memory_sizes(programs: LoopPrograms) -> dict[str, int]:
         "without_rehearsal": 0,
         "real_replay": capacity * one,
         "noise_rehearsal": snapshot,
-        "ewc": 2 * m_bytes,  # θ* and F
-        "l2_snapshot": m_bytes,  # θ*
+        "ewc": 2 * snapshot,  # θ* and F, of M (and C)
+        "l2_snapshot": snapshot,  # θ* of M (and C)
     }
     return {
         "snapshot_bytes": snapshot,
@@ -169,6 +179,23 @@ def pseudo_samples(
         rehearsal.n_rollouts,
         rehearsal.length,
         temperature=rehearsal.temperature,
+    )
+
+
+def replayed_samples(
+    programs: LoopPrograms,
+    reservoir: Any,
+    snapshot_params: Any,
+    controller_params: Any,
+    replication: int,
+    exposure: int,
+) -> Rollouts:
+    """What real replay's C distils from C* on at the end of `exposure`: segments of the
+    member's reservoir (as it stands then) with M*'s h and C*'s logits (`make_replay_teacher`),
+    drawn with a key of (seed, replication, exposure) alone."""
+    seed = exposure_seed(programs.config.seed, replication, exposure, ExposureStream.REPLAY_DISTILL)
+    return programs.replay_teacher(
+        snapshot_params, controller_params, reservoir, jax.random.PRNGKey(seed)
     )
 
 

@@ -51,6 +51,16 @@ class ControllerState(NamedTuple):
     opt_state: Any  # RMSprop (+ clip) state of the A2C updates
     distill_opt_state: Any  # RMSprop (+ clip) state of the distillation updates
     step: jax.Array  # () int32, A2C updates so far
+    fisher: Any = None  # EWC's Fisher of the A2C loss (`wmjax.models.penalty`) with C; else None
+
+
+class ControllerPenalty(NamedTuple):
+    """The EWC / L2 baselines' penalty on C's A2C loss, λ/2 · Σ F (θ − θ*)² toward C*
+    (`wmjax.models.penalty`): F is the state's online Fisher (`ControllerState.fisher`, EWC) or
+    1 where the state has none (L2)."""
+
+    anchor: Any  # C*'s parameters θ*
+    strength: jax.Array  # () λ
 
 
 class ActorCarry(NamedTuple):

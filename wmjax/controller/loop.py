@@ -57,6 +57,7 @@ from wmjax.controller.a2c import (
     A2CRollout,
     ActorCarry,
     ActOutputs,
+    ControllerPenalty,
     ControllerState,
     EpisodeLog,
     distill_pool,
@@ -168,6 +169,7 @@ def train_controller(
     *,
     seed: int,
     pseudo_samples: Any | None = None,
+    penalty: ControllerPenalty | None = None,
     frames: int | None = None,
     progress: bool = True,
 ) -> tuple[ControllerState, EpisodeLog]:
@@ -175,7 +177,9 @@ def train_controller(
     ceil(frames / (N·n)) rollouts of n = a2c.n_steps steps, with V (`vae_params`) and M
     (`mdn_params`) frozen. With `pseudo_samples` (Rollouts of M*/C*), a distillation phase
     follows every `a2c.distill_every` real frames (module docstring); they must come from a
-    snapshot with C* (without one their policy_logits are zeros, a uniform teacher).
+    snapshot with C* (without one their policy_logits are zeros, a uniform teacher). With
+    `penalty`, every A2C update adds its pull toward C* (`make_a2c_step(penalized=True)`; with
+    a Fisher in `state`, EWC's, whose exposure sum the updates accumulate).
 
     `seed` fixes everything random here: the envs' reset seeds, action sampling and
     distillation minibatches (same state and seed → the same episode log). Returns the new
@@ -199,7 +203,9 @@ def train_controller(
     )
     next_check = a2c.reward_window
     acting = _xla_acting if a2c.acting == "xla" else _host_acting
-    with acting(trainer, task, seed, act_key, vae_params, mdn_params, tracker) as rollout_step:
+    with acting(
+        trainer, task, seed, act_key, vae_params, mdn_params, tracker, penalty
+    ) as rollout_step:
         for rollout_index in range(n_rollouts):
             state = rollout_step(state)  # n steps of the envs and one A2C update
             state = distillation.after_rollout(state, rollout_frames)
@@ -236,8 +242,10 @@ class _HostActor:
         vae_params: Any,
         mdn_params: Any,
         tracker: _EpisodeTracker,
+        penalty: ControllerPenalty | None = None,
     ) -> None:
         self.trainer, self.envs, self.groups, self.tracker = trainer, envs, groups, tracker
+        self.penalty = penalty
         self.vae_params, self.mdn_params = vae_params, mdn_params
         n_envs, n_steps = trainer.a2c.n_envs, trainer.a2c.n_steps
         keys = [key] if len(groups) == 1 else list(jax.random.split(key, len(groups)))
@@ -309,7 +317,10 @@ class _HostActor:
             self.mask.copy(),
             _joined([o.value for o in self.observed]),
         )
-        state, _ = self.trainer.a2c_step(state, rollout)
+        if self.penalty is None:
+            state, _ = self.trainer.a2c_step(state, rollout)
+        else:
+            state, _ = self.trainer.penalized_a2c_step(state, rollout, self.penalty)
         return state
 
     def _bootstrap(self, state: ControllerState) -> None:
@@ -338,6 +349,7 @@ def _host_acting(
     vae_params: Any,
     mdn_params: Any,
     tracker: _EpisodeTracker,
+    penalty: ControllerPenalty | None = None,
 ) -> Iterator[RolloutStep]:
     """`a2c.acting = "host"`: the envs stepped from Python, one jitted `act` per step and env
     group (`a2c.env_groups`, module docstring); yields `rollout_step(state) -> state`, one
@@ -356,7 +368,7 @@ def _host_acting(
             )
             for g in groups
         ]
-        actor = _HostActor(trainer, envs, groups, key, vae_params, mdn_params, tracker)
+        actor = _HostActor(trainer, envs, groups, key, vae_params, mdn_params, tracker, penalty)
         actor.reset(env_seeds(seed, n_envs))
         yield actor.rollout_step
 
@@ -370,6 +382,7 @@ def _xla_acting(
     vae_params: Any,
     mdn_params: Any,
     tracker: _EpisodeTracker,
+    penalty: ControllerPenalty | None = None,
 ) -> Iterator[RolloutStep]:
     """`a2c.acting = "xla"`: each rollout and its update one jitted program
     (`make_xla_rollout_fn`), stepping the envs from inside XLA; the host reads each step's
@@ -384,7 +397,12 @@ def _xla_acting(
 
         def rollout_step(state: ControllerState) -> ControllerState:
             nonlocal acting, frame
-            state, acting, _, log = trainer.xla_rollout(state, vae_params, mdn_params, acting)
+            if penalty is None:
+                state, acting, _, log = trainer.xla_rollout(state, vae_params, mdn_params, acting)
+            else:
+                state, acting, _, log = trainer.xla_rollout_penalized(
+                    state, vae_params, mdn_params, acting, penalty
+                )
             raw, terminated, truncated, reset = jax.device_get(log)
             for t in range(raw.shape[0]):
                 frame += n_envs

@@ -12,6 +12,7 @@ Compiled entry points, each made once by a factory that closes over the modules 
 - `make_a2c_step`: one A2C update from one n-step rollout. Acting stores the features [z_t, h_t]
   of each of the n steps, so the update needs only C (it never re-runs V or M, whose parameters
   it does not even receive): n-step returns (`nstep_returns`), `a2c_loss`, clip, RMSprop.
+  `penalized=True` adds the EWC / L2 baselines' penalty toward C* (`ControllerPenalty`).
 - `make_policy_fn`: C and the action draw alone, on features `act` already computed.
 - `make_distill_step`: one distillation phase, `lax.scan` over minibatches of simulated steps.
 - `make_xla_rollout_fn` (`a2c.acting = "xla"`): a whole rollout in one program: n steps of
@@ -46,6 +47,7 @@ from wmjax.controller.a2c import (
     A2CRollout,
     ActorCarry,
     ActOutputs,
+    ControllerPenalty,
     ControllerState,
     DistillBatch,
     init_controller_state,
@@ -56,6 +58,7 @@ from wmjax.data.envs import xla_env_step
 from wmjax.models.controller import Controller
 from wmjax.models.losses import a2c_loss, controller_distillation_loss, nstep_returns
 from wmjax.models.mdn_rnn import MDNRNN, Carry, zero_carry
+from wmjax.models.penalty import fisher_accumulate, penalty_grad
 from wmjax.models.vae import VAE, to_unit_float
 
 
@@ -120,26 +123,40 @@ def make_a2c_step(
     gamma: float,
     value_weight: float,
     entropy_weight: float,
-) -> Callable[[ControllerState, A2CRollout], tuple[ControllerState, dict[str, jax.Array]]]:
+    penalized: bool = False,
+) -> Callable[..., tuple[ControllerState, dict[str, jax.Array]]]:
     """Jitted `a2c_step(state, rollout) -> (state, metrics)`: G = `nstep_returns(rewards, dones,
     bootstrap_value, γ)`, one clipped-RMSprop step on `a2c_loss` over the rollout's T·N steps.
-    Metrics (before the update): loss, policy, value, entropy, grad_norm."""
+    Metrics (before the update): loss, policy, value, entropy, grad_norm (of the loss alone).
+
+    `penalized`: `a2c_step(state, rollout, penalty: ControllerPenalty)`, the penalty's gradient
+    added to the loss's before the clip and RMSprop (as M's `make_penalized_train_step`); with
+    a Fisher in the state, the loss's own squared gradient is added to the exposure's sum."""
     loss_fn = functools.partial(
         a2c_loss, model=model, value_weight=value_weight, entropy_weight=entropy_weight
     )
 
     def a2c_step(
-        state: ControllerState, rollout: A2CRollout
+        state: ControllerState, rollout: A2CRollout, penalty: ControllerPenalty | None = None
     ) -> tuple[ControllerState, dict[str, jax.Array]]:
         returns = nstep_returns(rollout.rewards, rollout.dones, rollout.bootstrap_value, gamma)
         batch = A2CBatch(rollout.z, rollout.h, rollout.actions, returns, rollout.mask)
         (loss, terms), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params, batch)
-        updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
+        total, fisher = grads, state.fisher
+        if penalty is not None:
+            weights = None if fisher is None else fisher.total
+            pull = penalty_grad(state.params, penalty.anchor, weights, penalty.strength)
+            total = jax.tree.map(jnp.add, grads, pull)
+            fisher = None if fisher is None else fisher_accumulate(fisher, grads)
+        updates, opt_state = optimizer.update(total, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
         metrics = {"loss": loss, **terms, "grad_norm": optax.tree.norm(grads)}
-        return state._replace(params=params, opt_state=opt_state, step=state.step + 1), metrics
+        state = state._replace(params=params, opt_state=opt_state, step=state.step + 1)
+        return state._replace(fisher=fisher), metrics
 
-    return jax.jit(a2c_step)
+    if penalized:
+        return jax.jit(a2c_step)
+    return jax.jit(lambda state, rollout: a2c_step(state, rollout))
 
 
 def make_distill_step(
@@ -234,7 +251,7 @@ def make_xla_rollout_fn(
     vae_model: VAE,
     mdn_model: MDNRNN,
     controller_model: Controller,
-    a2c_step: Callable[[ControllerState, A2CRollout], tuple[ControllerState, dict]],
+    a2c_step: Callable[..., tuple[ControllerState, dict]],
     *,
     n_steps: int,
     obs_size: int,
@@ -243,8 +260,9 @@ def make_xla_rollout_fn(
 
     - `start(vae_params, mdn_params, handle, frames, key) -> ActingState`: the exposure's
       first frames (N, 64, 64, 3) through V and M (LSTM from zero).
-    - `rollout(state, vae_params, mdn_params, acting) -> (state, acting, rollout, StepLog)`
-      (`rollout`: the `A2CRollout` the update trained on): n steps
+    - `rollout(state, vae_params, mdn_params, acting, *update_args) -> (state, acting, rollout,
+      StepLog)` (`rollout`: the `A2CRollout` the update trained on; `update_args` go to
+      `a2c_step` after the rollout, e.g. a `ControllerPenalty`): n steps
       of a_t ~ C([z_t, h_t]), the env step and [z_{t+1}, h_{t+1}] of the frame it returns (the
       LSTM carry zeroed first where that frame starts an episode), then the bootstrap value
       C's v(z_n, h_n) with the same parameters and one `a2c_step` on the rollout. Rewards are
@@ -259,7 +277,7 @@ def make_xla_rollout_fn(
         z, lstm = observe(vae_params, mdn_params, lstm, frames, jnp.ones(n, bool))
         return ActingState(handle, lstm, key, z, lstm[1], jnp.zeros(n, bool))
 
-    def rollout(state, vae_params, mdn_params, acting: ActingState):
+    def rollout(state, vae_params, mdn_params, acting: ActingState, *update_args):
         def step(acting: ActingState, _):
             outputs, key = _sample_policy(
                 controller_model, state.params, acting.z, acting.h, acting.key
@@ -277,7 +295,7 @@ def make_xla_rollout_fn(
         acting, (outputs, log) = jax.lax.scan(step, acting, None, length=n_steps)
         bootstrap = controller_model.apply(state.params, acting.z, acting.h).value
         rollout = _scanned_rollout(outputs, log, bootstrap)
-        state, _ = a2c_step(state, rollout)
+        state, _ = a2c_step(state, rollout, *update_args)
         return state, acting, rollout, log
 
     return jax.jit(start), jax.jit(rollout)
@@ -304,6 +322,8 @@ class ControllerTrainer:
     distill_step: Callable[[ControllerState, DistillBatch, jax.Array], tuple[ControllerState, dict]]
     xla_start: Callable[..., ActingState]
     xla_rollout: Callable[..., tuple[ControllerState, ActingState, A2CRollout, StepLog]]
+    penalized_a2c_step: Callable[..., tuple[ControllerState, dict]]  # with a ControllerPenalty
+    xla_rollout_penalized: Callable[..., tuple[ControllerState, ActingState, A2CRollout, StepLog]]
     max_episode_steps: int = MAX_EPISODE_STEPS
     distill_batch_rollouts: int = DISTILL_BATCH_ROLLOUTS
     head_init_scale: float = HEAD_INIT_SCALE
@@ -373,21 +393,27 @@ def make_controller_trainer(
     )
     controller_model = make_controller(a2c, env_config.n_actions, compute_dtype)
     optimizer = make_controller_optimizer(a2c)
-    a2c_step = make_a2c_step(
-        controller_model,
-        optimizer,
-        gamma=a2c.gamma,
-        value_weight=a2c.value_weight,
-        entropy_weight=a2c.entropy_weight,
+    a2c_step, penalized_a2c_step = (
+        make_a2c_step(
+            controller_model,
+            optimizer,
+            gamma=a2c.gamma,
+            value_weight=a2c.value_weight,
+            entropy_weight=a2c.entropy_weight,
+            penalized=penalized,
+        )
+        for penalized in (False, True)
     )
-    xla_start, xla_rollout = make_xla_rollout_fn(
+    rollout_fn = functools.partial(
+        make_xla_rollout_fn,
         vae_model,
         mdn_model,
         controller_model,
-        a2c_step,
         n_steps=a2c.n_steps,
         obs_size=env_config.obs_size,
     )
+    xla_start, xla_rollout = rollout_fn(a2c_step)
+    _, xla_rollout_penalized = rollout_fn(penalized_a2c_step)
     return ControllerTrainer(
         a2c=a2c,
         env_config=env_config,
@@ -402,6 +428,8 @@ def make_controller_trainer(
             controller_model, optimizer, tau=a2c.distill_tau, batch_rollouts=distill_batch_rollouts
         ),
         xla_start=xla_start,
+        penalized_a2c_step=penalized_a2c_step,
+        xla_rollout_penalized=xla_rollout_penalized,
         xla_rollout=xla_rollout,
         max_episode_steps=max_episode_steps,
         distill_batch_rollouts=distill_batch_rollouts,

@@ -119,6 +119,7 @@ class ExposureStream(enum.IntEnum):
 
     CONTROLLER = 2  # C's env reset seeds, action sampling and distillation minibatches
     AGENT_DATA = 3  # the rollouts M*/C* play for data_mode 'agent'
+    REPLAY_DISTILL = 4  # the reservoir segments real replay's C distils on
 
 
 def replication_seed(seed: int, replication: int) -> int:
