@@ -340,11 +340,43 @@ def _train_and_score(
     the log record (of the real members). Each device runs its own members' program: the
     variant of their method at this epoch (`wmjax.continual.methods.epoch_variant`), the test
     loss alone when none trains."""
-    config, programs, placement = loop.config, loop.programs, loop.placement
+    config = loop.config
     padding = np.array([m.padding for m in members])
     active = ~np.asarray(state.stopping.stopped) & ~padding
+    memory = Memory(state.snapshot, state.reservoir, state.fisher)
+    train, memory, losses, scores = loop.placement.map(
+        _device_epoch(loop, members, plans, active),
+        state.train,
+        memory,
+        _real_batches(loop, members, plans, state) if active.any() else None,
+        pools,
+        memory_weights(config, members, plans),
+        train_keys(config, members, plans),
+        # the reservoir's keys, only where a member records (no key work on other groups)
+        train_keys(config, members, plans, EpochStream.RESERVOIR)
+        if any(m.spec.rows == "replay" for m in members)
+        else None,
+        active,
+        shared=loop.test_segments,
+    )
+    losses, scores = jax.device_get((losses, scores))
+    stopping = _update_stopping(loop, plans, state.stopping, scores, active)
+    record = epoch_record(group_index, epoch, members, plans, active, losses, scores)
+    state = state._replace(
+        train=train, reservoir=memory.reservoir, fisher=memory.fisher, stopping=stopping
+    )
+    return state, record
+
+
+def _device_epoch(
+    loop: Loop, members: Sequence[Member], plans: Sequence[MemberPlan], active: np.ndarray
+) -> Callable[..., tuple[Any, Memory, jax.Array, dict]]:
+    """What `placement.map` runs on device d in `_train_and_score`: the compiled epoch of the
+    variant of its members' method at this epoch, or their test loss alone (and zero train
+    losses) when none of them trains."""
+    programs, placement = loop.programs, loop.placement
     remembers = member_mask(plans, "remembers")
-    n_steps = config.mdn.batches_per_epoch
+    n_steps = loop.config.mdn.batches_per_epoch
 
     def one(d, train, memory, real, pools, weights, keys, record_keys, active_d, segments):
         rows = placement.shard_range(d)
@@ -366,29 +398,7 @@ def _train_and_score(
             segments,
         )
 
-    memory = Memory(state.snapshot, state.reservoir, state.fisher)
-    train, memory, losses, scores = placement.map(
-        one,
-        state.train,
-        memory,
-        _real_batches(loop, members, plans, state) if active.any() else None,
-        pools,
-        memory_weights(config, members, plans),
-        train_keys(config, members, plans),
-        # the reservoir's keys, only where a member records (no key work on other groups)
-        train_keys(config, members, plans, EpochStream.RESERVOIR)
-        if any(m.spec.rows == "replay" for m in members)
-        else None,
-        active,
-        shared=loop.test_segments,
-    )
-    losses, scores = jax.device_get((losses, scores))
-    stopping = _update_stopping(loop, plans, state.stopping, scores, active)
-    record = epoch_record(group_index, epoch, members, plans, active, losses, scores)
-    state = state._replace(
-        train=train, reservoir=memory.reservoir, fisher=memory.fisher, stopping=stopping
-    )
-    return state, record
+    return one
 
 
 def _update_stopping(

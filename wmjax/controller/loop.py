@@ -216,13 +216,18 @@ def train_controller(
                 next_check += a2c.reward_window
                 _check_finite(state, task, frame)
             if progress and ((rollout_index + 1) % _PROGRESS_EVERY == 0 or last):
-                bar.set_postfix(
-                    median_score=f"{tracker.recent_median(frame - a2c.reward_window):.0f}",
-                    episodes=len(tracker.records),
-                )
-                bar.update(frame - bar.n)
+                _show(bar, tracker, frame, a2c.reward_window)
     bar.close()
     return state, tracker.log()
+
+
+def _show(bar: Any, tracker: _EpisodeTracker, frame: int, reward_window: int) -> None:
+    """The progress bar at `frame`: frames, the median raw score of the last window, episodes."""
+    bar.set_postfix(
+        median_score=f"{tracker.recent_median(frame - reward_window):.0f}",
+        episodes=len(tracker.records),
+    )
+    bar.update(frame - bar.n)
 
 
 RolloutStep = Callable[[ControllerState], ControllerState]

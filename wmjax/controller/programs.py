@@ -372,6 +372,20 @@ def _overridden(
     return max_episode_steps, distill_batch_rollouts, head_init_scale
 
 
+def _a2c_step_of(
+    a2c: A2CConfig, model: Controller, optimizer: optax.GradientTransformation, penalized: bool
+) -> Callable[..., tuple[ControllerState, dict]]:
+    """`make_a2c_step` with `a2c`'s γ and loss weights."""
+    return make_a2c_step(
+        model,
+        optimizer,
+        gamma=a2c.gamma,
+        value_weight=a2c.value_weight,
+        entropy_weight=a2c.entropy_weight,
+        penalized=penalized,
+    )
+
+
 def make_controller_trainer(
     config: ExperimentConfig | A2CConfig,
     vae_model: VAE,
@@ -394,15 +408,7 @@ def make_controller_trainer(
     controller_model = make_controller(a2c, env_config.n_actions, compute_dtype)
     optimizer = make_controller_optimizer(a2c)
     a2c_step, penalized_a2c_step = (
-        make_a2c_step(
-            controller_model,
-            optimizer,
-            gamma=a2c.gamma,
-            value_weight=a2c.value_weight,
-            entropy_weight=a2c.entropy_weight,
-            penalized=penalized,
-        )
-        for penalized in (False, True)
+        _a2c_step_of(a2c, controller_model, optimizer, penalized) for penalized in (False, True)
     )
     rollout_fn = functools.partial(
         make_xla_rollout_fn,
