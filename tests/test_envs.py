@@ -1,9 +1,10 @@
 import numpy as np
 import pytest
 
-from wmjax.config import ALL_GAMES, ConfigError
+from wmjax.config import ALL_GAMES, ConfigError, EnvConfig
 from wmjax.data.envs import (
     ACTION_MEANINGS,
+    EnvPool,
     VectorAtari,
     clip_reward,
     game_id,
@@ -99,3 +100,31 @@ def test_random_policy_is_seeded():
     a = random_policy_actions(np.random.default_rng(5), np.full(100, -1, np.int32), 0.5)
     b = random_policy_actions(np.random.default_rng(5), np.full(100, -1, np.int32), 0.5)
     np.testing.assert_array_equal(a, b)
+
+
+def _play(env: VectorAtari, seeds: list[int], actions: np.ndarray) -> list[np.ndarray]:
+    results = [env.reset(np.array(seeds))]
+    for a in actions:
+        step = env.step(a)
+        results += [step.obs, step.raw_reward, step.terminated, step.truncated, step.is_reset_step]
+    return results
+
+
+@pytest.mark.parametrize("game", ["riverraid", "tutankham"])
+def test_a_pooled_env_reset_with_seeds_steps_as_a_new_one(game):
+    """C's exposures reuse the pool's emulators: after a reset with seeds, a used env (left
+    mid-episode, sticky actions on) gives the very frames, rewards and episode ends a new one
+    gives."""
+    actions = np.random.default_rng(0).integers(0, 6, (300, 2))
+    pool = EnvPool()
+    used = pool.get(game, 2, EnvConfig(), max_steps=40)
+    _play(used, [11, 12], actions[:137])  # ends mid-episode
+    assert pool.get(game, 2, EnvConfig(), max_steps=40) is used
+    assert pool.get(game, 2, EnvConfig(), max_steps=40, slot=1) is not used
+    again = _play(used, [5, 6], actions)
+    with VectorAtari(game, 2, max_steps=40) as new:
+        fresh = _play(new, [5, 6], actions)
+    for a, b in zip(again, fresh, strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert sum(int(np.sum(x)) for x in fresh[4::5]) > 0  # episodes were cut (and reset) on the way
+    pool.close()

@@ -173,8 +173,9 @@ def train_controller(
     frames: int | None = None,
     progress: bool = True,
 ) -> tuple[ControllerState, EpisodeLog]:
-    """One exposure of C to `task`: A2C over `a2c.n_envs` fresh `VectorAtari` envs for
-    ceil(frames / (N·n)) rollouts of n = a2c.n_steps steps, with V (`vae_params`) and M
+    """One exposure of C to `task`: A2C over `a2c.n_envs` `VectorAtari` envs (the trainer's
+    `EnvPool`, reset with this exposure's seeds) for ceil(frames / (N·n)) rollouts of
+    n = a2c.n_steps steps, with V (`vae_params`) and M
     (`mdn_params`) frozen. With `pseudo_samples` (Rollouts of M*/C*), a distillation phase
     follows every `a2c.distill_every` real frames (module docstring); they must come from a
     snapshot with C* (without one their policy_logits are zeros, a uniform teacher). With
@@ -361,21 +362,15 @@ def _host_acting(
     rollout and its A2C update."""
     n_envs = trainer.a2c.n_envs
     groups = env_groups(n_envs, trainer.a2c.env_groups)
-    with contextlib.ExitStack() as stack:
-        envs = [
-            stack.enter_context(
-                VectorAtari(
-                    task,
-                    g.stop - g.start,
-                    env_config=trainer.env_config,
-                    max_steps=trainer.max_episode_steps,
-                )
-            )
-            for g in groups
-        ]
-        actor = _HostActor(trainer, envs, groups, key, vae_params, mdn_params, tracker, penalty)
-        actor.reset(env_seeds(seed, n_envs))
-        yield actor.rollout_step
+    envs = [
+        trainer.envs.get(
+            task, g.stop - g.start, trainer.env_config, trainer.max_episode_steps, slot=i
+        )
+        for i, g in enumerate(groups)
+    ]
+    actor = _HostActor(trainer, envs, groups, key, vae_params, mdn_params, tracker, penalty)
+    actor.reset(env_seeds(seed, n_envs))
+    yield actor.rollout_step
 
 
 @contextlib.contextmanager
@@ -393,37 +388,35 @@ def _xla_acting(
     (`make_xla_rollout_fn`), stepping the envs from inside XLA; the host reads each step's
     rewards and episode ends back for the episode log (module docstring)."""
     n_envs = trainer.a2c.n_envs
-    with VectorAtari(
-        task, n_envs, env_config=trainer.env_config, max_steps=trainer.max_episode_steps
-    ) as env:
-        frames = env.reset(env_seeds(seed, n_envs))
-        acting = trainer.xla_start(vae_params, mdn_params, env.xla_handle(), frames, key)
-        frame = 0
+    env = trainer.envs.get(task, n_envs, trainer.env_config, trainer.max_episode_steps)
+    frames = env.reset(env_seeds(seed, n_envs))
+    acting = trainer.xla_start(vae_params, mdn_params, env.xla_handle(), frames, key)
+    frame = 0
 
-        def rollout_step(state: ControllerState) -> ControllerState:
-            nonlocal acting, frame
-            if penalty is None:
-                state, acting, _, log = trainer.xla_rollout(state, vae_params, mdn_params, acting)
-            else:
-                state, acting, _, log = trainer.xla_rollout_penalized(
-                    state, vae_params, mdn_params, acting, penalty
-                )
-            raw, terminated, truncated, reset = jax.device_get(log)
-            for t in range(raw.shape[0]):
-                frame += n_envs
-                step = StepResult(
-                    obs=None,
-                    raw_reward=raw[t],
-                    reward=clip_reward(raw[t]),
-                    terminated=terminated[t],
-                    truncated=truncated[t],
-                    lives=None,
-                    is_reset_step=reset[t],
-                )
-                tracker.update(step, frame)
-            return state
+    def rollout_step(state: ControllerState) -> ControllerState:
+        nonlocal acting, frame
+        if penalty is None:
+            state, acting, _, log = trainer.xla_rollout(state, vae_params, mdn_params, acting)
+        else:
+            state, acting, _, log = trainer.xla_rollout_penalized(
+                state, vae_params, mdn_params, acting, penalty
+            )
+        raw, terminated, truncated, reset = jax.device_get(log)
+        for t in range(raw.shape[0]):
+            frame += n_envs
+            step = StepResult(
+                obs=None,
+                raw_reward=raw[t],
+                reward=clip_reward(raw[t]),
+                terminated=terminated[t],
+                truncated=truncated[t],
+                lives=None,
+                is_reset_step=reset[t],
+            )
+            tracker.update(step, frame)
+        return state
 
-        yield rollout_step
+    yield rollout_step
 
 
 # ---- baseline ----------------------------------------------------------------------------------

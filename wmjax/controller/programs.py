@@ -54,7 +54,7 @@ from wmjax.controller.a2c import (
     make_controller,
     make_controller_optimizer,
 )
-from wmjax.data.envs import xla_env_step
+from wmjax.data.envs import EnvPool, xla_env_step
 from wmjax.models.controller import Controller
 from wmjax.models.losses import a2c_loss, controller_distillation_loss, nstep_returns
 from wmjax.models.mdn_rnn import MDNRNN, Carry, zero_carry
@@ -327,6 +327,7 @@ class ControllerTrainer:
     max_episode_steps: int = MAX_EPISODE_STEPS
     distill_batch_rollouts: int = DISTILL_BATCH_ROLLOUTS
     head_init_scale: float = HEAD_INIT_SCALE
+    envs: EnvPool = dataclasses.field(default_factory=EnvPool)  # C's emulators, reused
 
     def init(self, key: jax.Array) -> ControllerState:
         """Fresh C parameters and optimizer states from `key`."""

@@ -249,3 +249,28 @@ def make_gym_env(game: str, env_config: EnvConfig = EnvConfig(), **kwargs) -> gy
     )
     _check_action_set(env.unwrapped._action_set, game)
     return env
+
+
+class EnvPool:
+    """`VectorAtari`s kept for reuse: one per (game, envs, settings, episode limit, slot), made
+    on first use and handed out again afterwards. A reset with seeds makes a used emulator
+    step exactly as a new one (tests/test_envs.py), so C's exposures, which reset their envs
+    with the exposure's seeds, reuse them instead of loading N ROMs again each time (0.1 s per
+    emulator). One user at a time per key; `close` closes them all."""
+
+    def __init__(self) -> None:
+        self._envs: dict[tuple, VectorAtari] = {}
+
+    def get(
+        self, game: str, n_envs: int, env_config: EnvConfig, max_steps: int, slot: int = 0
+    ) -> VectorAtari:
+        """The pool's envs of these settings (`slot` tells apart several used at once)."""
+        key = (game, n_envs, env_config, max_steps, slot)
+        if key not in self._envs:
+            self._envs[key] = VectorAtari(game, n_envs, env_config=env_config, max_steps=max_steps)
+        return self._envs[key]
+
+    def close(self) -> None:
+        for env in self._envs.values():
+            env.close()
+        self._envs.clear()
