@@ -10,8 +10,8 @@ regenerates them, so the pool is never stored twice); so does the noise control,
 untrained M*/C*, and real replay on segments of its reservoir as the exposure leaves it (M*'s h,
 C*'s logits: `wmjax.continual.methods.replay_teacher`). The penalty methods' C adds the pull
 toward C* to its A2C loss instead (`ControllerPenalty`: EWC with the Fisher of C's own loss, L2
-with F = 1), with the strength λ of M's. Env seeds and action draws come from (seed, replication, exposure) alone, so
-the methods stay paired.
+with F = 1), with the strength λ of M's. Env seeds and action draws come from (seed,
+replication, exposure) alone, so the methods stay paired.
 """
 
 from __future__ import annotations
@@ -102,19 +102,18 @@ def _teacher_samples(
     """What member `index`'s C distils from C* on at the end of this exposure (module
     docstring): M*/C*'s rollouts for the pool methods, reservoir segments for real replay;
     None before the method keeps anything, and for the other methods."""
-    if not plan.rehearses:
+    rows = member.spec.rows
+    if not plan.rehearses or rows == "none":
         return None
     snapshot = member_slice(state.snapshot, index)
     teacher = member_slice(state.controller_snapshot, index)
     pos = plan.position
-    if member.spec.rows == "pool":  # the very rollouts M rehearsed on in this exposure
+    if rows == "pool":  # the very rollouts M rehearsed on in this exposure
         return pseudo_samples(programs, snapshot, member.replication, pos.exposure, 0, teacher)
-    if member.spec.rows == "replay":
-        reservoir = member_slice(state.reservoir, index)
-        return replayed_samples(
-            programs, reservoir, snapshot, teacher, member.replication, pos.exposure
-        )
-    return None
+    reservoir = member_slice(state.reservoir, index)  # rows == "replay"
+    return replayed_samples(
+        programs, reservoir, snapshot, teacher, member.replication, pos.exposure
+    )
 
 
 def _controller_penalty(

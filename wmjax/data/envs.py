@@ -16,6 +16,7 @@ that no collector records them as transitions.
 from __future__ import annotations
 
 import os
+import weakref
 from typing import NamedTuple
 
 import gymnasium as gym
@@ -256,10 +257,12 @@ class EnvPool:
     on first use and handed out again afterwards. A reset with seeds makes a used emulator
     step exactly as a new one (tests/test_envs.py), so C's exposures, which reset their envs
     with the exposure's seeds, reuse them instead of loading N ROMs again each time (0.1 s per
-    emulator). One user at a time per key; `close` closes them all."""
+    emulator). One user at a time per key; `close` closes them all, as does dropping the pool
+    (its owner, a run's C trainer, going away)."""
 
     def __init__(self) -> None:
         self._envs: dict[tuple, VectorAtari] = {}
+        self._finalizer = weakref.finalize(self, _close_all, self._envs)
 
     def get(
         self, game: str, n_envs: int, env_config: EnvConfig, max_steps: int, slot: int = 0
@@ -271,6 +274,10 @@ class EnvPool:
         return self._envs[key]
 
     def close(self) -> None:
-        for env in self._envs.values():
-            env.close()
-        self._envs.clear()
+        _close_all(self._envs)
+
+
+def _close_all(envs: dict[tuple, VectorAtari]) -> None:
+    for env in envs.values():
+        env.close()
+    envs.clear()
