@@ -103,6 +103,27 @@ def test_space_to_depth_conv_equals_strided_conv(size, kernel):
     np.testing.assert_allclose(got, expected, atol=1e-5)
 
 
+@pytest.mark.parametrize("size,kernel,channels", [(31, 4, 3), (15, 2, 12), (7, 3, 5), (2, 1, 4)])
+def test_gemm_conv_equals_lax_conv(size, kernel, channels):
+    x = normal(size, (3, size, size + 2, channels))
+    w = normal(kernel, (kernel, kernel, channels, 7))
+    expected = jax.lax.conv_general_dilated(
+        x, w, (1, 1), "VALID", dimension_numbers=("NHWC", "HWIO", "NHWC")
+    )
+    got = jax.jit(lambda x, w: vae_lib.conv_stride1_valid(x, w, gemm=True))(x, w)
+    assert got.shape == expected.shape
+    np.testing.assert_allclose(got, expected, atol=2e-5 * kernel * kernel * channels)
+
+
+def test_encode_frozen_equals_plain_encode(params, images):
+    expected = jax.jit(lambda p, x: PLAIN.apply(p, x, method=VAE.encode))(params, images)
+    frozen = jax.jit(lambda p, x: FAST.apply(p, x, method=VAE.encode_frozen))(params, images)
+    assert tree_max_abs_diff(frozen, expected) <= 1e-5
+    # the plain formulation has no gemm path: encode_frozen is its encode
+    plain_frozen = jax.jit(lambda p, x: PLAIN.apply(p, x, method=VAE.encode_frozen))(params, images)
+    assert tree_max_abs_diff(plain_frozen, expected) == 0.0
+
+
 @pytest.mark.parametrize("size,kernel", [(1, 5), (5, 5), (4, 6), (3, 3)])
 def test_phase_conv_transpose_equals_flax_and_lax(size, kernel):
     x, w = normal(size, (2, size, size + 1, 3)), normal(kernel, (kernel, kernel, 3, 5))
@@ -229,7 +250,7 @@ def test_train_vae_early_stopping_and_resume(tmp_path):
     # min_delta so large that only the first epoch counts as an improvement
     cfg = VAEConfig(
         batch_size=8, epoch_samples=16, patience=2, min_delta=1e9, max_epochs=2,
-        test_samples=8, encode_batch=8,
+        test_samples=8, encode_batch=8, test_batch=8,
     )  # fmt: skip
     run = dict(test_frames=test_frames, progress=False)
     interrupted = train_vae(cfg, train_frames, tmp_path / "resumed", **run)

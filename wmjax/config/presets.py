@@ -45,7 +45,14 @@ def _cpu() -> ExperimentConfig:
         data=_replace(
             base.data, rollouts_per_game=100, min_len=100, max_len=400, rollouts_per_shard=25
         ),
-        vae=_replace(base.vae, epoch_samples=10_000, patience=3, max_epochs=8, test_samples=2_000),
+        vae=_replace(
+            base.vae,
+            epoch_samples=10_000,
+            patience=3,
+            max_epochs=8,
+            test_samples=2_000,
+            encode_batch=32,  # forward only: 3× faster than 256 on the AMD CPU (docs/timings.md)
+        ),
         mdn=_replace(base.mdn, eval_segments=256),
         rehearsal=_replace(base.rehearsal, agent_rollouts=90),
         # C at the budget that fits the hour: 6,000 frames per exposure, 8 envs, episodes
@@ -86,6 +93,7 @@ def _smoke() -> ExperimentConfig:
             max_epochs=2,
             test_samples=32,
             encode_batch=64,
+            test_batch=64,
         ),
         mdn=_replace(
             base.mdn,

@@ -125,7 +125,11 @@ class VAEConfig:
     test_samples: int = 10_000
     """Test frames scored after every V epoch (a fixed subset)."""
     encode_batch: int = 256
-    """Frames per batch when encoding the dataset to mu, logvar."""
+    """Frames per batch when encoding the dataset to mu, logvar (V forward only: the latents do
+    not depend on it; the cpu preset's 32 encodes 3× faster than 256 on a CPU, docs/timings.md)."""
+    test_batch: int = 256
+    """Frames per batch when scoring V's test frames after each epoch (each batch draws its
+    own ε: part of the test loss's definition)."""
 
     def __post_init__(self) -> None:
         _check_positive_ints(self, "vae", ("latent_dim", "batch_size"))
@@ -151,7 +155,7 @@ class VAEConfig:
             "'fast' or 'plain'",
             self.formulation,
         )
-        _check_positive_ints(self, "vae", ("test_samples", "encode_batch"))
+        _check_positive_ints(self, "vae", ("test_samples", "encode_batch", "test_batch"))
 
 
 @dataclass(frozen=True)

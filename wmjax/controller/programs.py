@@ -90,7 +90,7 @@ def make_act_fn(
     ) -> tuple[ActOutputs, ActorCarry]:
         vae_params = jax.lax.stop_gradient(vae_params)
         mdn_params = jax.lax.stop_gradient(mdn_params)
-        z, _ = vae_model.apply(vae_params, to_unit_float(frames), method=VAE.encode)
+        z, _ = vae_model.apply(vae_params, to_unit_float(frames), method=VAE.encode_frozen)
         starts = jnp.asarray(episode_start, bool)[:, None]
         lstm = jax.tree.map(lambda x: jnp.where(starts, 0.0, x), carry.lstm)
         lstm = mdn_model.apply(mdn_params, lstm, z, method=MDNRNN.lstm_step)
@@ -226,7 +226,7 @@ def _make_observe(vae_model: VAE, mdn_model: MDNRNN) -> Callable[..., tuple[jax.
     def observe(vae_params, mdn_params, lstm, frames, starts):
         vae_params = jax.lax.stop_gradient(vae_params)
         mdn_params = jax.lax.stop_gradient(mdn_params)
-        z, _ = vae_model.apply(vae_params, to_unit_float(frames), method=VAE.encode)
+        z, _ = vae_model.apply(vae_params, to_unit_float(frames), method=VAE.encode_frozen)
         lstm = jax.tree.map(lambda x: jnp.where(starts[:, None], 0.0, x), lstm)
         return z, mdn_model.apply(mdn_params, lstm, z, method=MDNRNN.lstm_step)
 

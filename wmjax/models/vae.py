@@ -63,9 +63,22 @@ _DIMENSIONS = ("NHWC", "HWIO", "NHWC")
 
 
 def conv_stride1_valid(
-    x: jax.Array, kernel: jax.Array, compute_dtype: str = "float32"
+    x: jax.Array, kernel: jax.Array, compute_dtype: str = "float32", gemm: bool = False
 ) -> jax.Array:
-    """Stride-1 VALID cross-correlation, NHWC input and HWIO kernel."""
+    """Stride-1 VALID cross-correlation, NHWC input and HWIO kernel.
+
+    With `gemm`, as one matrix product of the input's k×k patches, (B·H'·W', k·k·C) in (row,
+    col, c) order, with the kernel as a (k·k·C, O) matrix: the same sums in another order. Used
+    where V only runs forward (`VAE.encode_frozen`): there it is faster on a CPU than XLA's
+    convolution, under a gradient slower (docs/timings.md).
+    """
+    if gemm:
+        kh, kw, c, o = kernel.shape
+        b, out_h, out_w = x.shape[0], x.shape[1] - kh + 1, x.shape[2] - kw + 1
+        taps = [x[:, r : r + out_h, s : s + out_w] for r in range(kh) for s in range(kw)]
+        patches = jnp.concatenate(taps, axis=-1).reshape(b * out_h * out_w, kh * kw * c)
+        out = precision.matmul(patches, kernel.reshape(kh * kw * c, o), compute_dtype)
+        return out.reshape(b, out_h, out_w, o)
     return precision.conv(
         x,
         kernel,
@@ -77,7 +90,7 @@ def conv_stride1_valid(
 
 
 def conv_stride2_via_space_to_depth(
-    x: jax.Array, kernel: jax.Array, compute_dtype: str = "float32"
+    x: jax.Array, kernel: jax.Array, compute_dtype: str = "float32", gemm: bool = False
 ) -> jax.Array:
     """VALID stride-2 conv with an even k×k HWIO kernel, as space-to-depth + stride-1 conv.
 
@@ -92,7 +105,7 @@ def conv_stride2_via_space_to_depth(
     c, o = kernel.shape[2], kernel.shape[3]
     kernel = kernel.reshape(half, 2, half, 2, c, o).transpose(0, 2, 1, 3, 4, 5)
     kernel = kernel.reshape(half, half, 4 * c, o)
-    return conv_stride1_valid(space_to_depth(x), kernel, compute_dtype)
+    return conv_stride1_valid(space_to_depth(x), kernel, compute_dtype, gemm)
 
 
 def _pad_front_to_even(kernel: jax.Array) -> jax.Array:
@@ -147,12 +160,12 @@ class FastConv(nn.Module):
     compute_dtype: str = "float32"
 
     @nn.compact
-    def __call__(self, x: jax.Array) -> jax.Array:
-        """(B, H, W, C) → (B, (H-k)//2+1, (W-k)//2+1, features)."""
+    def __call__(self, x: jax.Array, gemm: bool = False) -> jax.Array:
+        """(B, H, W, C) → (B, (H-k)//2+1, (W-k)//2+1, features); `gemm`: `conv_stride1_valid`'s."""
         shape = (self.kernel_size, self.kernel_size, x.shape[-1], self.features)
         kernel = self.param("kernel", _kernel_init, shape)
         bias = self.param("bias", _bias_init, (self.features,))
-        return conv_stride2_via_space_to_depth(x, kernel, self.compute_dtype) + bias
+        return conv_stride2_via_space_to_depth(x, kernel, self.compute_dtype, gemm) + bias
 
 
 class FastConvTranspose(nn.Module):
@@ -229,13 +242,20 @@ class VAE(nn.Module):
             _conv_transpose(self.formulation, f, k, dtype) for f, k in DECODER_LAYERS
         ]
 
-    def encode(self, x: jax.Array) -> tuple[jax.Array, jax.Array]:
-        """Images (B, 64, 64, 3) in [0, 1] → (μ, log σ²), each (B, L)."""
+    def encode(self, x: jax.Array, gemm: bool = False) -> tuple[jax.Array, jax.Array]:
+        """Images (B, 64, 64, 3) in [0, 1] → (μ, log σ²), each (B, L). `gemm` (the fast
+        formulation only): its convs as patch matrix products (`conv_stride1_valid`)."""
         h = x
         for conv in self.encoder_convs:
-            h = nn.relu(conv(h))
+            h = nn.relu(conv(h, gemm) if self.formulation == "fast" else conv(h))
         h = h.reshape(h.shape[0], -1)
         return self.encoder_mu(h), self.encoder_logvar(h)
+
+    def encode_frozen(self, x: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """`encode` where V only runs forward (the latents of the dataset, C's and the agent's
+        frames): the fast formulation's convs as patch matrix products, 1.4-3.5× faster on the
+        AMD CPU at the batches used (docs/timings.md); the same sums in another order."""
+        return self.encode(x, gemm=True)
 
     def decode(self, z: jax.Array) -> jax.Array:
         """Latents (B, L) → images (B, 64, 64, 3) in (0, 1)."""

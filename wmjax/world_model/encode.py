@@ -21,7 +21,7 @@ def make_vae_encoder(model: VAE) -> Callable[[Any, jax.Array], tuple[jax.Array, 
     float16."""
 
     def encode(params: Any, frames: jax.Array) -> tuple[jax.Array, jax.Array]:
-        mu, logvar = model.apply(params, to_unit_float(frames), method=VAE.encode)
+        mu, logvar = model.apply(params, to_unit_float(frames), method=VAE.encode_frozen)
         return mu.astype(jnp.float16), logvar.astype(jnp.float16)
 
     return jax.jit(encode)

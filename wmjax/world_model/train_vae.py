@@ -379,7 +379,7 @@ def _run_epoch(
         progress=progress,
     )
     test_key = named_key(seed, Domain.VAE, VaeStream.TEST_NOISE)
-    test = evaluate_vae(programs.eval_step, state.params, test_frames, test_key, cfg.encode_batch)
+    test = evaluate_vae(programs.eval_step, state.params, test_frames, test_key, cfg.test_batch)
     train_loss = float(np.mean(jax.device_get(train_losses)))
     _check_finite(epoch, train_loss, test["loss"], state.params)
     return state, _record_epoch(cfg, record, epoch, train_loss, test, images_per_s)
@@ -416,7 +416,7 @@ def train_vae(
 
     `cfg` is a `wmjax.config.VAEConfig` (any object with its attribute names). An epoch is
     `cfg.epoch_samples // cfg.batch_size` steps. After each epoch the test loss (same objective
-    as training, one fixed ε per test frame, in batches of `cfg.encode_batch`) over a fixed
+    as training, one fixed ε per test frame, in batches of `cfg.test_batch`) over a fixed
     seeded subset of `cfg.test_samples` test frames is computed; training stops when `cfg.patience`
     epochs in a row bring no decrease greater than `cfg.min_delta`, or after `cfg.max_epochs`.
     A checkpoint (train state, best parameters, history) is written to
