@@ -107,11 +107,13 @@ class Run:
         check; FileNotFoundError when V has none yet)."""
         import jax
 
-        from wmjax.infra.checkpoint import restore_checkpoint
+        from wmjax.infra.checkpoint import restore_checkpoint, restore_template
         from wmjax.world_model.train_vae import CHECKPOINT_SUBDIR, init_vae_train_state
 
         vae = self.vae_programs
-        state = init_vae_train_state(vae.model, vae.optimizer, jax.random.PRNGKey(0))
+        state = restore_template(
+            lambda: init_vae_train_state(vae.model, vae.optimizer, jax.random.PRNGKey(0))
+        )
         # the layout `train_vae` saves: the train state and the best parameters
         template = {"state": state, "best_params": state.params}
         directory = self.path / CHECKPOINT_SUBDIR

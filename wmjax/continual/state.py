@@ -24,6 +24,7 @@ from wmjax.continual.methods import (
 from wmjax.continual.plan import MemberPlan
 from wmjax.continual.schedule import Member
 from wmjax.continual.segments import segment_template
+from wmjax.infra.checkpoint import restore_template
 from wmjax.infra.rng import (
     EpochStream,
     ExposureStream,
@@ -144,15 +145,17 @@ def untrained_losses(programs: LoopPrograms, test_segments: MDNBatch) -> list[li
 def param_template(programs: LoopPrograms) -> Any:
     """A pytree shaped like one member's M parameters (to restore saved parameters into)."""
     key = jax.random.PRNGKey(0)
-    state = init_mdn_state(programs.model, programs.optimizer, key, programs.config.mdn.seq_len)
-    return state.params
+    seq_len = programs.config.mdn.seq_len
+    return restore_template(
+        lambda: init_mdn_state(programs.model, programs.optimizer, key, seq_len).params
+    )
 
 
 def controller_template(programs: LoopPrograms) -> Any:
     """A pytree shaped like one member's C parameters (None without the controller)."""
     if programs.controller is None:
         return None
-    return programs.controller.init(jax.random.key(0)).params
+    return restore_template(lambda: programs.controller.init(jax.random.key(0)).params)
 
 
 def pool_key(config: ExperimentConfig, replication: int, exposure: int, draw: int) -> jax.Array:

@@ -56,6 +56,15 @@ class CheckpointCorruptError(ValueError):
 # ---- helpers -----------------------------------------------------------------------------------
 
 
+def restore_template(make: Callable[[], Any]) -> Any:
+    """The pytree `make()` returns, as zeros of its shapes and dtypes, found without running
+    `make` (`jax.eval_shape`): a template to restore into that costs no compile or init (a
+    fresh V, M or C state compiles its initialisers: seconds per process). Not for typed keys."""
+    return jax.tree.map(
+        lambda leaf: jax.device_put(np.zeros(leaf.shape, leaf.dtype)), jax.eval_shape(make)
+    )
+
+
 def _is_typed_key(leaf: Any) -> bool:
     return hasattr(leaf, "dtype") and jnp.issubdtype(leaf.dtype, jax.dtypes.prng_key)
 
