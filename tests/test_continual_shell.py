@@ -18,6 +18,10 @@ from wmjax.continual.schedule import schedules_for
 from wmjax.infra import distributed
 
 
+def total_epochs(config) -> int:
+    return config.schedule.epochs_per_task * len(config.tasks)
+
+
 @pytest.fixture(scope="module")
 def setup(fake_latents):
     smoke = preset("smoke")  # M only here: C's part of the loop is tested in test_run
@@ -67,7 +71,7 @@ def test_paired_conditions_deterministic_and_vmapped_equal(setup, run, reference
     for rep, rep_again, rep_vmapped in zip(reference, again, vmapped, strict=True):
         with_curve = np.array(rep["test_loss"]["with_rehearsal"])
         without_curve = np.array(rep["test_loss"]["without_rehearsal"])
-        assert with_curve.shape == (9, 3)
+        assert with_curve.shape == (total_epochs(config), 3)
         # the first exposure never rehearses: both conditions are identical there
         np.testing.assert_array_equal(with_curve[:first_epochs], without_curve[:first_epochs])
         assert not np.array_equal(with_curve, without_curve)
@@ -80,7 +84,7 @@ def test_paired_conditions_deterministic_and_vmapped_equal(setup, run, reference
         for line in (tmp_path / "a" / "log.jsonl").read_text().splitlines()
         for row in json.loads(line)["members"]
     ]
-    assert len(rows) == 9 * 2 * config.replications
+    assert len(rows) == total_epochs(config) * 2 * config.replications
     assert {row["condition"] for row in rows} == {"with_rehearsal", "without_rehearsal"}
 
 
@@ -213,8 +217,8 @@ def test_early_stopped_epochs_train_nothing(setup, run, tmp_path):
 
 @pytest.mark.parametrize("methods", [PAPER_METHODS, METHODS], ids=["paper", "every_method"])
 def test_entry_points_trace_once_across_exposures(setup, tmp_path, monkeypatch, methods):
-    """Nine exposures (three per task) of every group, killed and resumed from the checkpoint
-    on disk: every compiled entry point of the loop (each method's epoch train-and-score,
+    """Every exposure (two per task in the smoke preset) of every group, killed and resumed
+    from the checkpoint on disk: every compiled entry point of the loop (each method's epoch train-and-score,
     evaluation, pool generation, freeze) is traced once; the baselines' reservoir and Fisher
     resume from the checkpoint too."""
     config, train, test = setup
@@ -229,7 +233,7 @@ def test_entry_points_trace_once_across_exposures(setup, tmp_path, monkeypatch, 
         run_once()
     restore()
     results = run_once()
-    assert len(results[0]["schedule"]) == 9
+    assert len(results[0]["schedule"]) == config.schedule.exposures_per_task * len(config.tasks)
     counts = dict(programs.trace_counts)
     once = ("make_pools", "train_and_score[with_sim=True]")
     assert {name: counts.get(name) for name in once} == dict.fromkeys(once, 1)

@@ -122,7 +122,8 @@ def _smoke() -> ExperimentConfig:
             sim_per_batch=4,
             agent_rollouts=3,
         ),
-        schedule=_replace(base.schedule, epochs_per_task=3, exposures_per_task=3, min_epochs=1),
+        # two exposures per task (6 in all) still rehearse, revisit every task and forget
+        schedule=_replace(base.schedule, epochs_per_task=2, exposures_per_task=2, min_epochs=1),
     )
 
 

@@ -12,7 +12,8 @@ network either way):
   stride-1 conv with the kernel regrouped; a stride-2 transposed conv is one stride-1 conv that
   computes all four output phases, then depth-to-space; the transposed conv of a 1×1 input is a
   dense layer. The kernels are rearranged inside the forward pass, so gradients flow to the Ha
-  layout. Both are exact reformulations (equal up to float rounding).
+  layout. Both are exact reformulations (equal up to float rounding). Where V only runs
+  forward (`VAE.encode_frozen`), its stride-1 convs are patch matrix products instead.
 
 Inputs are float images in [0, 1], NHWC. Shape legend: B batch, L latent dims, H×W×C images.
 """
@@ -253,8 +254,8 @@ class VAE(nn.Module):
 
     def encode_frozen(self, x: jax.Array) -> tuple[jax.Array, jax.Array]:
         """`encode` where V only runs forward (the latents of the dataset, C's and the agent's
-        frames): the fast formulation's convs as patch matrix products, 1.4-3.5× faster on the
-        AMD CPU at the batches used (docs/timings.md); the same sums in another order."""
+        frames): the fast formulation's convs as patch matrix products, the same sums in another
+        order; on the AMD CPU 1.5-1.6× faster at batches of 16 and 32 (docs/timings.md)."""
         return self.encode(x, gemm=True)
 
     def decode(self, z: jax.Array) -> jax.Array:
