@@ -224,6 +224,7 @@ def test_each_group_kept_what_its_method_says(methods_run):
     for task, latents in load_task_latents(methods_run, config.tasks, "train").items():
         owner.update({row.tobytes(): task for row in np.asarray(latents.mu)})
     stored = np.asarray(replay.buffer.mu)[0]  # replication 0: (K, T, L) float16
+    stored = stored[: min(offered, len(stored))]  # slot i holds segment i while it fills
     tasks = {owner.get(segment[0].tobytes()) for segment in stored}
     assert tasks == set(config.tasks)  # real segments of every task, and nothing else
 
