@@ -126,7 +126,8 @@ class VAEConfig:
     """Test frames scored after every V epoch (a fixed subset)."""
     encode_batch: int = 256
     """Frames per batch when encoding the dataset to mu, logvar (V forward only: the latents do
-    not depend on it; the cpu preset's 32 encodes 3× faster than 256 on a CPU, docs/timings.md)."""
+    not depend on it; the cpu preset's 32 encoded 3× faster than 256 on the AMD CPU,
+    docs/timings.md)."""
     test_batch: int = 256
     """Frames per batch when scoring V's test frames after each epoch (each batch draws its
     own ε: part of the test loss's definition)."""
