@@ -218,9 +218,9 @@ def test_early_stopped_epochs_train_nothing(setup, run, tmp_path):
 @pytest.mark.parametrize("methods", [PAPER_METHODS, METHODS], ids=["paper", "every_method"])
 def test_entry_points_trace_once_across_exposures(setup, tmp_path, monkeypatch, methods):
     """Every exposure (two per task in the smoke preset) of every group, killed and resumed
-    from the checkpoint on disk: every compiled entry point of the loop (each method's epoch train-and-score,
-    evaluation, pool generation, freeze) is traced once; the baselines' reservoir and Fisher
-    resume from the checkpoint too."""
+    from the checkpoint on disk: every compiled entry point of the loop (each method's epoch
+    train-and-score, evaluation, pool generation, freeze) is traced once; the baselines'
+    reservoir and Fisher resume from the checkpoint too."""
     config, train, test = setup
     config = dataclasses.replace(config, replications=1, methods=methods)
     programs = build_loop_programs(config)

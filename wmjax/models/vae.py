@@ -162,7 +162,8 @@ class FastConv(nn.Module):
 
     @nn.compact
     def __call__(self, x: jax.Array, gemm: bool = False) -> jax.Array:
-        """(B, H, W, C) → (B, (H-k)//2+1, (W-k)//2+1, features); `gemm`: `conv_stride1_valid`'s."""
+        """(B, H, W, C) → (B, (H-k)//2+1, (W-k)//2+1, features); `gemm` as in
+        `conv_stride1_valid`."""
         shape = (self.kernel_size, self.kernel_size, x.shape[-1], self.features)
         kernel = self.param("kernel", _kernel_init, shape)
         bias = self.param("bias", _bias_init, (self.features,))
