@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from wmjax.analysis.field_metrics import field_metrics
+from wmjax.analysis.field_metrics import best_strengths, field_metrics
 from wmjax.analysis.plots_methods import (
     format_bytes,
     methods_report_section,
@@ -256,3 +256,21 @@ def test_figures_and_report(tmp_path):
     assert section.count("\n- **") == len(methods)
     assert "**ewc**: significantly worse than pseudo-rehearsal" in section
     assert format_bytes(512) == "512 B" and format_bytes(None) == "n/a"
+
+
+def test_sweep_choice_is_the_lowest_mean_integrated_loss():
+    """`best_strengths` (the λ sweep's choice) on a hand-made replication: each strength's
+    mean integrated loss over tasks, the lowest one chosen per method, the references beside."""
+    base = {m: np.array(c, dtype=float).T for m, c in HAND_CURVES.items()}
+    curves = {
+        "with_rehearsal": base["with_rehearsal"],  # areas A 23.5, B 24.0: mean 23.75
+        "without_rehearsal": base["without_rehearsal"],  # 27.5, 31.0: 29.25
+        "ewc@10": base["without_rehearsal"],
+        "ewc@1e+07": base["real_replay"],  # 20.5, 28.0: 24.25
+        "l2_snapshot@0.01": base["with_rehearsal"] + 1.0,  # every loss + 1: areas + 8 each
+    }
+    field = field_metrics([record(SCHEDULE, curves, [6.0, 7.0])], TASKS, list(curves))
+    sweep = best_strengths(field)
+    assert sweep["reference"] == {"with_rehearsal": 23.75, "without_rehearsal": 29.25}
+    assert sweep["ewc"] == {"strengths": {"10": 29.25, "1e+07": 24.25}, "best": "1e+07"}
+    assert sweep["l2_snapshot"] == {"strengths": {"0.01": 31.75}, "best": "0.01"}
