@@ -4,8 +4,10 @@ experiment's, so the strengths the methods harness uses are not tuned on its own
 
 M only, the main experiment's schedule at the preset's data size, 2 replications on the cpu
 preset. The strength with the lowest mean integrated test loss (mean over tasks and
-replications) becomes each method's default (`wmjax.config.methods.BaselinesConfig`); the
-report's methods table and `metrics["field_metrics"]` give every strength's numbers.
+replications, `metrics["sweep"]`) becomes each method's default
+(`wmjax.config.methods.BaselinesConfig`) unless the run cannot tell it from the default it
+would replace (docs/methods.md); the report's methods table and `metrics["field_metrics"]`
+give every strength's numbers.
 """
 
 from __future__ import annotations
@@ -20,8 +22,12 @@ from wmjax.pipeline.stages import Figures, FinishedRun, run_experiment
 GAMES = ("space_invaders", "ms_pacman", "seaquest")
 """Three of the 13 games, none of the main experiment's."""
 
-EWC_LAMBDAS = (1e2, 1e3, 1e4, 1e5, 1e6)
-L2_LAMBDAS = (0.01, 0.1, 1.0, 10.0)
+EWC_LAMBDAS = (1e2, 1e3, 1e4, 1e5, 1e6, 1e7, 1e8)
+L2_LAMBDAS = (0.001, 0.01, 0.1, 1.0, 10.0)
+"""The grids (docs/methods.md): the first sweep's (EWC 1e2..1e6, L2 0.01..10) chose each
+method's smallest or largest strength, so each grid goes two decades (EWC) or one (L2) past
+that edge; those edges were measured in a run of the sweep's methods at 1e5..1e8 and
+0.001, 0.01 (`--methods`)."""
 REPLICATIONS = {"smoke": 1, "cpu": 2, "paper": 5}
 
 

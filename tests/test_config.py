@@ -137,3 +137,23 @@ def test_the_run_directory_holds_the_seed():
 def test_every_master_seed_shares_one_dataset():
     assert parse_experiment(["--preset", "smoke", "--seed", "3"]).data.seed == 0
     assert parse_experiment(["--preset", "smoke", "--data.seed", "2"]).data.seed == 2
+
+
+@pytest.mark.parametrize("name", PRESETS)
+def test_methods_sweep_definition(name):
+    """The λ sweep: valid at every preset, on games outside the main experiment's, M only,
+    and each penalty method's default strength is one of its grid's."""
+    from wmjax.config.checks import MAIN_GAMES
+    from wmjax.config.methods import BaselinesConfig, method_strength
+
+    sweep = load_experiment("methods_sweep")
+    config = sweep.config(name)
+    assert not set(config.tasks) & set(MAIN_GAMES) and config.vae_games == config.tasks
+    assert not config.a2c.enabled and config.methods[:2] == ("with_rehearsal", "without_rehearsal")
+    strengths = {
+        base: {method_strength(m, config.baselines) for m in config.methods if m.startswith(base)}
+        for base in ("ewc@", "l2_snapshot@")
+    }
+    assert strengths == {"ewc@": set(sweep.EWC_LAMBDAS), "l2_snapshot@": set(sweep.L2_LAMBDAS)}
+    defaults = BaselinesConfig()
+    assert defaults.ewc_lambda in sweep.EWC_LAMBDAS and defaults.l2_lambda in sweep.L2_LAMBDAS

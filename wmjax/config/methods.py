@@ -93,7 +93,8 @@ class BaselinesConfig:
     ewc_decay: float = 0.9
     """γ of online EWC: F ← γ F + F_exposure at each exposure boundary."""
     l2_lambda: float = 0.01
-    """λ of l2_snapshot's penalty λ/2 · Σ (θ − θ*)²: the best of the same sweep."""
+    """λ of l2_snapshot's penalty λ/2 · Σ (θ − θ*)²: the best of the same sweep's first run
+    (its second could not tell 0.001 from it)."""
 
     def __post_init__(self) -> None:
         for name in ("replay_segments", "replay_bytes"):
