@@ -181,3 +181,65 @@ def test_rmsprop_matches_pytorch() -> None:
         torch.nn.utils.clip_grad_norm_([torch_param], a2c.grad_clip)
         torch_optimizer.step()
     np.testing.assert_allclose(value, torch_param.detach().numpy(), rtol=1e-5, atol=1e-6)
+
+
+def _numpy_clipped_rmsprop(params, grads_per_step, *, lr, decay, eps, max_norm):
+    """PyTorch-style RMSprop after a global-norm clip, in float64 numpy over a dict of arrays:
+    g ← g·max_norm/‖g‖ where ‖g‖ (over every leaf) ≥ max_norm; ν ← decay·ν + (1 − decay)·g²
+    from ν = 0; θ ← θ − lr·g / (√ν + eps). Not centered, no momentum."""
+    params = {k: np.asarray(v, np.float64) for k, v in params.items()}
+    nu = {k: np.zeros_like(v) for k, v in params.items()}
+    for grads in grads_per_step:
+        grads = {k: np.asarray(v, np.float64) for k, v in grads.items()}
+        norm = np.sqrt(sum(np.sum(g**2) for g in grads.values()))
+        if norm >= max_norm:
+            grads = {k: g * (max_norm / norm) for k, g in grads.items()}
+        for k, g in grads.items():
+            nu[k] = decay * nu[k] + (1.0 - decay) * g**2
+            params[k] = params[k] - lr * g / (np.sqrt(nu[k]) + eps)
+    return params
+
+
+def test_controller_optimizer_matches_a_numpy_rmsprop() -> None:
+    """`make_controller_optimizer` over 6 steps on a two-leaf pytree equals a numpy RMSprop
+    (eps outside √ν, ν from 0, global-norm clip first). The gradients' scales put some steps
+    under the clip and some over it, and make ν's eps placement matter (ν ~ eps² for the tiny
+    ones). No torch needed (the PyTorch comparison above is skipped without it)."""
+    a2c = A2CConfig(learning_rate=3e-3, rms_decay=0.9, rms_eps=1e-3, grad_clip=2.0)
+    optimizer = make_controller_optimizer(a2c)
+    rng = np.random.default_rng(7)
+    params = {
+        "kernel": rng.normal(size=(3, 2)).astype(np.float32),
+        "bias": rng.normal(size=(2,)).astype(np.float32),
+    }
+    scales = (0.2, 5.0, 1e-4, 1.0, 20.0, 0.05)
+    grads_per_step = [
+        {k: (s * rng.normal(size=v.shape)).astype(np.float32) for k, v in params.items()}
+        for s in scales
+    ]
+    norms = [
+        np.sqrt(sum(np.sum(g.astype(np.float64) ** 2) for g in gs.values()))
+        for gs in grads_per_step
+    ]
+    assert min(norms) < a2c.grad_clip < max(norms)  # both branches of the clip are taken
+
+    @jax.jit
+    def step(value, state, grads):
+        updates, state = optimizer.update(grads, state, value)
+        return optax.apply_updates(value, updates), state
+
+    value = jax.tree.map(jnp.asarray, params)
+    state = optimizer.init(value)
+    for grads in grads_per_step:
+        value, state = step(value, state, grads)
+    expected = _numpy_clipped_rmsprop(
+        params,
+        grads_per_step,
+        lr=a2c.learning_rate,
+        decay=a2c.rms_decay,
+        eps=a2c.rms_eps,
+        max_norm=a2c.grad_clip,
+    )
+    chex.assert_trees_all_close(value, expected, rtol=1e-5, atol=1e-6)
+    # the steps moved the parameters by far more than the tolerance
+    assert min(np.abs(expected[k] - params[k]).min() for k in params) > 1e-3

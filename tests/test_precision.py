@@ -168,3 +168,90 @@ def test_controller_losses_in_bfloat16_stay_close() -> None:
         values[dtype] = (a2c(params), distill(params))
     for f32, bf16 in zip(values["float32"], values["bfloat16"], strict=True):
         assert _relative(f32, bf16) < 1e-2
+
+
+# ---- bfloat16 is really used: the ops take bf16 inputs and the outputs move ----------------------
+
+BF16_FLOOR = 1e-4
+"""Least max-relative change of each output of V and M from its float32 twin in bfloat16: one
+bf16 rounding of an input is up to 2⁻⁹ ≈ 2e-3, and the outputs below move by 7e-4 to 5e-3; a
+model that ignored `compute_dtype` would be its float32 twin, bit for bit (the float32 helpers
+are the plain ops: `test_float32_helpers_are_the_plain_ops_bit_for_bit`), and move by 0."""
+
+
+def _equations(jaxpr):
+    """Every equation of `jaxpr` and of the jaxprs nested in it (pjit, scan, custom_vjp)."""
+    for eqn in jaxpr.eqns:
+        yield eqn
+        for value in eqn.params.values():
+            for sub in value if isinstance(value, tuple | list) else (value,):
+                inner = getattr(sub, "jaxpr", sub)
+                if hasattr(inner, "eqns"):
+                    yield from _equations(inner)
+
+
+def _contraction_dtypes(fn, *args) -> list[tuple[tuple[str, ...], str]]:
+    """(input dtypes, output dtype) of every dot_general and convolution `fn` traces to."""
+    return [
+        (tuple(str(v.aval.dtype) for v in eqn.invars), str(eqn.outvars[0].aval.dtype))
+        for eqn in _equations(jax.make_jaxpr(fn)(*args).jaxpr)
+        if eqn.primitive.name in ("dot_general", "conv_general_dilated")
+    ]
+
+
+def _random_params(shapes, seed: int, scale: float = 0.3):
+    """Normal(0, scale²) leaves of the shapes of `shapes` (an `eval_shape` of an init): no init
+    to compile, and no zero biases that would hide a rounding."""
+    rng = np.random.default_rng(seed)
+    return jax.tree.map(lambda s: scale * rng.standard_normal(s.shape, np.float32), shapes)
+
+
+def _assert_contractions_in(dtypes, compute: str) -> None:
+    assert dtypes, "no dot_general or convolution traced"
+    for inputs, output in dtypes:
+        assert inputs == (compute, compute) and output == "float32", (inputs, output)
+
+
+def test_bfloat16_mdn_rnn_multiplies_in_bfloat16_and_its_outputs_move() -> None:
+    """M in bfloat16: every matmul of its forward (input projection, recurrence, head) takes
+    bf16 inputs and returns float32, and every output (Π, μ, log σ, reward, done, h) differs
+    from the float32 twin's by more than BF16_FLOOR."""
+    size = dict(latent_dim=4, hidden_size=8, n_mixtures=2)
+    rng = np.random.default_rng(5)
+    z = rng.normal(size=(2, 6, 4)).astype(np.float32)
+    actions = rng.integers(0, 6, (2, 6)).astype(np.int32)
+    params = _random_params(jax.eval_shape(MDNRNN(**size).init, KEY, z, actions), seed=6)
+    outputs, dtypes = {}, {}
+    for dtype in ("float32", "bfloat16"):
+        model = MDNRNN(**size, compute_dtype=dtype)
+        dtypes[dtype] = _contraction_dtypes(model.apply, params, z, actions)
+        outputs[dtype] = jax.tree.leaves(jax.jit(model.apply)(params, z, actions))
+    _assert_contractions_in(dtypes["float32"], "float32")
+    _assert_contractions_in(dtypes["bfloat16"], "bfloat16")
+    assert len(dtypes["bfloat16"]) == len(dtypes["float32"])  # every one of them, none left out
+    assert len(outputs["float32"]) == 6
+    for f32, bf16 in zip(outputs["float32"], outputs["bfloat16"], strict=True):
+        assert bf16.dtype == jnp.float32
+        assert _relative(f32, bf16) > BF16_FLOOR
+
+
+def test_bfloat16_vae_convolves_in_bfloat16_and_its_latents_move() -> None:
+    """V in bfloat16 (the fast formulation): every convolution and matmul of encode + decode
+    takes bf16 inputs and returns float32; the encoder's μ and log σ² differ from the float32
+    twin's by more than BF16_FLOOR."""
+    rng = np.random.default_rng(7)
+    images = rng.uniform(size=(2, 64, 64, 3)).astype(np.float32)
+    shapes = jax.eval_shape(VAE(latent_dim=4).init, KEY, images, KEY)
+    params = _random_params(shapes, seed=8, scale=0.05)
+    latents, dtypes = {}, {}
+    for dtype in ("float32", "bfloat16"):
+        model = VAE(latent_dim=4, compute_dtype=dtype)
+        dtypes[dtype] = _contraction_dtypes(model.apply, params, images, KEY)
+        encode = jax.jit(functools.partial(model.apply, method=VAE.encode))
+        latents[dtype] = encode(params, images)
+    _assert_contractions_in(dtypes["float32"], "float32")
+    _assert_contractions_in(dtypes["bfloat16"], "bfloat16")
+    assert len(dtypes["bfloat16"]) == len(dtypes["float32"]) == 11  # 7 convs, 4 dense
+    for f32, bf16 in zip(latents["float32"], latents["bfloat16"], strict=True):
+        assert bf16.dtype == jnp.float32
+        assert _relative(f32, bf16) > BF16_FLOOR

@@ -268,6 +268,83 @@ def test_rehearsal_batch_and_train_step() -> None:
     assert np.isfinite(loss)
 
 
+def _random_mdn(seed: int):
+    """M's parameters as N(0, 0.5²) draws of `MODEL`'s shapes: the head reads h, so every step's
+    loss reaches the LSTM's parameters through its gradient."""
+    shapes = jax.eval_shape(
+        MODEL.init, jax.random.key(0), jnp.zeros((1, 2, L)), jnp.zeros((1, 2), jnp.int32)
+    )
+    rng = np.random.default_rng(seed)
+    return jax.tree.map(lambda s: 0.5 * rng.standard_normal(s.shape, np.float32), shapes)
+
+
+def _batch_with_garbage_in_masked_steps(garbage: str) -> MDNBatch:
+    """Three segments of 8 steps, valid for 8, 5 and 1 steps (prefix masks, as generated);
+    the masked steps hold zeros ("none") or large finite garbage of two kinds."""
+    rng = np.random.default_rng(0)
+    b, t = 3, 8
+    mask = (np.arange(t)[None] < np.array([[8], [5], [1]])).astype(np.float32)
+    batch = MDNBatch(
+        mu=rng.normal(size=(b, t, L)).astype(np.float32),
+        logvar=np.full((b, t, L), -3.0, np.float32),
+        actions=rng.integers(0, A, (b, t)).astype(np.int32),
+        rewards=rng.choice([-1.0, 0.0, 1.0], (b, t)).astype(np.float32),
+        dones=np.zeros((b, t), np.float32),
+        mask=mask,
+    )
+    masked = mask == 0
+    if garbage == "none":
+        fill = dict(mu=0.0, logvar=-3.0, actions=0, rewards=0.0, dones=0.0)
+    elif garbage == "large":
+        fill = dict(mu=1e4, logvar=20.0, actions=A - 1, rewards=1e6, dones=1.0)
+    else:  # "mixed": other large values, different per step
+        other = np.random.default_rng(1)
+        fill = dict(
+            mu=other.normal(scale=3e3, size=(masked.sum(), L)),
+            logvar=other.uniform(-20, 20, size=(masked.sum(), L)),
+            actions=other.integers(0, A, masked.sum()),
+            rewards=other.uniform(-1e5, 1e5, masked.sum()),
+            dones=other.uniform(0, 1, masked.sum()),
+        )
+    fields = {name: np.array(getattr(batch, name)) for name in fill}
+    for name, value in fill.items():
+        fields[name][masked] = value
+    return batch._replace(**fields)
+
+
+def test_masked_steps_change_neither_the_loss_nor_its_gradients() -> None:
+    """Masked steps are out of M's loss: large finite garbage (two kinds) in every field of
+    the masked steps (μ, log σ², action, reward, done) gives the same loss, terms and
+    gradients under jit, exactly (z = μ + exp(½ log σ²)·ε as the train step draws it, with a
+    fixed ε); changing one valid step does not."""
+    params = _random_mdn(3)
+    value_and_grad = jax.jit(
+        jax.value_and_grad(
+            lambda p, z, a, r, d, m: mdn_loss(p, z, a, r, d, m, model=MODEL), has_aux=True
+        )
+    )
+
+    eps = np.random.default_rng(2).normal(size=(3, 8, L))
+
+    def loss_and_grads(batch: MDNBatch):
+        z = (batch.mu + np.exp(0.5 * batch.logvar) * eps).astype(np.float32)  # the step's draw
+        return value_and_grad(params, z, batch.actions, batch.rewards, batch.dones, batch.mask)
+
+    clean = _batch_with_garbage_in_masked_steps("none")
+    reference = loss_and_grads(clean)
+    assert np.isfinite(reference[0][0])
+    for garbage in ("large", "mixed"):
+        chex.assert_trees_all_equal(
+            loss_and_grads(_batch_with_garbage_in_masked_steps(garbage)), reference
+        )
+    # the comparison can fail: the reward of row 1's last valid step (step 4) counts
+    clean.rewards[1, 4] += 1.0
+    (loss, terms), grads = loss_and_grads(clean)
+    assert terms["reward"] != reference[0][1]["reward"] and loss != reference[0][0]
+    head_bias = grads["params"]["head"]["bias"]
+    assert not np.array_equal(head_bias, reference[1]["params"]["head"]["bias"])
+
+
 def test_decoder_and_gif(tmp_path) -> None:
     def decode_fn(params, z):  # a stand-in for V's decoder: (n, L) -> (n, 8, 8, 3) in [0, 1]
         return jax.nn.sigmoid(z[:, :3] * params)[:, None, None, :] * jnp.ones((1, 8, 8, 1))

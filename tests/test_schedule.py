@@ -1,6 +1,7 @@
 import dataclasses
 from collections import Counter
 
+import numpy as np
 import pytest
 
 from wmjax.config import ConfigError
@@ -9,6 +10,7 @@ from wmjax.continual.schedule import (
     Position,
     default_first,
     exposure_spans,
+    given_schedule,
     make_schedule,
     member_groups,
     position,
@@ -111,3 +113,73 @@ def test_member_groups_fill_devices_and_pad_never_drop():
             assert all(len(g) == size for g in groups)
     with pytest.raises(ConfigError, match="grouping='members' is invalid"):
         member_groups(config, 2, grouping="members")
+
+
+def _durations_by_rule(rng, total, n, min_epochs, first=None):
+    """Design §6's drawing rule written out: exposure k of n (k < n − 1) draws
+    rng.integers(min_epochs, left_k // (n − k) + 1) (a fixed `first` replaces the draw of
+    k = 0), left_{k+1} = left_k − d_k; the last exposure takes what is left."""
+    durations, left = [], total
+    for k in range(n - 1):
+        if k == 0 and first is not None:
+            d = first
+        else:
+            d = int(rng.integers(min_epochs, left // (n - k) + 1))
+        durations.append(d)
+        left -= d
+    return durations + [left]
+
+
+def test_one_seed_reproduces_from_the_rule():
+    """make_schedule's draws in its order: per task (in `tasks` order) the durations, the first
+    task's first duration fixed (no draw), then one permutation of the rest; 4 exposures of 40
+    epochs, min 2, so the bounds of later draws depend on the earlier ones."""
+    sizes = dict(epochs_per_task=40, exposures_per_task=4, min_epochs=2)
+    first = ("riverraid", 7)
+    for seed in (3, 11):
+        rng = np.random.default_rng(seed)
+        rest = []
+        for task in TASKS:
+            fixed = first[1] if task == first[0] else None
+            durations = _durations_by_rule(rng, 40, 4, 2, first=fixed)
+            rest += [(task, d) for d in durations[1 if fixed else 0 :]]
+        order = rng.permutation(len(rest))
+        expected = [first] + [rest[i] for i in order]
+        assert make_schedule(TASKS, seed=seed, first=first, **sizes) == expected
+
+
+@pytest.mark.parametrize(
+    "epochs_per_task, exposures_per_task, min_epochs", [(30, 3, 3), (40, 4, 2), (17, 5, 1)]
+)
+def test_unshuffled_durations_follow_the_bounds_over_many_seeds(
+    epochs_per_task, exposures_per_task, min_epochs
+):
+    """given_schedule keeps the drawing order (no shuffle): over 300 seeds every non-last
+    duration d_k is in [min_epochs, left_k // (n − k)], every bound is attained by some seed
+    (a uniform draw: each end has probability ≥ 1/(high − low + 1)), and a task's durations
+    sum to epochs_per_task (the last takes the rest, so it may pass the bound)."""
+    n = exposures_per_task
+    hit_low, hit_high = np.zeros(n - 1, bool), np.zeros(n - 1, bool)
+    last_above_bound = False
+    for seed in range(300):
+        schedule = given_schedule(
+            TASKS,
+            epochs_per_task=epochs_per_task,
+            exposures_per_task=n,
+            min_epochs=min_epochs,
+            seed=seed,
+        )
+        for task in TASKS:
+            durations = [e.epochs for e in schedule if e.task == task]  # in drawing order
+            assert len(durations) == n and sum(durations) == epochs_per_task
+            left = epochs_per_task
+            for k, d in enumerate(durations[:-1]):
+                high = left // (n - k)
+                assert min_epochs <= d <= high, (seed, task, k, d, high)
+                hit_low[k] |= d == min_epochs
+                hit_high[k] |= d == high
+                left -= d
+            assert durations[-1] == left >= min_epochs
+            last_above_bound |= durations[-1] > epochs_per_task // n
+    assert hit_low.all() and hit_high.all()
+    assert last_above_bound
