@@ -12,7 +12,7 @@ ARGS ?=
 
 LOCK   := constraints.txt
 
-.PHONY: install lock experiment supp1 supp2 methods methods-sweep smoke test bench lint format clean
+.PHONY: install lock experiment supp1 supp2 methods methods-sweep smoke test golden bench lint format clean
 
 # Every package at the exact version of the lock (constraints.txt: the versions tested), installed
 # by uv (itself pinned by the lock): 20 s against pip's 46 s from a clean clone (docs/timings.md).
@@ -68,6 +68,11 @@ smoke: $(STAMP)
 # and the session's shared runs).
 test: $(STAMP)
 	$(BIN)/python -m pytest -n 2 --dist loadfile --no-loadscope-reorder
+
+# Regenerate tests/golden/smoke.json (the smoke run's pinned numbers) from a fresh smoke run;
+# commit it with a message that says why the numbers moved (WHY is kept in the file).
+golden: $(STAMP)
+	$(BIN)/python tests/golden_smoke.py --why "$(WHY)"
 
 bench: $(BENCH_STAMP)
 	$(BIN)/python -m bench $(if $(SECTION),--section $(SECTION))

@@ -3,11 +3,13 @@ without task labels?
 
 V on the 13 games; M only (no C: pseudo-samples act with the random data policy) learns the six
 games of design §8 in sequence, each once for 30 epochs with early stopping (patience 5), one
-replication. Analysis: a KNN classifier on V's test latents labels each iteration's
+replication as in the paper (`--replications N` for more: every replication's M* is kept and
+analysed). Analysis: a KNN classifier on V's test latents labels each iteration's
 pseudo-samples by game (heatmap), a UMAP of the latents with the pseudo-samples projected in,
 the Spearman correlation of a game's share of the pseudo-samples with its loss increase (paper:
-r = -0.58, p = 0.02), the loss after each game, the loss curves with one panel per game, and
-the scorecard of its claims (`wmjax.analysis.claims.supp1_claims`).
+r = -0.58, p = 0.02) per replication, pooled with Fisher's z over replications, the loss after
+each game, the loss curves with one panel per game, and the scorecard of its claims
+(`wmjax.analysis.claims.supp1_claims`), which decides from the replication-level statistics.
 """
 
 from __future__ import annotations
@@ -49,7 +51,9 @@ def config(preset_name: str) -> ExperimentConfig:
             order="given",
             early_stopping=1 if small else 5,
         ),
-        analysis=dataclasses.replace(base.analysis, **ANALYSIS_SIZES[preset_name]),
+        analysis=dataclasses.replace(
+            base.analysis, exposure_params="every", **ANALYSIS_SIZES[preset_name]
+        ),
     )
 
 

@@ -109,6 +109,7 @@ LONG_FILES = (
     "test_reliability.py",  # builds the reference smoke run, then kills and resumes runs
     "test_continual_shell.py",  # needs no smoke run: the other worker's first file
     "test_methods_run.py",
+    "test_grow_merge.py",  # grows the reference run, merges two slices
     "test_damage.py",
     "test_distributed.py",
     "test_tracking.py",

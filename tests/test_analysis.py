@@ -355,3 +355,57 @@ def test_task_panels_writes_a_png(tmp_path):
     with_, without = rng.random((7, 3)), rng.random((7, 3))
     plots_supp.task_panels(with_, without, GAMES, spans, tmp_path / "panels.png", columns=2)
     _assert_png(tmp_path / "panels.png")
+
+
+# Supplement 1 over replications, and the labeller scored by rollout -------------------------
+
+
+def test_pooled_correlation_is_fisher_z_over_replications():
+    """The pooled r is tanh of the mean atanh(r_i); its CI a Student-t CI of the z_i over the
+    replications (scipy's t quantile, recomputed by hand), and p the one-sample t test."""
+    from scipy import stats
+
+    rs = [-0.6, -0.2, -0.45, -0.7]
+    z = np.arctanh(rs)
+    half = stats.t.ppf(0.975, 3) * z.std(ddof=1) / 2.0
+    pooled = analysis.pooled_correlation(rs)
+    assert pooled["n"] == 4 and pooled["r"] == pytest.approx(math.tanh(z.mean()))
+    np.testing.assert_allclose(pooled["ci95"], np.tanh([z.mean() - half, z.mean() + half]))
+    assert pooled["p"] == pytest.approx(stats.ttest_1samp(z, 0.0).pvalue)
+    one = analysis.pooled_correlation([0.3, math.nan])  # one finite replication
+    assert one["n"] == 1 and one["r"] == pytest.approx(0.3) and math.isnan(one["ci95"][0])
+
+
+def test_percent_from_initial_is_the_papers_normalisation():
+    np.testing.assert_allclose(
+        analysis.percent_from_initial(np.array([2.0, 3.0, 1.0])), [0.0, 50.0, -50.0]
+    )
+    np.testing.assert_allclose(
+        analysis.percent_from_initial(np.array([-2.0, -1.0])), [0.0, 50.0]
+    )  # |initial| keeps the sign right for a negative loss
+    assert np.isnan(analysis.percent_from_initial(np.array([0.0, 1.0]))).all()
+
+
+def test_knn_holdout_by_rollout_keeps_a_rollout_on_one_side_and_scores_what_it_is_given():
+    """Rollouts of near-identical frames: split by frame, a held-out frame's twin is in the fit
+    (accuracy 1 on shuffled rollout labels); split by rollout, it is not (chance). Scoring
+    other points than the fitted ones (sampled z) is honoured."""
+    rng = np.random.default_rng(0)
+    n_rollouts, frames = 40, 10
+    centres = rng.normal(size=(n_rollouts, 8)) * 5
+    rollout = np.repeat(np.arange(n_rollouts), frames)
+    latents = centres[rollout] + 0.01 * rng.normal(size=(len(rollout), 8))
+    labels = rng.permutation(np.repeat(np.arange(4), n_rollouts // 4))[rollout]
+    by_frame = analysis.knn_holdout_accuracy(latents, labels, n_neighbors=3, seed=0)
+    by_rollout = analysis.knn_holdout_accuracy(
+        latents, labels, n_neighbors=3, seed=0, groups=rollout
+    )
+    assert by_frame["accuracy"] == 1.0
+    assert by_rollout["accuracy"] < 0.6 and by_rollout["n_scored"] % frames == 0
+    # every held-out point scored as one and the same vector gets one label: its accuracy is
+    # that class's share of the held-out points, 2 rollouts of each class's 10 (0.25)
+    constant = np.broadcast_to(rng.normal(size=8), latents.shape)
+    same = analysis.knn_holdout_accuracy(
+        latents, labels, n_neighbors=3, seed=0, groups=rollout, scored=constant
+    )
+    assert same["n_scored"] == 8 * frames and same["accuracy"] == pytest.approx(0.25)

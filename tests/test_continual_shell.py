@@ -3,7 +3,9 @@ paired conditions, determinism, vmapped groups, resume after a crash, on-demand 
 early stopping, and that no compiled entry point retraces across exposures."""
 
 import dataclasses
+import hashlib
 import json
+import shutil
 
 import jax
 import numpy as np
@@ -58,9 +60,23 @@ def run(setup, programs_for):
 
 
 @pytest.fixture(scope="module")
-def reference(setup, run, tmp_path_factory):
-    """The uninterrupted results of the smoke config, computed once for the module."""
-    return run(setup[0], tmp_path_factory.mktemp("reference"))
+def reference_run(setup, run, tmp_path_factory):
+    """(run directory, results) of the smoke config, uninterrupted, once for the module."""
+    out = tmp_path_factory.mktemp("reference")
+    return out, run(setup[0], out)
+
+
+@pytest.fixture(scope="module")
+def reference(reference_run):
+    """The uninterrupted results of the smoke config (2 replications)."""
+    return reference_run[1]
+
+
+@pytest.fixture(scope="module")
+def three(setup, run, tmp_path_factory):
+    """The results of a fresh 3-replication run (its last group of each condition padded)."""
+    out = tmp_path_factory.mktemp("three")
+    return out, run(dataclasses.replace(setup[0], replications=3), out)
 
 
 def test_paired_conditions_deterministic_and_vmapped_equal(setup, run, reference, tmp_path):
@@ -88,27 +104,66 @@ def test_paired_conditions_deterministic_and_vmapped_equal(setup, run, reference
     assert {row["condition"] for row in rows} == {"with_rehearsal", "without_rehearsal"}
 
 
-def test_sharded_members_equal_sequential_members_bit_for_bit(setup, run, reference, tmp_path):
+def test_sharded_members_equal_sequential_members_bit_for_bit(
+    setup, run, reference, three, tmp_path
+):
     """Two XLA host devices (conftest): each group's members train on both devices at once;
     `devices=1` trains them one after another on one. Same numbers, to the bit. With 3
     replications the last group of each condition is padded with a masked member, and the
     first two replications are those of the 2-replication reference (padding changes no one)."""
     assert len(jax.local_devices()) == 2
     config = dataclasses.replace(setup[0], replications=3)
-    sharded = run(config, tmp_path / "sharded")
+    sharded_out, sharded = three
     sequential = run(dataclasses.replace(config, devices=1), tmp_path / "sequential")
     assert sharded == sequential
     assert sharded[:2] == reference
-    layout = json.loads((tmp_path / "sharded" / "layout.json").read_text())
+    layout = json.loads((sharded_out / "layout.json").read_text())
     assert layout["devices"] == 2
     assert layout["groups"][2] == ["rep2.with_rehearsal", "rep2.with_rehearsal.padding"]
-    rows = [
-        json.loads(line) for line in (tmp_path / "sharded" / "log.jsonl").read_text().splitlines()
-    ]
+    rows = [json.loads(line) for line in (sharded_out / "log.jsonl").read_text().splitlines()]
     # padding is never logged: each real member once per epoch
     assert sorted(len(r["members"]) for r in rows if r["epoch"] == 0) == [1, 1, 2, 2]
     layout = json.loads((tmp_path / "sequential" / "layout.json").read_text())
     assert layout["devices"] == 1 and len(layout["groups"]) == 6
+
+
+def _digests(folder):
+    return {
+        str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(folder.rglob("*"))
+        if p.is_file()
+    }
+
+
+def test_a_run_grows_in_place_to_a_fresh_runs_numbers(setup, run, reference_run, three, tmp_path):
+    """The 2-replication run grown to 3 trains replication 2 alone, keeps every file of the
+    finished groups as it was, and gives a fresh 3-replication run's results, every number."""
+    out = tmp_path / "grown"
+    shutil.copytree(reference_run[0], out)
+    before = {g: _digests(out / "checkpoints" / g) for g in ("group0", "group1")}
+    log_before = (out / "log.jsonl").read_text()
+    grown = run(dataclasses.replace(setup[0], replications=3), out)
+    assert grown == three[1]
+    assert {g: _digests(out / "checkpoints" / g) for g in before} == before
+    log = (out / "log.jsonl").read_text()
+    assert log.startswith(log_before)
+    new = [json.loads(line) for line in log.removeprefix(log_before).splitlines()]
+    assert {m["replication"] for record in new for m in record["members"]} == {2}
+    groups = json.loads((out / "layout.json").read_text())["groups"]
+    assert groups == json.loads((three[0] / "layout.json").read_text())["groups"]
+
+
+def test_slices_of_a_run_give_its_replications(setup, run, reference_run, three, tmp_path):
+    """`replication_range` trains its replications alone, each exactly as in the whole run; a
+    run that already holds its range trains nothing."""
+    config = dataclasses.replace(setup[0], replications=3)
+    last = run(dataclasses.replace(config, replication_range="2"), tmp_path / "last")
+    assert last == three[1][2:]
+    out = tmp_path / "first"
+    shutil.copytree(reference_run[0], out)
+    first = run(dataclasses.replace(config, replication_range="0:2"), out)
+    assert first == reference_run[1] == three[1][:2]
+    assert (out / "log.jsonl").read_text() == (reference_run[0] / "log.jsonl").read_text()
 
 
 def test_a_run_keeps_its_layout_or_refuses_in_one_line(setup, tmp_path):

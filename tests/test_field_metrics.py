@@ -47,8 +47,12 @@ def test_hand_case_every_metric():
     field = field_metrics([hand_replication()], TASKS, METHODS)
     with_ = {k: v[0] for k, v in field["per_member"]["with_rehearsal"].items()}
     assert with_["final_loss"] == [2.5, 1.0]
-    assert with_["forgetting"] == [1.0, 0.0]  # A: 2.5 - 1.5; B: its best since epoch 2 (not 0.5)
-    assert with_["backward_transfer"] == [1.0, 0.0]  # A: 2.5 - L[5]; B's last exposure ends it
+    # Forgetting from the task-end checkpoints before the last epoch: A's L[1] = 3 and L[5] =
+    # 1.5, so 2.5 - 1.5; B's L[3] = 3 only (its exposure ending at epoch 7 is the final one),
+    # so 1 - 3 = -2 (better than at its earlier task end; the old min over every epoch gave 0).
+    assert with_["forgetting"] == [1.0, -2.0]
+    assert with_["backward_transfer"][0] == 1.0  # A: 2.5 - L[5]
+    assert math.isnan(with_["backward_transfer"][1])  # B's last exposure ends the run
     assert math.isnan(with_["forward_transfer"][0]) and with_["forward_transfer"][1] == 6.5
     assert with_["integrated_loss"] == [23.5, 24.0]
     assert with_["final_mean_loss"] == 1.75
@@ -59,13 +63,143 @@ def test_hand_case_every_metric():
     assert per["real_replay"]["gap_closed"] == [[1.0, 1.0]]
     assert per["without_rehearsal"]["gap_closed"] == [[0.0, 0.0]]
     assert per["without_rehearsal"]["percent_integrated_loss"] == [[50.0, 50.0]]
-    assert per["without_rehearsal"]["forgetting"] == [[2.5, 0.0]]  # A: 4 - 1.5
-    assert per["real_replay"]["backward_transfer"] == [[0.0, 0.0]]
+    assert per["without_rehearsal"]["forgetting"] == [[2.5, -2.0]]  # A: 4 - 1.5; B: 1 - 3
+    assert per["real_replay"]["backward_transfer"][0][0] == 0.0
+    assert math.isnan(per["real_replay"]["backward_transfer"][0][1])
+    assert field["summary"]["with_rehearsal"]["backward_transfer"]["B"]["n"] == 0
     # One replication: means without a CI, and too few replications for a verdict.
     summary = field["summary"]["with_rehearsal"]["integrated_loss"]["A"]
     assert summary["mean"] == 23.5 and summary["n"] == 1 and all(map(math.isnan, summary["ci95"]))
     assert field["verdicts"]["real_replay"]["verdict"] == "too few replications to tell"
     assert field["vs_without"]["with_rehearsal"]["integrated_loss"]["B"]["mean"] == -7.0
+
+
+def test_forgetting_uses_the_task_end_checkpoints_before_the_final_epoch():
+    """A: exposures [0,2) [3,5) [7,8), task ends after epochs 1, 4 and 7 = E - 1 (the final
+    one, excluded); B: [2,3) [5,7), task ends after epochs 2 and 6; C never trains."""
+    schedule = [{"task": t, "epochs": n} for t, n in [("A", 2), ("B", 1), ("A", 2), ("B", 2)]]
+    schedule.append({"task": "A", "epochs": 1})
+    curve_a = [9, 4.0, 5, 6, 2.0, 3, 3, 2.5]  # final 2.5, task ends 4 and 2: 2.5 - 2 = 0.5
+    curve_b = [9, 9, 3.0, 4, 4, 4, 1.5, 1.0]  # final 1, task ends 3 and 1.5: 1 - 1.5 = -0.5
+    curves = np.array([curve_a, curve_b, [1.0] * 8]).T
+    methods = ["with_rehearsal", "without_rehearsal"]
+    rep = record(schedule, {m: curves for m in methods}, [9] * 3)
+    member = field_metrics([rep], ["A", "B", "C"], methods)["per_member"]["with_rehearsal"]
+    assert member["forgetting"][0][:2] == [0.5, -0.5]
+    assert math.isnan(member["forgetting"][0][2])  # C never trained
+
+    one_exposure = record(
+        [{"task": "A", "epochs": 3}], {m: [[1.0], [2.0], [3.0]] for m in methods}, [9.0]
+    )
+    alone = field_metrics([one_exposure], ["A"], methods)
+    member = alone["per_member"]["with_rehearsal"]
+    assert math.isnan(member["forgetting"][0][0])  # its only exposure ends at the last epoch
+    assert math.isnan(member["backward_transfer"][0][0])
+    assert alone["summary"]["with_rehearsal"]["forgetting"]["A"]["n"] == 0
+
+
+def test_pure_noise_is_not_read_as_forgetting():
+    """A flat loss of 1 plus 1% Gaussian noise over 10 replications: the forgetting CI over
+    replications contains 0, where the old final - min over every epoch since s_j (final
+    included, >= 0 by construction) reads the noise as forgetting."""
+    rng = np.random.default_rng(7)
+    schedule = [{"task": t, "epochs": 3} for t in "ABA"]  # A ends after 2 (and 8), B after 5
+    methods = ["with_rehearsal", "without_rehearsal"]
+    reps = [
+        record(schedule, {m: 1.0 + 0.01 * rng.standard_normal((9, 2)) for m in methods}, [2, 2])
+        for _ in range(10)
+    ]
+    field = field_metrics(reps, TASKS, methods)
+    for m in methods:
+        for j, task in enumerate(TASKS):
+            summary = field["summary"][m]["forgetting"][task]
+            lo, hi = summary["ci95"]
+            assert summary["n"] == 10 and lo < 0 < hi, (m, task, summary)
+            first = 0 if task == "A" else 3
+            old = [np.array(r["test_loss"][m])[:, j] for r in reps]
+            old = [c[-1] - c[first:].min() for c in old]
+            old_lo, _ = stats.t.interval(0.95, 9, loc=np.mean(old), scale=stats.sem(old))
+            assert old_lo > 0  # the old definition: "significant forgetting" of pure noise
+
+
+def test_backward_transfer_leaves_out_the_task_trained_last():
+    """The task whose last exposure ends the run has no backward transfer (NaN, not the
+    structural 0); the summary's mean and n are over the other replications."""
+    curves = np.array([[3.0, 5.0], [2.0, 4.0], [2.5, 3.0], [4.0, 3.5]])  # (4 epochs, A B)
+    methods = ["with_rehearsal", "without_rehearsal"]
+    orders = ["ABAB", "ABBA", "BAAB"]  # B last, A last, B last
+    reps = [
+        record(
+            [{"task": t, "epochs": 1} for t in order],
+            {m: curves + r for m in methods},
+            [9.0, 9.0],
+        )
+        for r, order in enumerate(orders)
+    ]
+    field = field_metrics(reps, TASKS, methods)
+    bwt = np.array(field["per_member"]["with_rehearsal"]["backward_transfer"])
+    # A's last exposure ends after epoch 2 where B ends the run: 4 - 2.5; B's in ABBA: 3.5 - 3
+    np.testing.assert_array_equal(bwt, [[1.5, np.nan], [np.nan, 0.5], [1.5, np.nan]])
+    summary = field["summary"]["with_rehearsal"]["backward_transfer"]
+    assert summary["A"]["n"] == 2 and summary["A"]["mean"] == 1.5
+    assert summary["B"]["n"] == 1 and summary["B"]["mean"] == 0.5
+    assert field["vs_without"]["with_rehearsal"]["backward_transfer"]["A"]["n"] == 2
+
+
+def gap_replications(numerators, denominators) -> list[dict]:
+    """One-task, one-epoch replications with I_without = 30, I_m = 30 - N, I_real = 30 - D."""
+    return [
+        record(
+            [{"task": "A", "epochs": 1}],
+            {
+                "with_rehearsal": [[30.0 - n]],
+                "without_rehearsal": [[30.0]],
+                "real_replay": [[30.0 - d]],
+            },
+            [40.0],
+        )
+        for n, d in zip(numerators, denominators, strict=True)
+    ]
+
+
+def test_gap_closed_summary_is_the_ratio_of_the_means():
+    """Per-replication ratios 0.5, 5, -5, 0.4 (mean 0.225); the ratio of the means (of the
+    sums) is 13 / 13 = 1. The CI is the delta method's, recomputed here from the sample
+    covariance of (N, D)."""
+    numerators, denominators = [1.0, 20.0, -10.0, 2.0], [2.0, 4.0, 2.0, 5.0]
+    field = field_metrics(gap_replications(numerators, denominators), ["A"], METHODS)
+    per_rep = np.array(field["per_member"]["with_rehearsal"]["gap_closed"])[:, 0]
+    np.testing.assert_allclose(per_rep, [0.5, 5.0, -5.0, 0.4])
+    assert per_rep.mean() == pytest.approx(0.225)
+    got = field["summary"]["with_rehearsal"]["gap_closed"]["A"]
+    assert got["mean"] == pytest.approx(1.0) and got["n"] == 4 and "undefined" not in got
+    cov = np.cov(numerators, denominators)  # ddof 1
+    ratio, d_mean = 1.0, np.mean(denominators)
+    variance = (cov[0, 0] - 2 * ratio * cov[0, 1] + ratio**2 * cov[1, 1]) / (4 * d_mean**2)
+    half = stats.t.ppf(0.975, 3) * math.sqrt(variance)
+    assert got["ci95"] == pytest.approx([ratio - half, ratio + half])
+    assert got["numerator"]["mean"] == pytest.approx(13 / 4)
+    assert got["denominator"]["mean"] == pytest.approx(13 / 4)
+    # no rehearsal closes none of the gap, real replay all of it, without spread
+    assert field["summary"]["without_rehearsal"]["gap_closed"]["A"]["ci95"] == [0.0, 0.0]
+    assert field["summary"]["real_replay"]["gap_closed"]["A"]["mean"] == pytest.approx(1.0)
+    # against a reference: the ratio of means of I_ref - I_m over the same denominators
+    vs_with = field["vs_with"]["real_replay"]["gap_closed"]["A"]
+    assert vs_with["mean"] == pytest.approx(np.mean(np.subtract(denominators, numerators)) / d_mean)
+    vs_without = field["vs_without"]["with_rehearsal"]["gap_closed"]["A"]
+    assert vs_without["mean"] == pytest.approx(got["mean"])
+
+
+def test_gap_closed_is_undefined_where_the_denominators_ci_contains_zero():
+    numerators, denominators = [1.0, 2.0, 1.5, 0.5], [2.0, -1.0, 3.0, -0.5]
+    field = field_metrics(gap_replications(numerators, denominators), ["A"], METHODS)
+    got = field["summary"]["with_rehearsal"]["gap_closed"]["A"]
+    lo, hi = got["denominator"]["ci95"]
+    assert lo < 0 < hi and got["n"] == 4
+    assert math.isnan(got["mean"]) and all(map(math.isnan, got["ci95"]))
+    assert got["undefined"] == "the denominator's 95% CI contains 0"
+    per_rep = field["per_member"]["with_rehearsal"]["gap_closed"]
+    assert [r[0] for r in per_rep] == [0.5, -2.0, 0.5, -1.0]  # kept, per replication
 
 
 def test_gap_closed_only_with_real_replay():
@@ -92,16 +226,25 @@ def random_replications(rng, n_reps=5, n_tasks=3, methods=("with_rehearsal", "wi
 
 
 def expected_member(rep: dict, method: str, tasks) -> dict:
-    """The metrics by their definitions, from an epoch-by-epoch list of the task in training."""
+    """The metrics by their definitions, from an epoch-by-epoch list of the task in training
+    and the cumulative sums of the exposures' durations (their end epochs)."""
     curve = np.array(rep["test_loss"][method])
+    n_epochs = len(curve)
     training = np.concatenate([[e["task"]] * e["epochs"] for e in rep["schedule"]])
+    end_epochs = np.cumsum([e["epochs"] for e in rep["schedule"]])
     out = {k: [] for k in ("final_loss", "forgetting", "backward_transfer", "forward_transfer")}
     for j, task in enumerate(tasks):
         epochs = np.flatnonzero(training == task)
         first, last = epochs[0], epochs[-1]
+        ends = [
+            end for e, end in zip(rep["schedule"], end_epochs, strict=True) if e["task"] == task
+        ]
+        checkpoints = [curve[end - 1, j] for end in ends if end - 1 < n_epochs - 1]
         out["final_loss"].append(curve[-1, j])
-        out["forgetting"].append(curve[-1, j] - curve[first:, j].min())
-        out["backward_transfer"].append(curve[-1, j] - curve[last, j])
+        out["forgetting"].append(curve[-1, j] - min(checkpoints) if checkpoints else np.nan)
+        out["backward_transfer"].append(
+            curve[-1, j] - curve[last, j] if last < n_epochs - 1 else np.nan
+        )
         out["forward_transfer"].append(
             rep["untrained_loss"][j] - curve[first - 1, j] if first else np.nan
         )
@@ -191,8 +334,11 @@ def test_negative_area_gives_no_share_but_a_difference():
 def test_zero_gap_denominator_is_nan():
     rep = hand_replication()
     rep["test_loss"]["real_replay"] = rep["test_loss"]["without_rehearsal"]
-    gaps = field_metrics([rep], TASKS, METHODS)["per_member"]["with_rehearsal"]["gap_closed"]
+    field = field_metrics([rep], TASKS, METHODS)
+    gaps = field["per_member"]["with_rehearsal"]["gap_closed"]
     assert all(math.isnan(v) for v in gaps[0])
+    summary = field["summary"]["with_rehearsal"]["gap_closed"]["A"]
+    assert math.isnan(summary["mean"]) and summary["undefined"] == "the denominator's mean is 0"
 
 
 @pytest.mark.parametrize(

@@ -66,6 +66,9 @@ def test_the_paper_conditions_numbers_do_not_change_beside_the_baselines(smoke_r
     main = json.loads((smoke_run / "run" / "metrics.json").read_text())
     methods = json.loads((methods_run / "metrics.json").read_text())
     main.pop("methods")
+    for metrics in (main, methods):  # the command that grows a run names its experiment
+        for row in metrics["scorecard"]:
+            (row.get("needed") or {}).pop("command", None)
     assert _differences(main, methods) == []
 
 
@@ -89,16 +92,19 @@ def _curves(out):
     return tasks, arrays, order
 
 
-def _expected(curve, order, task, untrained):
+def _expected(curve, order, task, untrained, schedule):
     """This test's own reading of the definitions (docs/methods.md)."""
     epochs = [e for e, t in enumerate(order) if t == task]
     first = epochs[0]
     last_end = epochs[-1] + 1
     final = curve[-1]
+    ends = np.cumsum([e["epochs"] for e in schedule])
+    ends = [end for e, end in zip(schedule, ends, strict=True) if e["task"] == task]
+    checkpoints = [curve[end - 1] for end in ends if end < len(curve)]
     return {
         "final_loss": final,
-        "forgetting": final - curve[first:].min(),
-        "backward_transfer": final - curve[last_end - 1],
+        "forgetting": final - min(checkpoints) if checkpoints else math.nan,
+        "backward_transfer": final - curve[last_end - 1] if last_end < len(curve) else math.nan,
         "forward_transfer": untrained - curve[first - 1] if first > 0 else math.nan,
         "integrated_loss": curve.sum(),
     }
@@ -109,6 +115,19 @@ def _ci(values):
     x = x[np.isfinite(x)]
     half = stats.t.ppf(0.975, len(x) - 1) * x.std(ddof=1) / np.sqrt(len(x))
     return x.mean(), x.mean() - half, x.mean() + half
+
+
+def _check_ratio_of_means(summary, per_rep):
+    """Gap closed over replications: mean(I_without - I_m) / mean(I_without - I_real), or
+    undefined where the denominator's Student-t 95% CI contains 0."""
+    numerators = [p["without_area"] - p["integrated_loss"] for p in per_rep]
+    denominators = [p["without_area"] - p["replay_area"] for p in per_rep]
+    _, lo, hi = _ci(denominators)
+    if lo <= 0 <= hi:
+        assert summary["mean"] is None and "undefined" in summary
+    else:
+        ratio = np.mean(numerators) / np.mean(denominators)
+        assert summary["mean"] == pytest.approx(ratio, rel=1e-6, abs=1e-9)
 
 
 def test_every_method_and_metric_recomputed_from_the_recorded_losses(methods_run):
@@ -123,14 +142,15 @@ def test_every_method_and_metric_recomputed_from_the_recorded_losses(methods_run
             per_rep = []
             for r in reps:
                 untrained = metrics["replications"][r]["untrained_loss"][j]
-                mine = _expected(curves[(r, method)][:, j], order[r], task, untrained)
+                schedule = metrics["replications"][r]["schedule"]
+                mine = _expected(curves[(r, method)][:, j], order[r], task, untrained, schedule)
                 base = curves[(r, "without_rehearsal")][:, j].sum()
                 replay = curves[(r, "real_replay")][:, j].sum()
                 area = mine["integrated_loss"]
                 mine["integrated_loss_difference"] = area - base
                 mine["percent_integrated_loss"] = 100 * area / (area + base)
                 mine["gap_closed"] = (base - area) / (base - replay) if base != replay else math.nan
-                per_rep.append(mine)
+                per_rep.append(mine | {"without_area": base, "replay_area": replay})
                 for name in mine:
                     got = field["per_member"][method][name][r][j]
                     got = math.nan if got is None else got
@@ -142,6 +162,9 @@ def test_every_method_and_metric_recomputed_from_the_recorded_losses(methods_run
             for name in TASK_METRICS:
                 summary = field["summary"][method][name][task]
                 values = [p[name] for p in per_rep]
+                if name == "gap_closed":
+                    _check_ratio_of_means(summary, per_rep)
+                    continue
                 if not all(math.isfinite(v) for v in values):
                     continue
                 mean, lo, hi = _ci(values)

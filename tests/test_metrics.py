@@ -12,9 +12,11 @@ from wmjax.analysis.metrics import (
     median_reward_windows,
     method_reward_summary,
     paired_difference,
+    paired_windows,
     percent_reward_summary,
     percent_shares,
     percent_summary,
+    reward_areas,
     reward_curve,
     share_undefined_reason,
     window,
@@ -79,17 +81,62 @@ def test_percent_summary_structure_and_sum_to_one():
         )
 
 
-def test_reward_curve_concatenates_a_tasks_windows_and_fills_gaps():
+def test_reward_curve_fills_a_missing_window_only_within_its_exposure():
     nan = float("nan")
     entries = [
-        {"task": "a", "median_raw_score": [nan, 4.0]},
+        {"task": "a", "median_raw_score": [nan, 4.0, nan]},
         {"task": "b", "median_raw_score": [9.0, 9.0]},
         {"task": "a", "median_raw_score": [nan, 2.0, nan]},
     ]
-    # NaN before the first ended episode is 0; later gaps carry the previous window
-    np.testing.assert_array_equal(reward_curve(entries, "a"), [0.0, 4.0, 4.0, 2.0, 2.0])
+    # a missing window takes the previous window of its own exposure (4.0 -> 4.0, 2.0 -> 2.0);
+    # one with no earlier window in its exposure stays missing: not 0 before the first ended
+    # episode, and the re-exposure's empty first window does not inherit 4.0 from the first
+    np.testing.assert_array_equal(reward_curve(entries, "a"), [nan, 4.0, 4.0, nan, 2.0, 2.0])
     np.testing.assert_array_equal(reward_curve(entries, "b"), [9.0, 9.0])
     assert reward_curve(entries, "c").shape == (0,)
+    assert math.isnan(entries[0]["median_raw_score"][2])  # the record is not filled in place
+
+
+def test_paired_windows_keep_the_windows_defined_in_both_conditions():
+    nan = float("nan")
+    kept_a, kept_b, missing = paired_windows([nan, 4.0, 4.0, nan, 2.0], [1.0, nan, 3.0, 5.0])
+    np.testing.assert_array_equal(kept_a, [4.0])  # window 4 is beyond b's end: missing too
+    np.testing.assert_array_equal(kept_b, [3.0])
+    assert missing == 4
+    kept_a, kept_b, missing = paired_windows([1.0, 2.0], [3.0, 4.0])
+    assert kept_a.tolist() == [1.0, 2.0] and kept_b.tolist() == [3.0, 4.0] and missing == 0
+
+
+def test_reward_integrals_and_shares_are_over_the_paired_windows():
+    """With rehearsal's re-exposure starts with an empty window, fine-tuning's first exposure
+    does: those windows leave both conditions' integrals, and the summary counts them."""
+    nan = float("nan")
+
+    def rep(with_windows, without_windows):
+        return {
+            "reward": {
+                c: [{"task": "a", "median_raw_score": w} for w in windows]
+                for c, windows in (
+                    ("with_rehearsal", with_windows),
+                    ("without_rehearsal", without_windows),
+                )
+            }
+        }
+
+    reps = [
+        rep([[3.0, 3.0], [nan, 1.0]], [[nan, 1.0], [2.0, 2.0]]),  # pairs: (3, 1), (1, 2)
+        rep([[1.0, 1.0], [1.0, 1.0]], [[3.0, 3.0], [3.0, 3.0]]),  # nothing missing
+        rep([[nan, nan]], [[nan, nan]]),  # no window paired: no share
+    ]
+    areas = reward_areas(reps, ["a"])["a"]
+    assert areas[:2] == [(4.0, 3.0), (4.0, 12.0)]
+    assert all(math.isnan(x) for x in areas[2])
+    why = share_undefined_reason(*areas[2], allow_zero=True)
+    assert why == "no reward window is defined in both conditions (no episode ended in them)"
+    summary = percent_reward_summary(reps, ["a"])["a"]
+    assert summary["with_rehearsal"]["mean"] == pytest.approx((4 / 7 + 4 / 16) / 2)
+    assert summary["paired_diff"]["mean"] == pytest.approx(((4 - 3) / 7 + (4 - 12) / 16) / 2)
+    assert summary["missing_windows"] == 2 + 0 + 2 and summary["windows"] == 4 + 4 + 2
 
 
 def test_percent_reward_summary_by_hand():
@@ -129,6 +176,7 @@ def test_method_reward_summary_by_hand():
     assert a["share"]["mean"] == pytest.approx((0.25 + 0.5) / 2)
     assert a["share"]["sem"] == pytest.approx(np.std([0.25, 0.5], ddof=1) / np.sqrt(2))
     assert a["paired_diff"]["mean"] == pytest.approx(((0.25 - 0.75) + 0.0) / 2)
+    assert a["missing_windows"] == 0 and a["windows"] == 2 + 2 + 1
 
 
 def test_median_reward_windows_on_a_hand_made_log() -> None:

@@ -58,7 +58,8 @@ def test_report_opens_with_the_scorecard_and_explains_undefined_shares(tmp_path)
     headings = [line for line in text.splitlines() if line.startswith("## ")]
     assert headings[0] == "## Reproduction scorecard"
     assert text.index("| claim | paper |") < text.index("| task |")
-    assert "inconclusive at this scale (replications: 2 of the paper's 10" in text
+    assert "**inconclusive at this scale** (replications: 2 of the paper's 10" in text
+    assert "n = 2 pairs, fewer than 3: no CI decides" in text
     assert (
         "- tutankham: share undefined in 2 of 2 replications: an area is <= 0 (a loss below "
         "zero) (replications 0, 1); no share is reported." in text

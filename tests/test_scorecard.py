@@ -136,7 +136,9 @@ def _main_metrics(
                 },
                 "reward": {
                     "with_rehearsal": entries(
-                        riverraid[0] + r, tutankham, 100.0 + crazy_climber_delta + swing
+                        riverraid[0] + r,
+                        tutankham + 0.01 * r,  # a spread: a zero-width CI decides nothing
+                        100.0 + crazy_climber_delta + swing,
                     ),
                     "without_rehearsal": entries(riverraid[1] + r, tutankham, 100.0),
                 },
@@ -166,9 +168,12 @@ def test_main_claims_not_reproduced():
         10, +0.2, riverraid=(10.0, 30.0), tutankham=50.0, crazy_climber_delta=40.0
     )
     assert _verdicts(claims.main_claims(metrics, PAPER)) == [NOT_REPRODUCED] * 6
-    # a significant contradiction is not reproduced at any scale
-    smoke = claims.main_claims(_main_metrics(2, +0.2, noise=0.001), SMOKE)
+    # a significant contradiction is not reproduced at any scale (from 3 pairs: fewer decide
+    # nothing)
+    smoke = claims.main_claims(_main_metrics(3, +0.2, noise=0.001), SMOKE)
     assert _verdicts(smoke)[:3] == [NOT_REPRODUCED] * 3
+    two = claims.main_claims(_main_metrics(2, +0.2, noise=0.001), SMOKE)
+    assert _verdicts(two)[:3] == [INCONCLUSIVE] * 3 and "n = 2 pairs" in two[0]["scale"]
 
 
 def test_main_claims_inconclusive_at_the_smoke_scale_name_the_scale():
@@ -215,9 +220,15 @@ def _supp1_metrics(
     r: float,
     ci: tuple[float, float],
     accuracy: float = 0.97,
+    replications: int = 3,
 ) -> dict:
     """Supplement 1's entry for four games in sequence: label shares of the learned games
-    (one of them `smallest_share`), the rise with - without at 6 points, and Spearman's r."""
+    (one of them `smallest_share`), the rise with - without at 6 points, Spearman's r, and
+    the replication-level statistics the claims decide from: each of `replications`
+    replications' mean rise difference (rise_delta + a spread), and the pooled r with `ci`."""
+    from wmjax.analysis.metrics import mean_ci95
+
+    rises = [rise_delta + d for d in (0.5, -0.5, 0.2, -0.2, 0.0)[:replications]]
     proportions = [
         [1.0, 0.0, 0.0, 0.0],
         [0.5, 0.5, 0.0, 0.0],
@@ -244,6 +255,15 @@ def _supp1_metrics(
             },
             "spearman": {"r": r, "p": 0.01, "n": 15, "ci95": list(ci)},
             "paper_spearman": {"r": -0.58, "p": 0.02},
+            "over_replications": {
+                "rise_difference": mean_ci95(rises),
+                "spearman": {
+                    "r": r,
+                    "p": 0.01,
+                    "n": replications,
+                    "ci95": list(ci) if replications > 1 else [NAN, NAN],
+                },
+            },
         },
     }
 
@@ -266,6 +286,24 @@ def test_supp1_claims_each_verdict():
     assert _verdicts(rows) == [INCONCLUSIVE] * 3
     assert "pseudo-samples per iteration): 100 of the paper's 10,000" in rows[0]["scale"]
     assert "rollouts per game): 4 of the paper's 1,000" in rows[1]["scale"]
+    assert rows[1]["needed"] is not None  # a paired CI over replications that contains 0
+
+
+def test_supp1_one_replication_decides_neither_the_rise_nor_the_correlation():
+    """The points of one replication are not independent: one replication's rise and
+    correlation rows are inconclusive and say so, however clear their points look."""
+    one = _supp1_metrics(
+        smallest_share=0.05,
+        labelled=10_000,
+        rise_delta=-5.0,
+        r=-0.6,
+        ci=(-0.85, -0.1),
+        replications=1,
+    )
+    rows = claims.supp1_claims(one, PAPER)
+    assert _verdicts(rows) == [REPRODUCED, INCONCLUSIVE, INCONCLUSIVE]
+    assert "1 replication" in rows[1]["scale"] and "1 replication" in rows[2]["scale"]
+    assert "of 10000 rollouts" in rows[0]["this_run"]
 
 
 def test_supp1_label_claims_need_a_trusted_labeller():
@@ -319,3 +357,86 @@ def test_supp2_claims_each_verdict():
     rows = claims.supp2_claims(_supp2_metrics(2, [0.0] * 13, noise=0.3), SMOKE)
     assert _verdicts(rows) == [INCONCLUSIVE] * 2
     assert rows[0]["scale"].startswith("replications: 2 of the paper's 10")
+
+
+# ---- degenerate CIs and what an open verdict needs -------------------------------------------
+
+
+def test_a_degenerate_ci_decides_no_verdict():
+    """Zero spread, or fewer than 3 pairs, leaves the row inconclusive and says why, whatever
+    the rule would decide."""
+    rule = scorecard.directional([1.0, 1.0], 1, "")
+    assert rule == (REPRODUCED, "")  # the rule alone: a zero-width CI above 0
+    row = scorecard.make_row("c", "p", "t", rule, estimate=1.0, ci95=[1.0, 1.0], n=10)
+    assert row["verdict"] == INCONCLUSIVE and "zero width" in row["scale"]
+    two = scorecard.make_row("c", "p", "t", (REPRODUCED, ""), estimate=1.0, ci95=[0.5, 1.5], n=2)
+    assert two["verdict"] == INCONCLUSIVE and "n = 2 pairs" in two["scale"]
+    three = scorecard.make_row("c", "p", "t", (REPRODUCED, ""), estimate=1.0, ci95=[0.5, 1.5], n=3)
+    assert three["verdict"] == REPRODUCED and three["scale"] == ""
+
+
+def test_reward_shares_of_one_and_zero_in_every_replication_are_inconclusive():
+    """The issue's case: shares (1, 0) in two replications, a zero-width CI."""
+    metrics = _main_metrics(10, -0.2)
+    riverraid = metrics["summary"]["percent_reward"]["riverraid"]
+    riverraid["paired_diff"] = {"mean": 1.0, "ci95": [1.0, 1.0], "n": 2}
+    row = claims.main_claims(metrics, PAPER)[3]
+    assert row["verdict"] == INCONCLUSIVE and "n = 2 pairs" in row["scale"]
+    assert row["n"] == 2 and "(8 of 10 without a defined share)" in row["this_run"]
+
+
+def _nct_power(effect: float, n: int) -> float:
+    """The reference: P(|T| > t_0.975) for T ~ scipy's noncentral t (df n - 1, nc sqrt(n) d)."""
+    df, nc = n - 1, math.sqrt(n) * effect
+    c = stats.t.ppf(0.975, df)
+    return float(stats.nct.sf(c, df, nc) + stats.nct.cdf(-c, df, nc))
+
+
+@pytest.mark.parametrize(
+    "effect,n", [(0.3, 90), (0.5, 33), (0.5, 34), (1.0, 10), (2.0, 4), (1.2, 3)]
+)
+def test_power_matches_scipy_noncentral_t(effect, n):
+    assert scorecard.t_power(effect, n) == pytest.approx(_nct_power(effect, n), abs=1e-4)
+
+
+@pytest.mark.parametrize("effect,expected", [(0.5, 34), (0.8, 15), (1.0, 10), (1.5, 6)])
+def test_replications_needed_on_known_values(effect, expected):
+    """statsmodels' TTestPower().solve_power(effect, alpha=0.05, power=0.8), rounded up, gives
+    34, 15, 10 and 6 (33.37, 14.30, 9.94, 5.92); scipy's noncentral t agrees on both sides."""
+    assert scorecard._smallest_count(effect) == expected
+    assert _nct_power(effect, expected) >= 0.8 > _nct_power(effect, expected - 1)
+    # the same through a row's CI: sd recovered from the t half-width over n = 6 pairs
+    n, sd = 6, 2.0
+    half = stats.t.ppf(0.975, n - 1) * sd / math.sqrt(n)
+    mean = effect * sd
+    needed = scorecard.replications_needed(mean, [mean - half, mean + half], n)
+    if mean - half > 0:
+        assert needed is None  # the CI already excludes 0
+    else:
+        assert needed["replications"] == expected
+
+
+def test_replications_needed_says_when_more_would_not_decide():
+    needed = scorecard.replications_needed(0.01, [-5.0, 5.0], 6)
+    assert needed["replications"] is None and "would not decide" in needed["text"]
+    assert scorecard.replications_needed(-3.0, [-5.0, -1.0], 6) is None  # excludes 0
+    assert scorecard.replications_needed(1.0, [NAN, NAN], 1) is None
+
+
+def test_loss_rows_state_what_they_need_and_cover_any_game():
+    rows = claims.main_claims(_main_metrics(4, -0.01, noise=0.05), SMOKE)
+    open_rows = [r for r in rows[:3] if r["verdict"] == INCONCLUSIVE]
+    assert open_rows and all(r["needed"] for r in open_rows)
+    metrics = _main_metrics(4, -0.2)
+    metrics["tasks"] = ["pong", "riverraid", "tutankham"]
+    for key in ("percent_loss", "integrated_loss"):
+        summary = metrics["summary"][key]
+        summary["pong"] = summary.pop("crazy_climber")
+    rows = claims.main_claims(metrics, SMOKE)
+    loss_rows = [r for r in rows if r["claim"].startswith("M: ")]
+    assert [r["claim"].split("'")[0] for r in loss_rows] == [
+        "M: pong",
+        "M: riverraid",
+        "M: tutankham",
+    ]
+    assert "applied to pong" in loss_rows[0]["paper"] and "applied" not in loss_rows[1]["paper"]

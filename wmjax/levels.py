@@ -4,7 +4,7 @@ of every module). Entry points are the top: no library module imports one, and o
 change the process (`XLA_FLAGS`, signal handlers). docs/layout.md draws the same list."""
 
 LEVELS: tuple[tuple[str, tuple[str, ...]], ...] = (
-    ("entry points", ("wmjax.run", "wmjax.collect", "wmjax.api", "wmjax")),
+    ("entry points", ("wmjax.run", "wmjax.merge", "wmjax.collect", "wmjax.api", "wmjax")),
     ("experiment definitions", ("experiments",)),
     ("pipeline: the stages of a run", ("wmjax.pipeline",)),
     ("analysis: metrics, claims, report, figures", ("wmjax.analysis",)),

@@ -45,16 +45,23 @@ def main(argv: list[str] | None = None) -> int:
         distributed.initialize(d.coordinator, d.num_processes, d.process_id)
     except ConfigError as error:
         fail(str(error))
+    command = " ".join(["python -m wmjax.run", *map(shlex.quote, argv)])
+    return run_guarded(lambda: experiment.run(config), command)
+
+
+def run_guarded(work, command: str) -> int:
+    """`work()` with the user's errors as one line (status 2: a mistake of the user's; 1: a
+    damaged or diverged run), a stop request answered with the command that resumes
+    (`command`); returns the exit status."""
     cache = enable_compilation_cache()
     print(f"[run] {describe_devices()}; compilation cache: {cache or 'off'}", flush=True)
     try:
-        experiment.run(config)
+        work()
     except (ConfigError, MissingAnalysisDeps, DirectoryLocked) as error:
         fail(str(error))
     except (DatasetError, Diverged, CheckpointCorruptError, DamagedFile) as error:
         fail(str(error), status=1)
     except StopRequested as stop:
-        command = " ".join(["python -m wmjax.run", *map(shlex.quote, argv)])
         print(f"stopped by {stop} at a safe point; resume with: {command}", file=sys.stderr)
         return stop.exit_code
     except OSError as error:

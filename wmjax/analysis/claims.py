@@ -9,7 +9,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from wmjax.analysis.metrics import mean_ci95, reward_curve
+from wmjax.analysis.metrics import mean_ci95, paired_windows, reward_curve
 from wmjax.analysis.scorecard import (
     INCONCLUSIVE,
     NO_REWARD_SCORE,
@@ -95,7 +95,9 @@ def main_claims(metrics: dict, config: ExperimentConfig) -> list[dict]:
 
 
 def _loss_rows(metrics: dict, config: ExperimentConfig, paper: ExperimentConfig) -> list[dict]:
-    """One row per main task in the run: M's integrated test loss lower with rehearsal."""
+    """One row per task of the run: M's integrated test loss lower with rehearsal. The paper
+    claims it for its three games; a run on other games states the same claim for each of its
+    own, marked as the paper's claim applied to them."""
     shortfall = paper_scale_shortfall(
         [
             ("replications", len(metrics["replications"]), PAPER_REPLICATIONS["main"]),
@@ -103,18 +105,24 @@ def _loss_rows(metrics: dict, config: ExperimentConfig, paper: ExperimentConfig)
         ]
     )
     rows = []
-    for task in (t for t in MAIN_GAMES if t in metrics["tasks"]):
+    for task in metrics["tasks"]:
         d = loss_difference(metrics, task)
+        paper_text = (
+            "lower with rehearsal for every task, CI excludes 0 (Fig. cmb_loss, 10 replications)"
+        )
+        if task not in MAIN_GAMES:
+            paper_text = f"the paper's M claim for its three games, applied to {task}: {paper_text}"
         rows.append(
             make_row(
                 f"M: {task}'s test loss integrated over all epochs is lower with rehearsal "
                 "(paired 95% CI excludes 0)",
-                "lower with rehearsal for every task, CI excludes 0 (Fig. cmb_loss, 10 replications)",
+                paper_text,
                 d["text"],
                 directional(d["ci95"], -1, shortfall),
                 estimate=d["mean"],
                 ci95=d["ci95"],
                 n=d["n"],
+                paired=True,
             )
         )
     return rows
@@ -141,15 +149,22 @@ def _reward_share_row(
     d = reward[task]["paired_diff"]
     mean = 100 * as_number(d["mean"])
     lo, hi = (100 * v for v in ci_bounds(d["ci95"]))
+    n = int(d.get("n", replications))  # the pairs with both shares defined
+    left_out = (
+        f" ({replications - n} of {replications} without a defined share)"
+        if n < replications
+        else ""
+    )
     return make_row(
         claim,
         paper_text,
         f"{fmt_signed(mean)} pp [{fmt_signed(lo)}, {fmt_signed(hi)}] of percent integrated "
-        f"median reward, n = {replications}",
+        f"median reward, n = {n}{left_out}",
         rule((lo, hi)),
         estimate=mean,
         ci95=[lo, hi],
-        n=replications,
+        n=n,
+        paired=True,
     )
 
 
@@ -176,15 +191,13 @@ def _no_reward_row(metrics: dict, trained: bool, task: str, shortfall: str) -> d
 
 
 def _larger_mean_scores(metrics: dict, task: str) -> list[float]:
-    """Per replication, the larger of the conditions' mean median episode score of `task`
-    (NaN for a condition without windows)."""
-    return [
-        max(
-            float(np.mean(curve)) if len(curve) else math.nan
-            for curve in (reward_curve(rep["reward"][c], task) for c in CONDITIONS)
-        )
-        for rep in metrics["replications"]
-    ]
+    """Per replication, the larger of the conditions' mean median episode score of `task`, over
+    the windows defined in both conditions (`paired_windows`; NaN where there is none)."""
+    scores = []
+    for rep in metrics["replications"]:
+        kept = paired_windows(*(reward_curve(rep["reward"][c], task) for c in CONDITIONS))[:2]
+        scores.append(max(float(np.mean(k)) for k in kept) if len(kept[0]) else math.nan)
+    return scores
 
 
 def supp1_claims(metrics: dict, config: ExperimentConfig) -> list[dict]:
@@ -217,17 +230,19 @@ def supp1_claims(metrics: dict, config: ExperimentConfig) -> list[dict]:
         else f"data: the KNN labeller's held-out accuracy {accuracy:.2f} is below "
         f"{TRUSTED_LABELLER_ACCURACY:g}"
     )
-    rows = [_presence_row(entry, labelled, accuracy, untrusted, labels_shortfall)]
-    rise = entry.get("rise_after_training")
-    if rise is not None:
-        rows.append(_rise_row(rise, paper_scale_shortfall([data_scale])))
-    rows.append(_spearman_row(entry, untrusted, labels_shortfall))
+    rollouts = knn.get("pseudo_rollouts_labelled", labelled)  # older runs: frames
+    rows = [_presence_row(entry, rollouts, accuracy, untrusted, labels_shortfall)]
+    pooled = entry.get("over_replications")
+    if pooled is not None:
+        rows.append(_rise_row(pooled, paper_scale_shortfall([data_scale])))
+    rows.append(_spearman_row(entry, pooled, untrusted, labels_shortfall))
     return rows
 
 
 def _learned_game_cells(entry: dict, labelled: list) -> tuple[list, list[int], list[str]]:
     """Every (iteration, game learned so far) cell of the label proportions: its share, the
-    number of pseudo-samples labelled in that iteration, and its name."""
+    number of independent units labelled in that iteration (`labelled`: the rehearsal rollouts
+    the pseudo-samples come from), and its name."""
     games, iterations = entry["games"], entry["iterations"]
     cells, counts, names = [], [], []
     for k, row in enumerate(entry["label_proportions"]):
@@ -242,8 +257,9 @@ def _presence_row(
     entry: dict, labelled: list, accuracy: float, untrusted: str, shortfall: str
 ) -> dict:
     """The claim that each iteration's pseudo-samples are labelled with every game learned so
-    far, stated by its smallest share with a Wilson CI (inconclusive with an untrusted
-    labeller)."""
+    far, stated by its smallest share with a Wilson CI over the rollouts the pseudo-samples
+    come from (`labelled`: a rollout's steps are not independent draws), inconclusive with an
+    untrusted labeller."""
     cells, counts, names = _learned_game_cells(entry, labelled)
     verdict = presence(cells, counts, shortfall)
     worst = verdict[2]
@@ -256,7 +272,7 @@ def _presence_row(
         )
         text = (
             f"smallest share of a learned game {100 * share:.1f}% ({names[worst]}; Wilson CI "
-            f"[{100 * lo:.1f}, {100 * hi:.1f}]% of {counts[worst]}); labeller accuracy "
+            f"[{100 * lo:.1f}, {100 * hi:.1f}]% of {counts[worst]} rollouts); labeller accuracy "
             f"{accuracy:.2f}"
         )
     else:
@@ -273,37 +289,56 @@ def _presence_row(
     )
 
 
-def _rise_row(rise: dict, shortfall: str) -> dict:
-    """The claim that the loss after each later game rises less with rehearsal: the mean
-    paired difference of the rises above each game's minimum."""
-    with_rise, without_rise = (np.asarray([as_number(v) for v in rise[c]]) for c in CONDITIONS)
-    m = mean_ci95(with_rise - without_rise)
-    lo, hi = m["ci95"]
+def _one_replication(n: int) -> str:
+    """Why a replication-level CI decides nothing ('' from 2 replications)."""
+    return "" if n >= 2 else f"{n} replication: a CI over replications needs 2 or more"
+
+
+def _rise_row(pooled: dict, shortfall: str) -> dict:
+    """The claim that the loss after each later game rises less with rehearsal: each
+    replication's mean paired difference of the rises above each game's loss after its own
+    training, with a Student-t CI over the replications (the points of one replication are
+    cumulative, not independent)."""
+    m = pooled["rise_difference"]
+    lo, hi = ci_bounds(m["ci95"])
+    one = _one_replication(m["n"])
     return make_row(
         "supp1: the loss after each later game rises less with rehearsal",
         "lower % rise from the game's minimum with rehearsal (Supp. Fig. loss after each task)",
-        f"{fmt_signed(m['mean'], 1)} pp [{fmt_signed(lo, 1)}, {fmt_signed(hi, 1)}] (with - without, "
-        f"% of the game's loss after its own training), n = {m['n']} points of 1 replication",
-        directional([lo, hi], -1, shortfall),
-        estimate=m["mean"],
+        f"{fmt_signed(as_number(m['mean']), 1)} pp [{fmt_signed(lo, 1)}, {fmt_signed(hi, 1)}] "
+        "(with - without, % of the game's loss after its own training, mean per replication), "
+        f"n = {m['n']} replications",
+        (INCONCLUSIVE, one) if one else directional([lo, hi], -1, shortfall),
+        estimate=as_number(m["mean"]),
         ci95=[lo, hi],
         n=m["n"],
+        paired=True,
     )
 
 
-def _spearman_row(entry: dict, untrusted: str, shortfall: str) -> dict:
+def _spearman_row(entry: dict, pooled: dict | None, untrusted: str, shortfall: str) -> dict:
     """The claim that Spearman's r between a game's share and its loss increase, normalised by
-    its minimum, matches the paper's (inconclusive with an untrusted labeller)."""
-    rho = entry["spearman"]
+    the loss after its initial training, matches the paper's: each replication's r pooled with
+    Fisher's z over the replications (`supp_stats.pooled_correlation`; the 15 points of one
+    replication are not independent), inconclusive with one replication or an untrusted
+    labeller."""
     paper_r = as_number(entry.get("paper_spearman", {}).get("r", PAPER_SPEARMAN["r"]))
-    r, ci = as_number(rho["r"]), rho.get("ci95", [None, None])
-    lo, hi = ci_bounds(ci)
+    rho = pooled["spearman"] if pooled is not None else {**entry["spearman"], "n": 1}
+    r, (lo, hi) = as_number(rho["r"]), ci_bounds(rho.get("ci95", [None, None]))
+    one = _one_replication(rho["n"]) if pooled is not None else "one replication's points"
+    if untrusted:
+        verdict = (INCONCLUSIVE, untrusted)
+    elif one:
+        verdict = (INCONCLUSIVE, one)
+    else:
+        verdict = matches_value([lo, hi], paper_r, shortfall)
     return make_row(
-        "supp1: Spearman r(share of pseudo-samples, loss increase normalised by the game's minimum)",
+        "supp1: Spearman r(share of pseudo-samples, loss increase normalised by the game's loss "
+        "after its own training), pooled over replications",
         f"r = {paper_r}, p = {PAPER_SPEARMAN['p']} (Supp. 1)",
         f"r = {fmt_signed(r)} [{fmt_signed(lo)}, {fmt_signed(hi)}], p = {as_number(rho['p']):.3g}, "
-        f"n = {rho['n']}",
-        (INCONCLUSIVE, untrusted) if untrusted else matches_value([lo, hi], paper_r, shortfall),
+        f"n = {rho['n']} replications (Fisher z over replications)",
+        verdict,
         estimate=r,
         ci95=[lo, hi],
         n=rho["n"],

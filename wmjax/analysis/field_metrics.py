@@ -8,7 +8,13 @@ L[e][j] = loss of task j after epoch e, and the untrained initial M's loss U[j] 
 Everything is in loss units (lower is better), so the signs of the accuracy-based metrics of the
 field flip: a positive backward transfer here means the task got worse after its last exposure.
 
-Pure numpy: plain dicts in, a JSON-ready dict (lists and floats, NaN allowed) out.
+Over replications, a summary is the mean and Student-t 95% CI of the replications where the
+metric is defined (NaN values are left out and `n` counts the rest: backward transfer of the
+task trained last, forgetting of a task with no earlier task end), except gap closed, whose
+summary is the ratio of the means of its numerator and denominator (`ratio_of_means`).
+
+Pure numpy (scipy for the t quantile): plain dicts in, a JSON-ready dict (lists and floats, NaN
+allowed) out.
 """
 
 from __future__ import annotations
@@ -17,8 +23,10 @@ import math
 from collections.abc import Sequence
 
 import numpy as np
+from scipy import stats
 
 from wmjax.analysis.metrics import integrate, mean_ci95, share_undefined_reason
+from wmjax.analysis.scorecard import degenerate, replications_needed
 from wmjax.continual.schedule import CONDITIONS, Exposure, exposure_spans
 
 WITH, WITHOUT = CONDITIONS
@@ -38,13 +46,17 @@ TASK_METRICS = (
 DEFINITIONS = {
     "final_loss": "L[E-1][j]: the task's test loss after the last epoch",
     "forgetting": (
-        "L[E-1][j] - min_{s_j <= e < E} L[e][j]: final minus the best loss since the task was "
-        "first trained, >= 0 (Chaudhry et al. 2018 (forgetting), in loss units)"
+        "L[E-1][j] - min_k L[end_jk - 1][j] over task j's exposures k with end_jk < E: final "
+        "minus the best loss at the end of one of the task's own exposures, the final epoch "
+        "excluded; negative = better now than at any earlier task end; NaN where no exposure of "
+        "the task ends before the last epoch (Chaudhry et al. 2018 (forgetting), in loss units)"
     ),
     "backward_transfer": (
         "L[E-1][j] - L[end_j - 1][j]: final minus the loss at the end of the task's last "
-        "exposure; positive = worse since (Lopez-Paz & Ranzato 2017 (GEM: BWT/FWT); their "
-        "accuracy-based BWT has the opposite sign)"
+        "exposure; positive = worse since; NaN for the task whose last exposure ends the run "
+        "(end_j = E: 0 by construction), so means over replications leave it out (n drops) "
+        "(Lopez-Paz & Ranzato 2017 (GEM: BWT/FWT); their accuracy-based BWT has the opposite "
+        "sign)"
     ),
     "forward_transfer": (
         "U[j] - L[s_j - 1][j]: the untrained loss minus the loss just before the task's first "
@@ -58,8 +70,13 @@ DEFINITIONS = {
     ),
     "integrated_loss_difference": "I_m - I_without of the same replication, in loss units",
     "gap_closed": (
-        "(I_without - I_m) / (I_without - I_real_replay): 0 = no rehearsal, 1 = real replay; "
-        "NaN where the denominator is 0 (gap closed: this project's)"
+        "per replication (per_member): (I_without - I_m) / (I_without - I_real_replay), NaN "
+        "where the denominator is 0; summary: the ratio of the means over replications, "
+        "mean(I_without - I_m) / mean(I_without - I_real_replay), 95% CI by the delta method "
+        "(R +- t_{0.975, n-1} * sd(N_r - R * D_r) / (sqrt(n) * |mean(D)|)), NaN (with "
+        "`undefined`) where the denominator's Student-t 95% CI contains 0; vs_with / vs_without: "
+        "the same with numerator I_reference - I_m; 0 = no rehearsal, 1 = real replay (gap "
+        "closed: this project's)"
     ),
     "final_mean_loss": "mean over tasks of final_loss",
 }
@@ -83,23 +100,53 @@ def task_epochs(
     return starts, ends
 
 
+def exposure_ends(schedule: Sequence[dict], tasks: Sequence[str], n_epochs: int) -> list[list[int]]:
+    """Per task, the end epoch (exclusive, clipped to the curve's `n_epochs`) of each of its
+    exposures that starts within the curve, in schedule order; [] where it has none."""
+    spans = exposure_spans([Exposure(e["task"], int(e["epochs"])) for e in schedule])
+    return [
+        [min(end, n_epochs) for t, start, end in spans if t == task and start < n_epochs]
+        for task in tasks
+    ]
+
+
+def forgetting(column: np.ndarray, ends: Sequence[int]) -> float:
+    """Chaudhry et al. (2018) in loss units, of one task's curve (E,): L[E-1] - min over the
+    task's exposure ends end_k < E of L[end_k - 1] (its task-end checkpoints before the final
+    one); negative where the final loss is better; NaN where there is no such checkpoint."""
+    earlier = [column[end - 1] for end in ends if end < len(column)]
+    return float(column[-1] - min(earlier)) if earlier else math.nan
+
+
+def backward_transfer(column: np.ndarray, ends: Sequence[int]) -> float:
+    """L[E-1] - L[end - 1] of one task's curve (E,), `end` the end of its last exposure; NaN
+    where that exposure ends the curve (end = E: 0 by construction, not a measurement) or the
+    task has no exposure."""
+    if not ends or ends[-1] >= len(column):
+        return math.nan
+    return float(column[-1] - column[ends[-1] - 1])
+
+
 def curve_metrics(
     curve: np.ndarray,
     untrained: Sequence[float] | None,
     starts: Sequence[int | None],
-    ends: Sequence[int | None],
+    ends: Sequence[Sequence[int]],
 ) -> dict[str, list[float]]:
     """The per-task metrics of one member that need only its own curve (E, tasks): final loss,
-    forgetting, backward and forward transfer, integrated loss (NaN where a task never trained,
-    or, for forward transfer, trained first or without an untrained loss)."""
+    `forgetting`, `backward_transfer`, forward transfer U[j] - L[s_j - 1][j] and integrated
+    loss. `starts`: per task its first epoch s_j (None: never trained); `ends`: per task the
+    end epochs of its exposures (`exposure_ends`). NaN where a task never trained, where
+    forgetting or backward transfer is undefined (their docstrings), and for forward transfer
+    where the task trained first or there is no untrained loss."""
     final = curve[-1]
     out: dict[str, list[float]] = {k: [] for k in TASK_METRICS[:5]}
-    for j, (start, end) in enumerate(zip(starts, ends, strict=True)):
+    for j, (start, task_ends) in enumerate(zip(starts, ends, strict=True)):
         trained = start is not None
         out["final_loss"].append(float(final[j]))
-        out["forgetting"].append(float(final[j] - curve[start:, j].min()) if trained else math.nan)
+        out["forgetting"].append(forgetting(curve[:, j], task_ends) if trained else math.nan)
         out["backward_transfer"].append(
-            float(final[j] - curve[end - 1, j]) if trained else math.nan
+            backward_transfer(curve[:, j], task_ends) if trained else math.nan
         )
         before = untrained is not None and trained and start > 0
         out["forward_transfer"].append(
@@ -146,7 +193,8 @@ def replication_metrics(
     out = {}
     for m in methods:
         curve = _curve(rep, m, len(tasks))
-        starts, ends = task_epochs(rep["schedule"], tasks, curve.shape[0])
+        starts, _ = task_epochs(rep["schedule"], tasks, curve.shape[0])
+        ends = exposure_ends(rep["schedule"], tasks, curve.shape[0])
         out[m] = curve_metrics(curve, untrained, starts, ends)
     paired = paired_metrics({m: out[m]["integrated_loss"] for m in methods})
     for m in methods:
@@ -200,9 +248,77 @@ def _summarize(values: list, tasks: Sequence[str]) -> dict:
     return mean_ci95(values)
 
 
+def ratio_undefined_reason(denominator: dict) -> str | None:
+    """Why a ratio of means has no value, from its denominator's `mean_ci95`, or None: no
+    pair, a denominator mean of 0, or a Student-t 95% CI of the denominator that contains 0
+    (the denominator is not distinguishable from 0, so the ratio is unbounded; one pair has no
+    CI, and only a mean of 0 makes it undefined)."""
+    lo, hi = denominator["ci95"]
+    if denominator["n"] == 0:
+        return "no replication with both areas"
+    if denominator["mean"] == 0:
+        return "the denominator's mean is 0"
+    if lo <= 0 <= hi:
+        return "the denominator's 95% CI contains 0"
+    return None
+
+
+def ratio_of_means(numerators: Sequence[float], denominators: Sequence[float]) -> dict:
+    """R = mean_r(N_r) / mean_r(D_r) over the replications r where both are finite, and its
+    two-sided 95% CI by the delta method with Student's t, n - 1 degrees of freedom:
+    R +- t_{0.975, n-1} * sd(N_r - R * D_r) / (sqrt(n) * |mean(D)|) (sd with ddof 1; NaN
+    bounds for n < 2). {mean, ci95, n, numerator, denominator (their mean_ci95)}, plus
+    `undefined` (why) with NaN mean and bounds where `ratio_undefined_reason` says so."""
+    num = np.asarray(numerators, dtype=np.float64)
+    den = np.asarray(denominators, dtype=np.float64)
+    keep = np.isfinite(num) & np.isfinite(den)
+    num, den = num[keep], den[keep]
+    out = {"mean": math.nan, "ci95": [math.nan, math.nan], "n": int(keep.sum())}
+    out |= {"numerator": mean_ci95(num), "denominator": mean_ci95(den)}
+    reason = ratio_undefined_reason(out["denominator"])
+    if reason is not None:
+        return out | {"undefined": reason}
+    ratio = float(np.mean(num) / np.mean(den))
+    out["mean"] = ratio
+    if len(num) > 1:
+        spread = np.std(num - ratio * den, ddof=1) / (np.sqrt(len(num)) * abs(np.mean(den)))
+        half = float(stats.t.ppf(0.975, len(num) - 1) * spread)
+        out["ci95"] = [ratio - half, ratio + half]
+    return out
+
+
+def gap_closed_summary(
+    per_member: dict, tasks: Sequence[str], method: str, reference: str | None = None
+) -> dict:
+    """Per task, `ratio_of_means` over replications of the gap closed by `method`:
+    N_r = I_without - I_m, D_r = I_without - I_real_replay (same replication). With a
+    `reference`, of the paired difference gap(method) - gap(reference), whose numerator is
+    N_r = I_reference - I_m over the same D_r."""
+
+    def areas(m: str) -> np.ndarray:
+        return np.asarray(per_member[m]["integrated_loss"], dtype=np.float64)
+
+    base = areas(WITHOUT if reference is None else reference)
+    numerators = base - areas(method)
+    denominators = areas(WITHOUT) - areas(REAL_REPLAY)
+    return {
+        task: ratio_of_means(numerators[:, j], denominators[:, j]) for j, task in enumerate(tasks)
+    }
+
+
+def _summaries(per_member: dict, tasks: Sequence[str], method: str) -> dict:
+    """{metric: summary} of one method: mean_ci95 per task over replications (NaN values left
+    out, n reduced), gap closed as `gap_closed_summary`'s ratio of means."""
+    out = {k: _summarize(v, tasks) for k, v in per_member[method].items()}
+    if "gap_closed" in out:
+        out["gap_closed"] = gap_closed_summary(per_member, tasks, method)
+    return out
+
+
 def _versus(per_member: dict, tasks: Sequence[str], reference: str) -> dict:
     """{method: {metric: summary of the paired difference method - reference}} for every
-    method but the reference."""
+    method but the reference (gap closed: the ratio of means of the difference of the
+    numerators, `gap_closed_summary`)."""
     out = {}
     base = per_member[reference]
     for method, metrics in per_member.items():
@@ -212,27 +328,41 @@ def _versus(per_member: dict, tasks: Sequence[str], reference: str) -> dict:
         for name, values in metrics.items():
             diff = np.asarray(values, dtype=np.float64) - np.asarray(base[name], dtype=np.float64)
             out[method][name] = _summarize(diff.tolist(), tasks)
+        if "gap_closed" in metrics:
+            out[method]["gap_closed"] = gap_closed_summary(per_member, tasks, method, reference)
     return out
 
 
 def verdict(method: str, areas: list, areas_with: list) -> dict:
     """Whether `method` beats pseudo-rehearsal: the 95% CI over replications of the mean over
-    tasks of its integrated loss minus with_rehearsal's, in the same replication."""
+    tasks of its integrated loss minus with_rehearsal's, in the same replication (fewer than 3
+    replications or a zero-width CI tell nothing, `scorecard.degenerate`), and, where the CI
+    contains 0, the replications that would decide it (`scorecard.replications_needed`)."""
     diff = np.asarray(areas, dtype=np.float64) - np.asarray(areas_with, dtype=np.float64)
     difference = mean_ci95(diff.mean(axis=1))
     lo, hi = difference["ci95"]
+    why = degenerate(difference["ci95"], difference["n"])
+    needed = None
     if method == WITH:
         text = "the reference (the paper's pseudo-rehearsal)"
-    elif difference["n"] < 2:
-        text = "too few replications to tell"
+    elif difference["n"] < 2 or why:
+        text = f"too few replications to tell ({why or 'one replication'})"
     elif hi < 0:
         text = "significantly better than pseudo-rehearsal"
     elif lo > 0:
         text = "significantly worse than pseudo-rehearsal"
     else:
         text = "no difference from pseudo-rehearsal at this scale"
+    if method != WITH:  # what an open verdict needs (None where the CI excludes 0)
+        needed = replications_needed(difference["mean"], difference["ci95"], difference["n"])
     measure = "mean over tasks of the integrated loss"
-    return {"verdict": text, "against": WITH, "measure": measure, "difference": difference}
+    return {
+        "verdict": text,
+        "against": WITH,
+        "measure": measure,
+        "difference": difference,
+        "needed": needed,
+    }
 
 
 def field_metrics(
@@ -244,7 +374,8 @@ def field_metrics(
     [[loss per task] per epoch]}, untrained_loss: [loss per task]} (other keys ignored).
     Returns {definitions: {metric: formula and source},
     per_member: {method: {metric: [[value per task] per rep], final_mean_loss: [per rep]}},
-    summary: {method: {metric: {task: mean_ci95}, final_mean_loss: mean_ci95}},
+    summary: {method: {metric: {task: mean_ci95 over the replications where it is defined},
+    final_mean_loss: mean_ci95}}, gap_closed's instead `ratio_of_means` per task,
     vs_without / vs_with: {method: the same summaries of the paired difference method -
     reference, per replication}, for every method but the reference,
     verdicts: {method: {verdict, against, measure, difference: mean_ci95}}}.
@@ -257,9 +388,7 @@ def field_metrics(
     return {
         "definitions": {name: DEFINITIONS[name] for name in names},
         "per_member": per_member,
-        "summary": {
-            m: {k: _summarize(v, tasks) for k, v in per_member[m].items()} for m in methods
-        },
+        "summary": {m: _summaries(per_member, tasks, m) for m in methods},
         "vs_without": _versus(per_member, tasks, WITHOUT),
         "vs_with": _versus(per_member, tasks, WITH),
         "verdicts": {m: verdict(m, per_member[m]["integrated_loss"], areas_with) for m in methods},

@@ -48,7 +48,8 @@ def summary_figures(config: ExperimentConfig, out: Path, metrics: dict) -> Figur
     tasks = list(config.tasks)
     made: Figures = []
     save = plots.run_figure_recorder(out, config.figures.format, made)
-    for r, replication in enumerate(metrics["replications"]):
+    first = config.replication_ids.start  # a slice of a run names its own replications
+    for r, replication in enumerate(metrics["replications"], start=first):
         save(
             f"Test loss of M per task, replication {r} (solid: with rehearsal, dashed: without; grey: the task trains)",
             f"loss_curves_rep{r}",
@@ -66,7 +67,7 @@ def summary_figures(config: ExperimentConfig, out: Path, metrics: dict) -> Figur
         plots.decomposition_plot(windows, tasks),
     )
     if "percent_reward" in metrics["summary"]:
-        for r, replication in enumerate(metrics["replications"]):
+        for r, replication in enumerate(metrics["replications"], start=first):
             save(
                 f"C's median episode score per {config.a2c.reward_window:,}-frame window, replication {r} (solid: with rehearsal and distillation, dashed: without; grey: the task's exposures)",
                 f"reward_curves_rep{r}",

@@ -11,7 +11,9 @@ goes below zero as σ shrinks, and with a negative area a lower loss would get a
 So a loss share is undefined (NaN; null in metrics.json) unless both areas are > 0, and
 `integrated_summary` gives, beside it, the paired difference of the areas themselves, in the
 loss's own units, defined for any sign. A reward share also admits an area of exactly 0 (a
-condition that never scored has 0% of the reward), never a negative one.
+condition that never scored has 0% of the reward), never a negative one. A reward window in
+which no episode ended is missing (design §4): filled only from the window before it in the
+same exposure, and otherwise left out of both conditions' areas (`paired_windows`).
 """
 
 from __future__ import annotations
@@ -38,8 +40,11 @@ def share_undefined_reason(
     area_with: float, area_without: float, *, allow_zero: bool = False
 ) -> str | None:
     """Why (with, without) areas give no percent share, or None where they do: a share needs
-    both areas finite and > 0 (with `allow_zero`, >= 0 and not both 0)."""
+    both areas finite and > 0 (with `allow_zero`, for rewards: >= 0 and not both 0; both NaN
+    there means no window was paired, `reward_areas`)."""
     areas = (area_with, area_without)
+    if all(math.isnan(a) for a in areas) and allow_zero:
+        return "no reward window is defined in both conditions (no episode ended in them)"
     if all(math.isnan(a) for a in areas):
         return "the window is empty (the task's first exposure starts it)"
     if not all(math.isfinite(a) for a in areas):
@@ -120,11 +125,11 @@ def mean_ci95(values: Sequence[float]) -> dict:
 
 def paired_difference(with_values: Sequence[float], without_values: Sequence[float]) -> dict:
     """Mean of (with - without) over replications and its two-sided 95% CI from Student's t
-    with n - 1 degrees of freedom (NaN bounds for a single replication); pairs with a
-    non-finite side are left out."""
+    with n - 1 degrees of freedom (NaN bounds for a single replication), and n, the pairs that
+    entered it: pairs with a non-finite side are left out."""
     d = np.asarray(with_values, dtype=np.float64) - np.asarray(without_values, dtype=np.float64)
     result = mean_ci95(d)
-    return {"mean": result["mean"], "ci95": result["ci95"]}
+    return {"mean": result["mean"], "ci95": result["ci95"], "n": result["n"]}
 
 
 def summarize_shares(shares: Sequence[tuple[float, float]]) -> dict:
@@ -224,60 +229,88 @@ REWARD_FIELDS = ("median_raw_score", "median_clipped_return")
 
 def reward_curve(entries: Sequence[dict], task: str, field: str = "median_raw_score") -> np.ndarray:
     """One task's reward curve: the median-reward windows of its exposures, in exposure order
-    (C only plays a task while it trains on it). A window in which no episode ended (NaN)
-    takes the value of the window before it, or 0 before the task's first ended episode, so
-    the curve's integral is defined and both conditions' curves have the same length."""
-    values = np.concatenate(
-        [np.asarray(e[field], dtype=np.float64) for e in entries if e["task"] == task] or [[]]
-    )
-    last = 0.0
-    for i, value in enumerate(values):
-        if np.isfinite(value):
-            last = value
-        else:
-            values[i] = last
-    return values
+    (C only plays a task while it trains on it). A window in which no episode ended (NaN) is
+    missing: it takes the value of the previous window *of the same exposure*, and stays NaN
+    where its exposure has no earlier finished window (never filled from another exposure, nor
+    with 0). Integrate two conditions' curves over `paired_windows`."""
+    curves = [
+        _fill_within_exposure(np.asarray(e[field], dtype=np.float64))
+        for e in entries
+        if e["task"] == task
+    ]
+    return np.concatenate(curves) if curves else np.zeros(0)
+
+
+def _fill_within_exposure(windows: np.ndarray) -> np.ndarray:
+    """Each NaN window of one exposure takes the last finite window before it (NaN if none)."""
+    filled = windows.copy()
+    for i in range(1, len(filled)):
+        if not np.isfinite(filled[i]):
+            filled[i] = filled[i - 1]
+    return filled
+
+
+def paired_windows(
+    curve_a: Sequence[float], curve_b: Sequence[float]
+) -> tuple[np.ndarray, np.ndarray, int]:
+    """The windows of two conditions' reward curves defined (finite) in both, window by
+    window (a shorter curve counts as missing beyond its end), and how many windows were left
+    out: (a[kept], b[kept], n_missing)."""
+    a, b = (np.asarray(c, dtype=np.float64) for c in (curve_a, curve_b))
+    n = max(len(a), len(b))
+    a, b = (np.pad(c, (0, n - len(c)), constant_values=np.nan) for c in (a, b))
+    kept = np.isfinite(a) & np.isfinite(b)
+    return a[kept], b[kept], int(n - kept.sum())
+
+
+def _paired_reward(
+    rep: dict, task: str, method: str, field: str
+) -> tuple[np.ndarray, np.ndarray, int, int]:
+    """(method's windows, fine-tuning's windows, windows missing, windows in all) of `task` in
+    one replication, over the windows defined in both (`paired_windows`)."""
+    curve = reward_curve(rep["reward"][method], task, field)
+    curve_without = reward_curve(rep["reward"][WITHOUT], task, field)
+    kept, kept_without, missing = paired_windows(curve, curve_without)
+    return kept, kept_without, missing, max(len(curve), len(curve_without))
 
 
 def reward_areas(
     replications: Sequence[dict], tasks: Sequence[str], *, field: str = "median_raw_score"
 ) -> dict[str, list[tuple[float, float]]]:
-    """Per task, the (with, without) integrated median reward of each replication."""
-    return {
-        task: [
-            (
-                integrate(reward_curve(rep["reward"][WITH], task, field)),
-                integrate(reward_curve(rep["reward"][WITHOUT], task, field)),
+    """Per task, the (with, without) integrated median reward of each replication over the
+    windows defined in both conditions (`paired_windows`); (NaN, NaN) where there is none."""
+    areas: dict[str, list[tuple[float, float]]] = {}
+    for task in tasks:
+        areas[task] = []
+        for rep in replications:
+            kept, kept_without, _, _ = _paired_reward(rep, task, WITH, field)
+            defined = len(kept) > 0
+            areas[task].append(
+                (integrate(kept), integrate(kept_without)) if defined else (math.nan, math.nan)
             )
-            for rep in replications
-        ]
-        for task in tasks
-    }
+    return areas
+
+
+def _reward_share_summary(replications: Sequence[dict], task: str, method: str, field: str) -> dict:
+    """`summarize_shares` of the per-replication (method, fine-tuning) shares of `task`'s
+    integrated reward over the paired windows, with `missing_windows` (windows left out,
+    summed over replications) and `windows` (all windows, the same sum)."""
+    shares, missing, windows = [], 0, 0
+    for rep in replications:
+        kept, kept_without, n_missing, n_windows = _paired_reward(rep, task, method, field)
+        shares.append(percent_shares(kept, kept_without, allow_zero=True))
+        missing, windows = missing + n_missing, windows + n_windows
+    return summarize_shares(shares) | {"missing_windows": missing, "windows": windows}
 
 
 def percent_reward_summary(
     replications: Sequence[dict], tasks: Sequence[str], *, field: str = "median_raw_score"
 ) -> dict:
     """Per task, the summary of percent integrated median reward (same shape as
-    `percent_summary`); a share is NaN where both conditions' areas are 0 (no reward at all)
-    or one is negative."""
-    return {
-        task: summarize_shares(_reward_shares(replications, task, WITH, field)) for task in tasks
-    }
-
-
-def _reward_shares(
-    replications: Sequence[dict], task: str, method: str, field: str
-) -> list[tuple[float, float]]:
-    """Per replication, the (method, fine-tuning) shares of `task`'s integrated reward."""
-    return [
-        percent_shares(
-            reward_curve(rep["reward"][method], task, field),
-            reward_curve(rep["reward"][WITHOUT], task, field),
-            allow_zero=True,
-        )
-        for rep in replications
-    ]
+    `percent_summary`, plus `missing_windows` and `windows`): each replication's areas are
+    sums over the windows defined in both conditions (`paired_windows`); a share is NaN where
+    both conditions' areas are 0 (no reward at all), one is negative or no window is paired."""
+    return {task: _reward_share_summary(replications, task, WITH, field) for task in tasks}
 
 
 def method_reward_summary(
@@ -285,13 +318,16 @@ def method_reward_summary(
 ) -> dict:
     """C's side of the baselines (`a2c.enabled`): per method beyond the paper's two whose
     rewards the run recorded, and per task, its percent integrated median reward against
-    fine-tuning, {"share": {mean, sem}, "paired_diff": {mean, ci95}} (its share minus
-    fine-tuning's, paired over the replications; shares as in `percent_reward_summary`)."""
+    fine-tuning, {"share": {mean, sem}, "paired_diff": {mean, ci95}, missing_windows,
+    windows} (its share minus fine-tuning's, paired over the replications; shares and window
+    counts as in `percent_reward_summary`, over the windows defined in both it and
+    fine-tuning)."""
     methods = [m for m in replications[0]["reward"] if m not in CONDITIONS]
     summary = {}
     for method in methods:
         summary[method] = {}
         for task in tasks:
-            both = summarize_shares(_reward_shares(replications, task, method, field))
+            both = _reward_share_summary(replications, task, method, field)
             summary[method][task] = {"share": both[WITH], "paired_diff": both["paired_diff"]}
+            summary[method][task] |= {k: both[k] for k in ("missing_windows", "windows")}
     return summary

@@ -17,7 +17,7 @@ from matplotlib.lines import Line2D
 
 from wmjax.analysis.field_metrics import WITH, WITHOUT
 from wmjax.analysis.plots import PathLike, save_figure, subplots, task_colours
-from wmjax.analysis.scorecard import as_number
+from wmjax.analysis.scorecard import as_number, needed_text
 from wmjax.continual.schedule import Exposure, exposure_spans
 
 METHOD_STYLES = {WITH: "-", WITHOUT: "--"}
@@ -179,7 +179,10 @@ def methods_report_section(
         "",
     ]
     lines += _task_table(field["vs_without"], others, tasks, "integrated_loss") + [""]
-    lines += ["Forgetting (final loss − best loss since first trained; mean [95% CI]):", ""]
+    lines += [
+        "Forgetting (final loss − best loss at the task's earlier exposure ends; mean [95% CI]):",
+        "",
+    ]
     lines += _task_table(field["summary"], methods, tasks, "forgetting") + [""]
     lines += ["Final mean loss over tasks (mean [95% CI]), and each method's cost where given:", ""]
     lines += _cost_table(field, methods, memory, seconds_per_epoch) + [""]
@@ -193,5 +196,6 @@ def methods_report_section(
         lines.append(
             f"- **{method_label(m)}**: {v['verdict']} ({detail}: "
             f"{format_interval(v['difference'])}, n = {v['difference']['n']})"
+            + needed_text(v.get("needed"))
         )
     return "\n".join(lines) + "\n"

@@ -26,7 +26,7 @@ from wmjax.analysis.plots import (
     subplots,
     task_colours,
 )
-from wmjax.analysis.supp_stats import percent_from_min
+from wmjax.analysis.supp_stats import percent_from_initial
 
 GREY = "0.82"
 
@@ -185,11 +185,11 @@ def loss_after_each_task(
     linthresh: float = 1.0,
 ) -> Figure:
     """Exp 1: the test loss of each task at the end of each iteration, as percent change from
-    the task's own minimum (`analysis.percent_from_min`), solid = with rehearsal, dashed =
-    without. A task's curve starts at the iteration it is first trained and its minimum is
-    taken over those iterations only (the paper normalises by "the loss after initial training
-    within a given task"); earlier iterations are not drawn. The y axis is symmetric-log with a
-    linear range of +-`linthresh` percent around 0, since the value at the minimum is 0.
+    the task's loss after its initial training (`analysis.percent_from_initial`: the paper's
+    "loss after initial training within a given task", the normalisation supplement 1's
+    statistics use), solid = with rehearsal, dashed = without. A task's curve starts at the
+    iteration it is first trained, at 0; earlier iterations are not drawn. The y axis is
+    symmetric-log with a linear range of +-`linthresh` percent around 0.
     after_with, after_without: (I, K) from `analysis.losses_after_each_task` (K = len(games));
     trained_order: (I,) index into games of the task trained at each iteration."""
     colours = _game_colours(games)
@@ -203,13 +203,13 @@ def loss_after_each_task(
     for j in dict.fromkeys(order):
         first = order.index(j)
         for condition, style in (("with", "-"), ("without", "--")):
-            y = percent_from_min(after[condition][first:, j])
+            y = percent_from_initial(after[condition][first:, j])
             ax.plot(x[first:], y, style, marker="o", markersize=3, color=colours[j], linewidth=1.5)
     ax.set_yscale("symlog", linthresh=linthresh)
     ax.set_xticks(x, [f"{k}: {games[t]}" for k, t in enumerate(order)], rotation=45, ha="right")
     ax.tick_params(labelsize=8)
     ax.set_xlabel("after training task")
-    ax.set_ylabel("% change from the task's minimum loss")
+    ax.set_ylabel("% change from the loss after the task's training")
     handles = [Line2D([], [], color=colours[j], label=games[j]) for j in dict.fromkeys(order)]
     handles += condition_handles()
     ax.legend(handles=handles, fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))

@@ -22,7 +22,7 @@ from wmjax.analysis.metrics import (
     share_undefined_reason,
 )
 from wmjax.analysis.plots_methods import methods_report_section
-from wmjax.analysis.scorecard import as_number
+from wmjax.analysis.scorecard import as_number, needed_text
 from wmjax.continual.results import seconds_per_epoch
 from wmjax.continual.schedule import CONDITIONS
 from wmjax.infra.io import write_text_atomic
@@ -181,10 +181,11 @@ def scorecard_table(rows: Sequence[dict]) -> str:
         "|---|---|---|---|",
     ]
     for row in rows:
-        verdict = row["verdict"]
+        verdict = f"**{row['verdict']}**"
         if row.get("scale"):
             verdict += f" ({row['scale']})"
-        lines.append(f"| {row['claim']} | {row['paper']} | {row['this_run']} | **{verdict}** |")
+        verdict += needed_text(row.get("needed"))
+        lines.append(f"| {row['claim']} | {row['paper']} | {row['this_run']} | {verdict} |")
     return "\n".join(lines)
 
 

@@ -37,18 +37,41 @@ scale a claim depends on reaches the paper's (`paper_scale_shortfall` is empty).
 - Presence ("the pseudo-samples are labelled with every game learned so far"), `presence`: a
   game is present in an iteration's labels when its share is >= `PRESENCE_SHARE`; reproduced
   if every learned game is present in every iteration; not reproduced if some learned game's
-  share has a 95% Wilson upper bound below `PRESENCE_SHARE` (too few pseudo-samples to be
-  there by chance); otherwise inconclusive below the paper's scale (pseudo-samples per
+  share has a 95% Wilson upper bound below `PRESENCE_SHARE`, the interval counting the
+  rehearsal rollouts the pseudo-samples come from (a rollout's steps are one draw of M*, not
+  independent samples); otherwise inconclusive below the paper's scale (pseudo-samples per
   iteration), not reproduced at it.
 - Supplement 1's claims that rest on KNN labels (presence, the correlation) are inconclusive
   (data) whenever the labeller's held-out accuracy is below `TRUSTED_LABELLER_ACCURACY` or
   undefined: its labels cannot then confirm or refute anything.
 
+No verdict rests on a degenerate CI: a row whose CI has zero width (no spread over its pairs)
+or rests on fewer than `MIN_PAIRS` pairs is inconclusive, and says why (`degenerate`); a row's
+n is the number of pairs (or points) that entered its CI.
+
+What an open verdict needs (`replications_needed`): a row whose paired 95% CI contains 0 states
+the replications n' that would make that CI exclude 0 with probability `TARGET_POWER`, if the
+observed mean difference d and standard deviation s of the n pairs were the truth. The CI
+excludes 0 exactly when the paired t statistic T = d' sqrt(n') / s' passes the two-sided 95%
+critical value c = t_{0.975, n'-1}; under that truth T follows the noncentral t with n' - 1
+degrees of freedom and noncentrality delta = sqrt(n') d / s, so
+
+    power(n') = P(|T| > c) = E_S[ Phi(delta - c S) + Phi(-delta - c S) ],
+    S = sqrt(V / (n' - 1)), V ~ chi-square with n' - 1 degrees of freedom,
+
+(T = (Z + delta) / S with Z standard normal), computed by averaging over `_CHI2_NODES` equal-
+probability quantiles of V; n' is the smallest count from `MIN_PAIRS` with power(n') >=
+`TARGET_POWER`. s comes from the row's CI: s = (hi - lo) sqrt(n) / (2 t_{0.975, n-1}). Where no
+n' up to `MAX_REPLICATIONS` reaches it (|d| / s below 0.28: the observed effect is about zero
+against its spread), more replications would not decide the question, and the row says so.
+
 M's loss differences use the paired difference of percent integrated loss (pp, the paper's
 figure) where every replication has a defined share, else the integrated loss in its own units
-(defined for any sign: see `wmjax.analysis.metrics`). Supplement 1's loss-rise claim pools the
-(iteration, earlier game) points of its one replication (the paper's design): a Student-t CI
-over points of one run, which are not independent.
+(defined for any sign: see `wmjax.analysis.metrics`). Supplement 1's loss-rise and correlation
+claims decide from replication-level statistics (each replication's mean rise difference and
+Spearman r, pooled over the replications): the (iteration, game) points of one replication are
+cumulative and not independent, so with one replication (the paper's design) both rows are
+inconclusive and say so.
 """
 
 from __future__ import annotations
@@ -72,6 +95,14 @@ PRESENCE_SHARE = 0.01
 TRUSTED_LABELLER_ACCURACY = 0.9
 """Held-out accuracy of the KNN labeller below which its labels prove nothing."""
 Z95 = 1.959963984540054
+MIN_PAIRS = 3
+"""Fewest pairs a CI may decide a verdict from (fewer: inconclusive, `degenerate`)."""
+TARGET_POWER = 0.8
+"""Probability with which the replications a row needs make its CI exclude 0."""
+MAX_REPLICATIONS = 100
+"""Ten times the paper's replications: where even this many would not make a CI exclude 0, the
+observed effect is about zero and more replications would not decide (`replications_needed`)."""
+_CHI2_NODES = 4096
 
 
 # ---- numbers -------------------------------------------------------------------------------
@@ -110,6 +141,88 @@ def paper_scale_shortfall(items: Sequence[tuple[str, float, float]]) -> str:
         for name, run, paper in items
         if not run >= paper
     )
+
+
+def degenerate(ci: Sequence[float | None], n: int | None) -> str:
+    """Why a defined CI over `n` pairs cannot decide a verdict ('' where it can): fewer than
+    `MIN_PAIRS` pairs, or zero width (no spread)."""
+    if n is None or not ci_defined(ci):
+        return ""
+    if n < MIN_PAIRS:
+        return f"n = {n} pairs, fewer than {MIN_PAIRS}: no CI decides"
+    lo, hi = ci_bounds(ci)
+    if hi - lo <= 0:
+        return f"the CI has zero width (no spread over the {n} pairs)"
+    return ""
+
+
+def t_power(effect: float, n: int) -> float:
+    """The probability that a two-sided 95% paired t CI over `n` pairs excludes 0 when the
+    pairs' differences have mean/sd `effect` (the module docstring's power(n))."""
+    from scipy import stats
+
+    df = n - 1
+    c = float(stats.t.ppf(0.975, df))
+    delta = math.sqrt(n) * effect
+    v = stats.chi2.ppf((np.arange(_CHI2_NODES) + 0.5) / _CHI2_NODES, df)
+    s = np.sqrt(v / df)
+    return float(np.mean(stats.norm.cdf(delta - c * s) + stats.norm.cdf(-delta - c * s)))
+
+
+def replications_needed(mean: float, ci: Sequence[float | None], n: int | None) -> dict | None:
+    """For a paired CI over `n` pairs that contains 0: {replications: n' (None where no n' up to
+    `MAX_REPLICATIONS` does), text}; None where the CI excludes 0 or is undefined. See the
+    module docstring for the formula."""
+    from scipy import stats
+
+    if n is None or n < 2 or not ci_defined(ci) or not math.isfinite(mean):
+        return None
+    lo, hi = ci_bounds(ci)
+    if lo > 0 or hi < 0:
+        return None
+    sd = (hi - lo) * math.sqrt(n) / (2 * float(stats.t.ppf(0.975, n - 1)))
+    if sd <= 0:
+        return {"replications": None, "text": "no spread: the replications needed are undefined"}
+    effect = abs(mean) / sd
+    count = _smallest_count(effect)
+    if count is None:
+        return {
+            "replications": None,
+            "text": f"the observed effect is about zero ({effect:.2g} sd of its spread): even "
+            f"{MAX_REPLICATIONS} replications would not exclude 0 with {TARGET_POWER:.0%} "
+            "probability, so more would not decide it",
+        }
+    return {
+        "replications": count,
+        "text": f"{count} replications would exclude 0 with {TARGET_POWER:.0%} probability "
+        f"if the observed mean and spread ({effect:.2g} sd) are the truth",
+    }
+
+
+def needed_text(needed: dict | None) -> str:
+    """What an open verdict needs (`replications_needed`), as the report shows it beside the
+    verdict, with the command that grows the run there where the run added it
+    (`wmjax.pipeline.stages.annotate_needs`); '' where the CI excludes 0."""
+    if not needed:
+        return ""
+    text = f"; {needed['text']}"
+    if needed.get("command"):
+        text += f": `{needed['command']}`"
+    return text
+
+
+def _smallest_count(effect: float) -> int | None:
+    """The smallest n >= MIN_PAIRS with t_power(effect, n) >= TARGET_POWER (power grows with n:
+    doubling, then bisection), None beyond MAX_REPLICATIONS."""
+    low, high = MIN_PAIRS - 1, MIN_PAIRS
+    while t_power(effect, high) < TARGET_POWER:
+        if high >= MAX_REPLICATIONS:
+            return None
+        low, high = high, min(2 * high, MAX_REPLICATIONS)
+    while high - low > 1:
+        middle = (low + high) // 2
+        low, high = (low, middle) if t_power(effect, middle) >= TARGET_POWER else (middle, high)
+    return high
 
 
 # ---- verdict rules (see the module docstring) ----------------------------------------------
@@ -224,9 +337,16 @@ def make_row(
     estimate: float | None = None,
     ci95: Sequence[float | None] = (None, None),
     n: int | None = None,
+    paired: bool = False,
 ) -> dict:
+    """A scorecard row. A CI over fewer than `MIN_PAIRS` pairs or of zero width turns the
+    verdict inconclusive (`degenerate`); a `paired` row (a paired-t CI over n replications)
+    whose CI contains 0 also states the replications it needs (`replications_needed`)."""
     assert verdict[0] in VERDICTS
-    return {
+    why = degenerate(ci95, n)
+    if why:
+        verdict = (INCONCLUSIVE, "; ".join(x for x in (verdict[1], why) if x))
+    row = {
         "claim": claim,
         "paper": paper,
         "this_run": this_run,
@@ -236,6 +356,9 @@ def make_row(
         "ci95": list(ci95),
         "n": n,
     }
+    if paired:
+        row["needed"] = replications_needed(as_number(estimate), ci95, n)
+    return row
 
 
 def fmt_signed(x: float, digits: int = 2) -> str:
@@ -262,7 +385,7 @@ def loss_difference(metrics: dict, task: str, window_name: str = "total") -> dic
         share = summary["decompositions"][window_name][task]
         integrated = summary.get("integrated_loss_decompositions", {}).get(window_name, {})
         integrated = integrated.get(task)
-    n = len(metrics["replications"])
+    n = share["paired_diff"].get("n", len(metrics["replications"]))
     shares_defined = integrated is None or all(
         share_undefined_reason(as_number(w), as_number(o)) is None
         for w, o in zip(

@@ -87,18 +87,23 @@ def knn_holdout_accuracy(
     n_neighbors: int = 5,
     holdout_fraction: float = 0.25,
     seed: int | Sequence[int] | np.random.Generator = 0,
+    groups: np.ndarray | None = None,
+    scored: np.ndarray | None = None,
 ) -> dict:
     """How far KNN labels in V's latent space can be trusted: a KNN classifier (as `fit_knn`)
     fitted on one part of labelled latents and scored on the disjoint rest.
 
     latents: (N, L); labels: (N,) int. Within each class, a `holdout_fraction` of its points
     (at least 1 where the class has >= 2 points, none where it has 1), drawn with
-    `np.random.default_rng(seed)` (a fixed seed: the same split every call), is held out; the classifier is fitted on the other points.
+    `np.random.default_rng(seed)` (a fixed seed: the same split every call), is held out; the
+    classifier is fitted on the other points. With `groups` (N,) (e.g. the rollout of each
+    frame) whole groups are held out, a `holdout_fraction` of each class's groups (at least 1
+    where it has >= 2), so near-duplicate frames of one rollout never fall on both sides.
+    `scored` (N, L): what the held-out points are scored as (e.g. z sampled from V's posterior,
+    what the labeller labels in use), by default `latents`.
     Returns {accuracy: share of held-out points labelled right, per_class: [accuracy of each
     class 0..C-1 present in labels, NaN where none held out], chance: the largest class share
-    among the held-out points (what always answering one class scores), n_fit, n_scored}.
-    Frames are split at random, so frames of one rollout fall on both sides: near-duplicate
-    neighbours make this an optimistic estimate for frames of unseen rollouts."""
+    among the held-out points (what always answering one class scores), n_fit, n_scored}."""
     latents = _check_2d("latents", latents)
     labels = np.asarray(labels)
     if labels.shape != (latents.shape[0],):
@@ -106,12 +111,13 @@ def knn_holdout_accuracy(
     if not 0.0 < holdout_fraction < 1.0:
         raise ValueError(f"holdout_fraction must lie in (0, 1), got {holdout_fraction}")
     rng = np.random.default_rng(seed)
+    units = np.arange(len(labels)) if groups is None else np.asarray(groups)
     held = np.zeros(len(labels), bool)
     for c in np.unique(labels):
-        members = np.flatnonzero(labels == c)
+        members = np.unique(units[labels == c])
         if len(members) >= 2:
             n_held = min(len(members) - 1, max(1, round(holdout_fraction * len(members))))
-            held[rng.choice(members, n_held, replace=False)] = True
+            held |= (labels == c) & np.isin(units, rng.choice(members, n_held, replace=False))
     n_classes = int(labels.max()) + 1 if labels.size else 0
     if not held.any() or held.all():
         return {
@@ -123,7 +129,8 @@ def knn_holdout_accuracy(
         }
     classifier = fit_knn(latents[~held], labels[~held], n_neighbors)
     truth = labels[held]
-    right = knn_label(classifier, latents[held]) == truth
+    points = latents if scored is None else _check_2d("scored", scored)
+    right = knn_label(classifier, points[held]) == truth
     per_class = [
         float(right[truth == c].mean()) if (truth == c).any() else float("nan")
         for c in range(n_classes)
@@ -342,7 +349,49 @@ def spearman_with_ci(x: np.ndarray, y: np.ndarray, paper_r: float | None = None)
     return result
 
 
+def pooled_correlation(rs: Sequence[float]) -> dict:
+    """Correlations of independent replications pooled with Fisher's z: z_i = atanh(r_i), their
+    mean and its two-sided 95% Student-t CI over the replications (n - 1 degrees of freedom;
+    the replication is the independent unit, so the dependence between the points within one
+    replication does not enter), mapped back with tanh; p is the one-sample t test of mean z
+    = 0. rs: (R,); non-finite r's are left out. Returns {r, ci95, p, n (replications),
+    per_replication}. With fewer than 2 replications the CI and p are NaN."""
+    values = np.asarray(list(rs), dtype=float)
+    finite = values[np.isfinite(values)]
+    z = np.arctanh(np.clip(finite, -1 + 1e-12, 1 - 1e-12))
+    n = int(len(z))
+    result = {"r": math.nan, "ci95": [math.nan, math.nan], "p": math.nan, "n": n}
+    result["per_replication"] = values.tolist()
+    if n == 0:
+        return result
+    mean = float(z.mean())
+    result["r"] = math.tanh(mean)
+    if n < 2:
+        return result
+    stats = _require("scipy.stats")
+    sem = float(z.std(ddof=1) / math.sqrt(n))
+    if sem == 0:
+        return {**result, "ci95": [result["r"], result["r"]], "p": 0.0 if mean else 1.0}
+    half = float(stats.t.ppf(0.975, n - 1)) * sem
+    result["ci95"] = [math.tanh(mean - half), math.tanh(mean + half)]
+    result["p"] = float(2 * stats.t.sf(abs(mean) / sem, n - 1))
+    return result
+
+
 # Loss after each task -------------------------------------------------------------------------
+
+
+def percent_from_initial(curve: np.ndarray) -> np.ndarray:
+    """Percent change of a task's losses after each iteration from its first value, the loss
+    after its initial training (the paper's normalisation, as `rise_after_training` uses):
+    100 * (value - curve[0]) / |curve[0]|. curve: (I,) -> (I,), 0 at the start; all NaN where
+    curve[0] is 0 or not finite."""
+    curve = np.asarray(curve, dtype=float)
+    if curve.ndim != 1:
+        raise ValueError(f"curve must be 1-D, got shape {curve.shape}")
+    if curve.size == 0 or not np.isfinite(curve[0]) or curve[0] == 0:
+        return np.full_like(curve, np.nan)
+    return 100.0 * (curve - curve[0]) / abs(curve[0])
 
 
 def percent_from_min(curve: np.ndarray) -> np.ndarray:

@@ -59,7 +59,12 @@ class ExperimentConfig:
     vae_games: tuple[str, ...] = MAIN_GAMES
     """Games whose training frames V learns (the supplements use all 13)."""
     replications: int = 10
-    """Independent replications, each with its own exposure order."""
+    """Independent replications, each with its own exposure order (a run directory that holds
+    fewer grows to this many: only the missing ones train)."""
+    replication_range: str = ""
+    """The replications this invocation trains, `a:b` (a..b-1, as a Python slice) or `a` (one):
+    a slice of the run's `replications`, for a job array over machines whose run directories
+    `python -m wmjax.merge` joins; empty: all of them."""
     vmap_replications: bool = False
     """Stack several members per device (vmap): a condition's replications form one group,
     spread over the devices; off, each device trains one member of a group at a time."""
@@ -109,6 +114,12 @@ class ExperimentConfig:
             self.vae_games,
         )
         _check(self.replications >= 1, "replications", "an integer >= 1", self.replications)
+        _check(
+            parse_replication_range(self.replication_range, self.replications) is not None,
+            "replication_range",
+            f"'a:b' or 'a' with 0 <= a < b <= replications ({self.replications}), or empty",
+            self.replication_range,
+        )
         check_methods(self.methods)
         _check(
             self.grouping == "condition" or set(self.methods) == set(PAPER_METHODS),
@@ -143,6 +154,13 @@ class ExperimentConfig:
         )
 
     @property
+    def replication_ids(self) -> range:
+        """The replications this invocation trains and analyses (`replication_range`)."""
+        ids = parse_replication_range(self.replication_range, self.replications)
+        assert ids is not None  # validated in __post_init__
+        return ids
+
+    @property
     def run_dir(self) -> str:
         """The run directory: `out` with `{seed}` replaced by the master seed."""
         return self.out.format(seed=self.seed)
@@ -158,6 +176,20 @@ class ExperimentConfig:
         existed, e.g. `figures`, `progress`, `track`) takes its default. An unknown field, or a
         value the validation refuses, is a one-line ConfigError."""
         return _from_dict(data, cls)
+
+
+def parse_replication_range(text: str, replications: int) -> range | None:
+    """The replications `text` names ('a:b' half-open, 'a' alone, '' all of `replications`);
+    None where it is malformed or outside 0..replications-1."""
+    if not text:
+        return range(replications)
+    first, colon, last = text.partition(":")
+    try:
+        start = int(first)
+        stop = int(last) if colon else start + 1
+    except ValueError:
+        return None
+    return range(start, stop) if 0 <= start < stop <= replications else None
 
 
 def _from_dict(data: dict, cls: type, prefix: str = "") -> Any:
@@ -194,9 +226,12 @@ def upgrade_recorded(data: dict) -> dict:
     config through this."""
     data = copy.deepcopy(data)
     data.setdefault("grouping", "condition")  # before groups could hold several members
+    data.setdefault("replication_range", "")  # before a run could be sliced over machines
     if isinstance(data.get("a2c"), dict):
         data["a2c"].setdefault("env_groups", 1)  # before double-buffered acting
         data["a2c"].setdefault("acting", "host")  # before acting inside XLA
+    if isinstance(data.get("analysis"), dict):
+        data["analysis"].setdefault("exposure_params", "first")  # before supp1 used every one
     if "seed" in data and isinstance(data.get("data"), dict):
         data["data"].setdefault("seed", data["seed"])
     return data

@@ -391,8 +391,18 @@ class AnalysisConfig:
     """UMAP min_dist (choice) (umap-learn's default)."""
     umap_points: int = 2_000
     """Pseudo-samples per iteration drawn in the UMAP figure (all of them are labelled)."""
+    exposure_params: Literal["first", "every"] = "first"
+    """Whose M (and C) parameters after each exposure the run keeps: replication 0's (`first`,
+    what the figures read) or every replication's (`every`: supplement 1 labels each
+    replication's pseudo-samples)."""
 
     def __post_init__(self) -> None:
+        _check(
+            self.exposure_params in ("first", "every"),
+            "analysis.exposure_params",
+            "'first' or 'every'",
+            self.exposure_params,
+        )
         for name in ("samples_per_task", "pseudo_samples", "knn_neighbors", "umap_points"):
             value = getattr(self, name)
             _check(value >= 1, f"analysis.{name}", "an integer >= 1", value)

@@ -166,10 +166,11 @@ def member_layout(
                 f"{len(devices)} (this process's devices)"
             )
         wanted = list(devices[: config.devices or len(devices)])
-        n_members = config.replications * (2 if config.grouping == "replication" else 1)
+        n_replications = len(config.replication_ids)
+        n_members = n_replications * (2 if config.grouping == "replication" else 1)
         if not config.vmap_replications:
             wanted = wanted[: max(1, min(len(wanted), n_members))]
-        placement = placement_for(config.replications, wanted, stack=config.vmap_replications)
+        placement = placement_for(n_replications, wanted, stack=config.vmap_replications)
         n_devices, per_device, n_processes = len(wanted), placement.per_device, processes.count
     if n_devices > len(devices) or n_processes != processes.count:
         raise ConfigError(
@@ -179,8 +180,8 @@ def member_layout(
             f"{n_processes} process(es), or choose another --out"
         )
     placement = Placement(tuple(devices[:n_devices]), per_device)
-    groups = member_groups(config, placement.size, grouping=config.grouping)
-    if recorded is None and processes.is_main:
+    groups, grown = _groups_of(recorded, config, placement.size)
+    if (recorded is None or grown) and processes.is_main:
         write_json_atomic(
             path,
             {
@@ -191,6 +192,27 @@ def member_layout(
             },
         )
     return placement, groups
+
+
+def _groups_of(
+    recorded: dict | None, config: ExperimentConfig, group_size: int
+) -> tuple[list[list[Member]], bool]:
+    """The run's groups and whether they grew: the groups `recorded` names (a run that started
+    with fewer replications keeps them, so its finished members are not trained again), then
+    groups of the replications of `config.replication_ids` that no recorded group holds, laid
+    out as a fresh run lays them out (`member_groups`). Without a record: a fresh layout."""
+    try:
+        old = [[Member.from_name(n) for n in g] for g in (recorded or {}).get("groups", [])]
+    except (TypeError, ValueError, AttributeError):
+        old = []  # a layout.json from before groups were recorded, or damaged: lay out afresh
+    if not old:
+        return member_groups(config, group_size, grouping=config.grouping), False
+    held = {m.replication for g in old for m in g if not m.padding}
+    missing = [r for r in config.replication_ids if r not in held]
+    if not missing:
+        return old, False
+    new = member_groups(config, group_size, grouping=config.grouping, replications=missing)
+    return old + new, True
 
 
 def _recorded_layout(path: Path) -> dict | None:

@@ -40,6 +40,14 @@ METRICS_CSV_COLUMNS = (
 `trained` is False for the epochs early stopping skipped."""
 
 
+def exposure_params_dir(out: Path, replication: int, condition: str, folder: str) -> Path:
+    """Where a member's parameters after each exposure are kept (`folder`: exposure_params for
+    M, exposure_controller for C): replication 0's under `<folder>/<condition>/` (what the
+    figures read), any other's under `<folder>/rep<r>/<condition>/`."""
+    base = Path(out) / folder
+    return base / condition if replication == 0 else base / f"rep{replication}" / condition
+
+
 def _keyed(path: Path, fields: Sequence[str]) -> dict[tuple, dict]:
     """The records of an append-only JSONL file keyed by their `fields`; a line repeated by a
     resumed run (identical by construction) counts once, a torn last line is ignored."""
@@ -75,15 +83,16 @@ def collect_results(
     config: ExperimentConfig,
     schedules: Sequence[Sequence[Exposure]] | None = None,
 ) -> list[dict]:
-    """Per replication: {seed, schedule, test_loss: {condition: [[loss of task j after epoch i]]}
-    (a condition per method of the run), test_terms, trained, and C's reward entries when the
-    controller is enabled}."""
+    """Per replication of `config.replication_ids`, in order: {seed, schedule, test_loss:
+    {condition: [[loss of task j after epoch i]]} (a condition per method of the run),
+    test_terms, trained, and C's reward entries when the controller is enabled}."""
     schedules = schedules_for(config) if schedules is None else schedules
     records = read_log(out_dir)
     rewards = read_rewards(out_dir) if config.a2c.enabled else {}
     total = sum(e.epochs for e in schedules[0])
     replications = []
-    for r, schedule in enumerate(schedules):
+    for r in config.replication_ids:
+        schedule = schedules[r]
         curves: dict[str, list] = {c: [None] * total for c in config.methods}
         terms: dict[str, list] = {c: [None] * total for c in config.methods}
         trained: dict[str, list] = {c: [True] * total for c in config.methods}
@@ -124,12 +133,15 @@ def collect_results(
     return replications
 
 
-def metrics_rows(tasks: Sequence[str], replications: Sequence[dict]) -> list[dict]:
+def metrics_rows(
+    tasks: Sequence[str], replications: Sequence[dict], *, first: int = 0
+) -> list[dict]:
     """metrics.csv's rows (`METRICS_CSV_COLUMNS`) from the per-replication results
-    (`collect_results`, metrics.json's `replications`), ordered by replication, condition (as
-    in the run's methods), epoch and task (as in the config)."""
+    (`collect_results`, metrics.json's `replications`, the first of which is replication
+    `first`), ordered by replication, condition (as in the run's methods), epoch and task (as
+    in the config)."""
     rows = []
-    for r, replication in enumerate(replications):
+    for r, replication in enumerate(replications, start=first):
         positions = [
             (exposure, entry["task"])
             for exposure, entry in enumerate(replication["schedule"])

@@ -166,7 +166,8 @@ def position(schedule: Sequence[Exposure], epoch: int) -> Position:
 
 
 def schedules_for(config: ExperimentConfig) -> list[list[Exposure]]:
-    """Every replication's exposure order; the first exposure is shared by all of them."""
+    """Every replication's exposure order (all `config.replications`, indexed by replication,
+    whatever `replication_range` trains); the first exposure is shared by all of them."""
     sizes = dict(
         epochs_per_task=config.schedule.epochs_per_task,
         exposures_per_task=config.schedule.exposures_per_task,
@@ -214,6 +215,15 @@ class Member:
     def name(self) -> str:
         return f"rep{self.replication}.{self.condition}" + (".padding" if self.padding else "")
 
+    @classmethod
+    def from_name(cls, name: str) -> Member:
+        """The member of a `name` (as layout.json records it); ValueError where malformed."""
+        padding = name.endswith(".padding")
+        head, _, condition = name.removesuffix(".padding").partition(".")
+        if not head.startswith("rep") or not head[3:].isdigit() or not condition:
+            raise ValueError(f"not a member's name: {name!r}")
+        return cls(int(head[3:]), condition, padding)
+
 
 GROUPINGS = ("condition", "replication")
 """How members fill a group: one condition's replications (`condition`), or a replication's
@@ -221,7 +231,11 @@ two conditions side by side (`replication`)."""
 
 
 def member_groups(
-    config: ExperimentConfig, group_size: int = 1, *, grouping: str = "condition"
+    config: ExperimentConfig,
+    group_size: int = 1,
+    *,
+    grouping: str = "condition",
+    replications: Sequence[int] | None = None,
 ) -> list[list[Member]]:
     """Members that train together as one program over a member axis of `group_size` (the
     devices times the members per device, `wmjax.continual.placement`), padded to that size
@@ -232,12 +246,13 @@ def member_groups(
     `"replication"` the members in replication order, both conditions of a replication side
     by side. Groups are ordered chunk by chunk, conditions within a chunk, so one member per
     group gives rep0.with, rep0.without, rep1.with, ... (the order checkpoints were named in
-    before groups could hold several members)."""
+    before groups could hold several members). `replications` (default: the config's
+    `replication_ids`) are the replications to lay out, e.g. those a grown run lacks."""
     if grouping not in GROUPINGS:
         raise ConfigError(f"grouping={grouping!r} is invalid: allowed {' | '.join(GROUPINGS)}")
     if group_size < 1:
         raise ConfigError(f"group_size={group_size} is invalid: allowed an integer >= 1")
-    reps = range(config.replications)
+    reps = list(config.replication_ids if replications is None else replications)
     if grouping == "replication":
         flat = [Member(r, c) for r in reps for c in config.methods]
         chunks = [flat[i : i + group_size] for i in range(0, len(flat), group_size)]

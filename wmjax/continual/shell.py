@@ -55,7 +55,7 @@ from wmjax.continual.records import (
     epoch_record,
     summarize_exposures,
 )
-from wmjax.continual.results import EPOCH_LOG, REWARDS_LOG, collect_results
+from wmjax.continual.results import EPOCH_LOG, REWARDS_LOG, collect_results, exposure_params_dir
 from wmjax.continual.schedule import Exposure, Member, schedules_for
 from wmjax.continual.segments import fixed_test_segments, real_epoch_batches
 from wmjax.continual.state import (
@@ -444,9 +444,11 @@ def _save_exposure_params(
     loop: Loop, member: Member, exposure: int, state: GroupState, index: int
 ) -> None:
     """M's (and C's) parameters at the end of `exposure` (for the reconstruction grids, GIFs
-    and the supplements' analysis); only replication 0 is kept. At an exposure boundary these
+    and the supplements' analysis); replication 0's, or every replication's where
+    `analysis.exposure_params` says so (`exposure_params_dir`). At an exposure boundary these
     are the just-frozen M*/C*; after the last epoch, the final M and C."""
-    if member.replication != 0 or member.padding:
+    every = loop.config.analysis.exposure_params == "every"
+    if member.padding or (member.replication != 0 and not every):
         return
     last = exposure == len(loop.schedules[member.replication]) - 1
     params = state.train.params if last else state.snapshot
@@ -458,7 +460,7 @@ def _save_exposure_params(
             continue
         try:
             save_checkpoint(
-                loop.out / folder / member.condition,
+                exposure_params_dir(loop.out, member.replication, member.condition, folder),
                 exposure,
                 member_slice(tree, index),
                 {"exposure": exposure},

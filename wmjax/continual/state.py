@@ -133,10 +133,10 @@ def memory_sizes(programs: LoopPrograms) -> dict[str, int]:
 
 
 def untrained_losses(programs: LoopPrograms, test_segments: MDNBatch) -> list[list[float]]:
-    """Per replication, every task's test loss of M's initial parameters (shared by all its
-    methods): the reference of forward transfer."""
+    """Per replication of `config.replication_ids`, every task's test loss of M's initial
+    parameters (shared by all its methods): the reference of forward transfer."""
     config = programs.config
-    members = [Member(r, "without_rehearsal") for r in range(config.replications)]
+    members = [Member(r, "without_rehearsal") for r in config.replication_ids]
     params = initial_state(programs, members).train.params
     losses = np.asarray(programs.score(params, test_segments)["loss"])
     return [[float(x) for x in row] for row in losses]

@@ -46,6 +46,7 @@ class Supp1Stream(enum.IntEnum):
     TEST_LATENTS = 0  # which test latents the KNN labeller and UMAP see
     PSEUDO_SAMPLES = 1  # which pseudo-samples are labelled
     KNN_HOLDOUT = 2  # the held-out split that scores the labeller
+    KNN_SAMPLED_Z = 3  # the z ~ N(mu, sigma^2) of held-out test frames the labeller is scored on
 
 
 def named_entropy(seed: int, domain: Domain, stream: enum.IntEnum, index: int = 0) -> list[int]:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import shlex
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -21,6 +22,7 @@ from wmjax.analysis.field_metrics import field_metrics
 from wmjax.analysis.report import Figures, build_metrics, summary_table, write_report
 from wmjax.config import ConfigError, ExperimentConfig, upgrade_recorded
 from wmjax.config.cli import flag_of
+from wmjax.config.experiment import parse_replication_range
 from wmjax.continual import LoopPrograms, build_loop_programs, run_continual
 from wmjax.continual.results import (
     METRICS_CSV,
@@ -53,6 +55,7 @@ from wmjax.infra.io import DamagedFile, write_json_atomic, write_text_atomic
 from wmjax.infra.progress import Log, progress_iter
 from wmjax.infra.rng import Domain, VaeStream, named_rng
 from wmjax.infra.tracking import Tracker, open_tracker, summary_scalars
+from wmjax.pipeline import provenance
 from wmjax.world_model.encode import encode_dataset
 from wmjax.world_model.train_vae import VAEPrograms, make_vae_programs, train_vae
 
@@ -71,24 +74,70 @@ LOCATION_FIELDS = (
 logs its results; everything else must match to resume."""
 
 
-def prepare_run_dir(config: ExperimentConfig) -> Path:
+GROWTH_FIELDS = ("replications", "replication_range")
+"""Fields that may change on a run directory to grow it: the replications it holds."""
+
+
+def prepare_run_dir(config: ExperimentConfig, log: Log = print) -> Path:
     """Create the run directory with its resolved config, or check that an existing one was
-    made with the same config (resuming under another config is refused)."""
+    made with the same config (resuming under another config is refused, one line naming the
+    fields). A config whose replications include every one the run holds grows it: config.json
+    records the new ones and the loop trains only those (`wmjax.continual.placement`); one
+    that would drop any is refused."""
     out = Path(config.run_dir).absolute()
     path = out / "config.json"
     wanted = json.loads(json.dumps(config.to_dict()))
     if path.exists():
         recorded = _read_recorded_config(path)
         changed = [f for f in _changed_fields(recorded, wanted) if f not in LOCATION_FIELDS]
-        if changed:
+        other = [f for f in changed if f not in GROWTH_FIELDS]
+        if other:
             raise ConfigError(
-                f"out={str(out)!r} holds a run with another config (changed: {', '.join(changed)}); "
+                f"out={str(out)!r} holds a run with another config (changed: {', '.join(other)}); "
                 "resume with the same options, or choose another --out"
             )
+        if changed:
+            _check_growth(out, recorded, config)
+            held = _held_replications(recorded)
+            missing = len(config.replication_ids) - len(held)
+            log(
+                f"[run] growing {out} from {_describe(held)} to {_describe(config.replication_ids)}: "
+                + (
+                    f"only the {missing} missing train"
+                    if missing
+                    else "only the analysis runs again"
+                )
+            )
+            write_json_atomic(path, wanted)
         return out
     out.mkdir(parents=True, exist_ok=True)
     write_json_atomic(path, wanted)
     return out
+
+
+def _held_replications(recorded: dict) -> range:
+    """The replications a recorded config.json trains."""
+    ids = parse_replication_range(
+        recorded.get("replication_range", ""), int(recorded["replications"])
+    )
+    return ids if ids is not None else range(0)
+
+
+def _describe(ids: range) -> str:
+    return f"{len(ids)} replication{'s' * (len(ids) != 1)} ({ids.start}..{ids.stop - 1})"
+
+
+def _check_growth(out: Path, recorded: dict, config: ExperimentConfig) -> None:
+    """Refuse (one line) a change of the replications that drops any the run holds."""
+    held, wanted = _held_replications(recorded), config.replication_ids
+    if not set(held) <= set(wanted):
+        flag = flag_of("replications")
+        raise ConfigError(
+            f"replications={config.replications} (replication_range="
+            f"{config.replication_ids.start}:{config.replication_ids.stop}) is invalid: out="
+            f"{str(out)!r} holds {_describe(held)}; allowed a run that keeps all of them "
+            f"({flag} {held.stop} or more: a run grows, never shrinks)"
+        )
 
 
 def _read_recorded_config(path: Path) -> dict:
@@ -286,9 +335,12 @@ def continual_stage(
         "memory": memory_sizes(programs),
         "field_metrics": field_metrics(replications, config.tasks, config.methods),
     }
+    if config.replication_range:  # a slice of the run (`python -m wmjax.merge` joins them)
+        ids = config.replication_ids
+        extra["replication_range"] = [ids.start, ids.stop]
     metrics = build_metrics(config.tasks, replications, extra=extra)
     write_json_atomic(out / "metrics.json", metrics)
-    rows = metrics_rows(config.tasks, metrics["replications"])
+    rows = metrics_rows(config.tasks, metrics["replications"], first=config.replication_ids.start)
     write_text_atomic(out / METRICS_CSV, metrics_csv_text(rows))
     if tracker is not None:
         summary = metrics["summary"]
@@ -317,6 +369,66 @@ def track_figures(tracker: Tracker, out: Path, figures: Figures) -> None:
             f"rehearsal/simulated_rollouts/{task}", path, iteration, axis="rehearsal/iteration"
         )
     tracker.flush()
+
+
+# ---- what an open verdict needs ---------------------------------------------------------------
+
+
+def growth_command(config: ExperimentConfig, replications: int) -> str:
+    """The command that grows this run to `replications`: `python -m wmjax.run` with the
+    experiment, preset, seed and every field that differs from the experiment's preset (the
+    compute dtype only where it was set, not resolved from `auto`)."""
+    from wmjax.pipeline.experiments import load_experiment
+
+    words = ["python -m wmjax.run"]
+    if config.experiment != "main":
+        words += ["--experiment", config.experiment]
+    words += ["--preset", config.preset, "--seed", str(config.seed)]
+    try:
+        default = load_experiment(config.experiment).config(config.preset).to_dict()
+    except ConfigError:  # the definition moved: every flag but the defaults' is still right
+        default = {}
+    recorded = json.loads(json.dumps(config.to_dict()))
+    skip = {"experiment", "preset", "seed", "replications", "replication_range"}
+    if _nested(default, "precision.compute_dtype") == "auto":
+        skip.add("precision.compute_dtype")
+    for field in _changed_fields(json.loads(json.dumps(default)), recorded):
+        if field not in skip:
+            words += _flag_words(field, _nested(recorded, field))
+    words += ["--replications", str(replications)]
+    return " ".join(shlex.quote(w) if i else w for i, w in enumerate(words))
+
+
+def _nested(tree: dict, field: str) -> Any:
+    for name in field.split("."):
+        tree = tree.get(name, {}) if isinstance(tree, dict) else {}
+    return tree
+
+
+def _flag_words(field: str, value: Any) -> list[str]:
+    """The command-line words that set `field` to `value` (tyro's forms)."""
+    flag = flag_of(field)
+    if isinstance(value, bool):
+        if value:
+            return [flag]
+        head, _, name = flag.removeprefix("--").rpartition(".")
+        return [f"--{head}.no-{name}" if head else f"--no-{name}"]
+    if isinstance(value, list):
+        return [flag, *map(str, value)]
+    return [flag, str(value)]
+
+
+def annotate_needs(metrics: dict, config: ExperimentConfig) -> None:
+    """Add to every scorecard row and methods verdict that states the replications it needs
+    (`wmjax.analysis.scorecard.replications_needed`) the command that grows this run there."""
+    needs = [row.get("needed") for row in metrics.get("scorecard", [])]
+    needs += [
+        v.get("needed") for v in metrics.get("field_metrics", {}).get("verdicts", {}).values()
+    ]
+    for need in needs:
+        count = (need or {}).get("replications")
+        if count is not None and count > len(config.replication_ids):
+            need["command"] = growth_command(config, count)
 
 
 # ---- an experiment, end to end -------------------------------------------------------------
@@ -399,7 +511,7 @@ def run_experiment(
     if not distributed.current().is_main:
         return _run_member_process(config, log=log, progress=progress and config.progress)
     with exclusive(config.run_dir, what="a run"):
-        out = prepare_run_dir(config)
+        out = prepare_run_dir(config, log)
         with open_tracker(out, track=config.track, run_config=config.to_dict()) as tracker:
             return _run_stages(
                 config, analyze, out, tracker, log=log, progress=progress and config.progress
@@ -441,6 +553,7 @@ def _run_stages(
     programs = build_loop_programs(config, vae=vae)
     run = FinishedRun(config, out, {}, vae, None, programs, log, {}, tracker=tracker)
     run.timed("collect", lambda: collect_stage(config, log, progress=progress))
+    provenance.record(config, out)  # the code and datasets, for `wmjax.merge`
     run.vae_params = run.timed(
         "vae", lambda: vae_stage(config, out, vae, log, progress=progress, tracker=tracker)
     )
@@ -458,6 +571,7 @@ def _run_stages(
         ),
     )
     figures = analyze(run)
+    annotate_needs(run.metrics, config)
     track_figures(tracker, out, figures)
     write_json_atomic(out / "metrics.json", run.metrics)
     run.timings["total"] = time.perf_counter() - started
