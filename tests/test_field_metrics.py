@@ -70,7 +70,7 @@ def test_hand_case_every_metric():
     # One replication: means without a CI, and too few replications for a verdict.
     summary = field["summary"]["with_rehearsal"]["integrated_loss"]["A"]
     assert summary["mean"] == 23.5 and summary["n"] == 1 and all(map(math.isnan, summary["ci95"]))
-    assert field["verdicts"]["real_replay"]["verdict"] == "too few replications to tell"
+    assert field["verdicts"]["real_replay"]["verdict"].startswith("too few replications to tell")
     assert field["vs_without"]["with_rehearsal"]["integrated_loss"]["B"]["mean"] == -7.0
 
 
@@ -313,6 +313,8 @@ def test_verdicts_of_constructed_methods():
     assert verdicts["better"]["verdict"] == "significantly better than pseudo-rehearsal"
     assert verdicts["worse"]["verdict"] == "significantly worse than pseudo-rehearsal"
     assert verdicts["same"]["verdict"] == "no difference from pseudo-rehearsal at this scale"
+    assert "would not decide" in verdicts["same"]["needed"]["text"]  # an effect of 0
+    assert "needed" not in verdicts["better"]  # its CI excludes 0
     assert verdicts["with_rehearsal"]["verdict"] == "the reference (the paper's pseudo-rehearsal)"
     assert verdicts["better"]["against"] == "with_rehearsal"
     assert verdicts["better"]["measure"] == "mean over tasks of the integrated loss"
@@ -387,8 +389,9 @@ def test_output_is_json_ready():
 def test_figures_and_report(tmp_path):
     rep = hand_replication()
     rep["test_loss"]["ewc"] = (np.array(rep["test_loss"]["with_rehearsal"]) + 0.2).tolist()
-    reps = [rep, hand_replication() | {"test_loss": dict(rep["test_loss"])}]
-    reps[1]["test_loss"]["ewc"] = (np.array(rep["test_loss"]["ewc"]) + 0.01).tolist()
+    reps = [rep] + [hand_replication() | {"test_loss": dict(rep["test_loss"])} for _ in range(2)]
+    for k in (1, 2):  # three replications: fewer decide no verdict
+        reps[k]["test_loss"]["ewc"] = (np.array(rep["test_loss"]["ewc"]) + 0.01 * k).tolist()
     methods = [*METHODS, "ewc"]
     field = json.loads(json_text(field_metrics(reps, TASKS, methods)))  # NaN as null
     for name in ("differences.png", "differences.pdf"):

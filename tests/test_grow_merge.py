@@ -108,11 +108,13 @@ def test_two_slices_merged_are_one_run_metric_for_metric(runs, smoke_run):
 
 def test_a_report_row_names_the_replications_it_needs_and_the_command(runs):
     rows = _metrics(runs["merged"])["scorecard"]
-    needs = [r["needed"] for r in rows if r.get("needed")]
-    assert needs and all("replications" in n for n in needs)
-    command = next(n["command"] for n in needs if n.get("command"))
-    assert command.startswith("python -m wmjax.run --preset smoke --seed 0")
-    assert command in (runs["merged"] / "report.md").read_text()
+    needs = [r["needed"] for r in rows if (r.get("needed") or {}).get("replications")]
+    assert needs and all("command" not in n for n in needs)  # metrics.json: no paths
+    report = (runs["merged"] / "report.md").read_text()
+    count = needs[0]["replications"]
+    assert f"{count} replications would exclude 0 with 80% probability" in report
+    command = f"`python -m wmjax.run --preset smoke --seed 0 --data-dir {runs['data']} --out "
+    assert command in report and f"--replications {count}`" in report
 
 
 def test_growing_leaves_the_finished_replications_untouched(runs):

@@ -66,9 +66,6 @@ def test_the_paper_conditions_numbers_do_not_change_beside_the_baselines(smoke_r
     main = json.loads((smoke_run / "run" / "metrics.json").read_text())
     methods = json.loads((methods_run / "metrics.json").read_text())
     main.pop("methods")
-    for metrics in (main, methods):  # the command that grows a run names its experiment
-        for row in metrics["scorecard"]:
-            (row.get("needed") or {}).pop("command", None)
     assert _differences(main, methods) == []
 
 

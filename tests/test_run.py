@@ -34,7 +34,7 @@ def test_outputs(smoke_run):
     for task in tasks:
         s = metrics["summary"]["percent_loss"][task]
         assert s["with_rehearsal"]["mean"] + s["without_rehearsal"]["mean"] == pytest.approx(1.0)
-        assert set(s["paired_diff"]) == {"mean", "ci95"}
+        assert set(s["paired_diff"]) == {"mean", "ci95", "n"}
     assert set(metrics["summary"]["decompositions"]) == {
         "transfer",
         "preservation",

@@ -418,7 +418,7 @@ def test_replications_needed_on_known_values(effect, expected):
 
 def test_replications_needed_says_when_more_would_not_decide():
     needed = scorecard.replications_needed(0.01, [-5.0, 5.0], 6)
-    assert needed["replications"] is None and "would not decide" in needed["text"]
+    assert "replications" not in needed and "would not decide" in needed["text"]
     assert scorecard.replications_needed(-3.0, [-5.0, -1.0], 6) is None  # excludes 0
     assert scorecard.replications_needed(1.0, [NAN, NAN], 1) is None
 

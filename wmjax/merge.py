@@ -23,9 +23,9 @@ from wmjax.config.cli import fail  # noqa: E402
 from wmjax.infra.guards import install_stop_handlers  # noqa: E402
 from wmjax.pipeline import provenance  # noqa: E402
 from wmjax.pipeline.experiments import load_experiment  # noqa: E402
+from wmjax.pipeline.guarded import run_guarded  # noqa: E402
 from wmjax.pipeline.merge import merge_runs  # noqa: E402
 from wmjax.pipeline.stages import collect_stage  # noqa: E402
-from wmjax.run import run_guarded  # noqa: E402
 
 USAGE = "usage: python -m wmjax.merge OUT RUN [RUN ...] [--data-dir DIR] [--no-progress]"
 

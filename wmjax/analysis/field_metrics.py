@@ -356,13 +356,8 @@ def verdict(method: str, areas: list, areas_with: list) -> dict:
     if method != WITH:  # what an open verdict needs (None where the CI excludes 0)
         needed = replications_needed(difference["mean"], difference["ci95"], difference["n"])
     measure = "mean over tasks of the integrated loss"
-    return {
-        "verdict": text,
-        "against": WITH,
-        "measure": measure,
-        "difference": difference,
-        "needed": needed,
-    }
+    out = {"verdict": text, "against": WITH, "measure": measure, "difference": difference}
+    return out | ({"needed": needed} if needed is not None else {})
 
 
 def field_metrics(

@@ -170,9 +170,9 @@ def t_power(effect: float, n: int) -> float:
 
 
 def replications_needed(mean: float, ci: Sequence[float | None], n: int | None) -> dict | None:
-    """For a paired CI over `n` pairs that contains 0: {replications: n' (None where no n' up to
-    `MAX_REPLICATIONS` does), text}; None where the CI excludes 0 or is undefined. See the
-    module docstring for the formula."""
+    """For a paired CI over `n` pairs that contains 0: {replications: n', text}, without
+    `replications` where no n' up to `MAX_REPLICATIONS` does (the text says why); None where
+    the CI excludes 0 or is undefined. See the module docstring for the formula."""
     from scipy import stats
 
     if n is None or n < 2 or not ci_defined(ci) or not math.isfinite(mean):
@@ -182,12 +182,11 @@ def replications_needed(mean: float, ci: Sequence[float | None], n: int | None) 
         return None
     sd = (hi - lo) * math.sqrt(n) / (2 * float(stats.t.ppf(0.975, n - 1)))
     if sd <= 0:
-        return {"replications": None, "text": "no spread: the replications needed are undefined"}
+        return {"text": "no spread: the replications needed are undefined"}
     effect = abs(mean) / sd
     count = _smallest_count(effect)
     if count is None:
         return {
-            "replications": None,
             "text": f"the observed effect is about zero ({effect:.2g} sd of its spread): even "
             f"{MAX_REPLICATIONS} replications would not exclude 0 with {TARGET_POWER:.0%} "
             "probability, so more would not decide it",

@@ -205,9 +205,11 @@ def _groups_of(
         old = [[Member.from_name(n) for n in g] for g in (recorded or {}).get("groups", [])]
     except (TypeError, ValueError, AttributeError):
         old = []  # a layout.json from before groups were recorded, or damaged: lay out afresh
-    if not old:
-        return member_groups(config, group_size, grouping=config.grouping), False
     held = {m.replication for g in old for m in g if not m.padding}
+    if not old or not held <= set(config.replication_ids):
+        # no record, or one of replications this config does not hold (a run directory reused
+        # with its config.json removed): the config's own layout, as before groups grew
+        return member_groups(config, group_size, grouping=config.grouping), False
     missing = [r for r in config.replication_ids if r not in held]
     if not missing:
         return old, False

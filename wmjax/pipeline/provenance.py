@@ -9,6 +9,7 @@ Written once, when the run first passes its collect stage; a resumed or grown ru
 from __future__ import annotations
 
 import hashlib
+import importlib.metadata
 import json
 from pathlib import Path
 
@@ -44,10 +45,12 @@ def dataset_digests(config: ExperimentConfig) -> dict[str, str | None]:
 
 def current(config: ExperimentConfig) -> dict:
     """The provenance of a run of `config` made here and now."""
-    from wmjax import __version__
-
+    try:
+        version = importlib.metadata.version("wmjax")
+    except importlib.metadata.PackageNotFoundError:  # sources on the path, not installed
+        version = "unknown"
     return {
-        "code": {"wmjax": __version__, "source_sha256": source_sha256()},
+        "code": {"wmjax": version, "source_sha256": source_sha256()},
         "datasets": dataset_digests(config),
     }
 

@@ -7,6 +7,7 @@ command resumes a killed run. `run_experiment` runs them in order for an experim
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import json
 import shlex
@@ -377,7 +378,8 @@ def track_figures(tracker: Tracker, out: Path, figures: Figures) -> None:
 def growth_command(config: ExperimentConfig, replications: int) -> str:
     """The command that grows this run to `replications`: `python -m wmjax.run` with the
     experiment, preset, seed and every field that differs from the experiment's preset (the
-    compute dtype only where it was set, not resolved from `auto`)."""
+    compute dtype only where it was set, not resolved from `auto`; of the fields a run may
+    change, where it lives alone: not its processes or how it shows progress)."""
     from wmjax.pipeline.experiments import load_experiment
 
     words = ["python -m wmjax.run"]
@@ -390,6 +392,7 @@ def growth_command(config: ExperimentConfig, replications: int) -> str:
         default = {}
     recorded = json.loads(json.dumps(config.to_dict()))
     skip = {"experiment", "preset", "seed", "replications", "replication_range"}
+    skip |= {f for f in LOCATION_FIELDS if f not in ("out", "data_dir", "devices")}
     if _nested(default, "precision.compute_dtype") == "auto":
         skip.add("precision.compute_dtype")
     for field in _changed_fields(json.loads(json.dumps(default)), recorded):
@@ -418,17 +421,20 @@ def _flag_words(field: str, value: Any) -> list[str]:
     return [flag, str(value)]
 
 
-def annotate_needs(metrics: dict, config: ExperimentConfig) -> None:
-    """Add to every scorecard row and methods verdict that states the replications it needs
-    (`wmjax.analysis.scorecard.replications_needed`) the command that grows this run there."""
+def with_growth_commands(metrics: dict, config: ExperimentConfig) -> dict:
+    """A copy of `metrics` for report.md in which every scorecard row and methods verdict that
+    states the replications it needs (`wmjax.analysis.scorecard.replications_needed`) also
+    names the command that grows this run there. metrics.json keeps the counts alone: the
+    command names where this run lives, which is no result."""
+    metrics = copy.deepcopy(metrics)
+    verdicts = metrics.get("field_metrics", {}).get("verdicts", {})
     needs = [row.get("needed") for row in metrics.get("scorecard", [])]
-    needs += [
-        v.get("needed") for v in metrics.get("field_metrics", {}).get("verdicts", {}).values()
-    ]
+    needs += [v.get("needed") for v in verdicts.values()]
     for need in needs:
         count = (need or {}).get("replications")
         if count is not None and count > len(config.replication_ids):
             need["command"] = growth_command(config, count)
+    return metrics
 
 
 # ---- an experiment, end to end -------------------------------------------------------------
@@ -571,7 +577,6 @@ def _run_stages(
         ),
     )
     figures = analyze(run)
-    annotate_needs(run.metrics, config)
     track_figures(tracker, out, figures)
     write_json_atomic(out / "metrics.json", run.metrics)
     run.timings["total"] = time.perf_counter() - started
@@ -594,6 +599,7 @@ def _run_stages(
         + ", ".join(f"{k} {v:.0f}" for k, v in run.timings.items())
         + " (a resumed run only counts what it did).",
     ]
-    write_report(out, dataclasses.asdict(config), run.metrics, figures, notes)
+    report_metrics = with_growth_commands(run.metrics, config)
+    write_report(out, dataclasses.asdict(config), report_metrics, figures, notes)
     log(f"[run] done in {run.timings['total']:.0f} s: {out / 'report.md'}")
     return run.metrics
