@@ -178,7 +178,8 @@ def _changed(source: Path, out: Path, name: str, **change) -> Path:
 
 def test_the_growth_command_gives_back_the_run_with_more_replications():
     """The command an open verdict prints parses (the run's own CLI) to the run's config with
-    only the replications changed: fields off the preset, booleans and tuples included."""
+    only the replications changed: fields off the preset, booleans and tuples included (how
+    the run shows progress is left out)."""
     import shlex
 
     from wmjax.config.cli import parse_experiment
@@ -200,7 +201,10 @@ def test_the_growth_command_gives_back_the_run_with_more_replications():
     words = shlex.split(command)
     assert words[:3] == ["python", "-m", "wmjax.run"] and "--precision.compute-dtype" not in words
     parsed = parse_experiment(words[3:], default=experiment.config(_preset_of(words)))
-    wanted = dataclasses.replace(config, replications=11, precision=base.precision)
+    # how a run shows progress is not part of it: the command leaves it to the user
+    wanted = dataclasses.replace(
+        config, replications=11, precision=base.precision, progress=base.progress
+    )
     assert parsed == wanted
 
 
