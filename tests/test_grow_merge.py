@@ -25,7 +25,7 @@ from wmjax.analysis.report import build_metrics
 from wmjax.config import ConfigError, ExperimentConfig
 from wmjax.infra.io import json_text
 from wmjax.pipeline.merge import merge_runs
-from wmjax.pipeline.stages import prepare_run_dir
+from wmjax.pipeline.rundir import prepare_run_dir
 
 
 def _copy_v(smoke_run: Path, out: Path) -> Path:
@@ -184,7 +184,7 @@ def test_the_growth_command_gives_back_the_run_with_more_replications():
 
     from wmjax.config.cli import parse_experiment
     from wmjax.pipeline.experiments import load_experiment
-    from wmjax.pipeline.stages import growth_command
+    from wmjax.pipeline.rundir import growth_command
 
     experiment = load_experiment("methods")
     base = experiment.config("smoke")

@@ -110,14 +110,8 @@ def knn_holdout_accuracy(
         raise ValueError(f"labels must have shape ({latents.shape[0]},), got {labels.shape}")
     if not 0.0 < holdout_fraction < 1.0:
         raise ValueError(f"holdout_fraction must lie in (0, 1), got {holdout_fraction}")
-    rng = np.random.default_rng(seed)
     units = np.arange(len(labels)) if groups is None else np.asarray(groups)
-    held = np.zeros(len(labels), bool)
-    for c in np.unique(labels):
-        members = np.unique(units[labels == c])
-        if len(members) >= 2:
-            n_held = min(len(members) - 1, max(1, round(holdout_fraction * len(members))))
-            held |= (labels == c) & np.isin(units, rng.choice(members, n_held, replace=False))
+    held = _held_out(labels, units, holdout_fraction, np.random.default_rng(seed))
     n_classes = int(labels.max()) + 1 if labels.size else 0
     if not held.any() or held.all():
         return {
@@ -142,6 +136,20 @@ def knn_holdout_accuracy(
         "n_fit": int((~held).sum()),
         "n_scored": int(held.sum()),
     }
+
+
+def _held_out(
+    labels: np.ndarray, units: np.ndarray, fraction: float, rng: np.random.Generator
+) -> np.ndarray:
+    """The points held out (N,) bool: per class, a `fraction` of its units (points or groups;
+    at least 1 where it has >= 2, none where it has 1), drawn with `rng`."""
+    held = np.zeros(len(labels), bool)
+    for c in np.unique(labels):
+        members = np.unique(units[labels == c])
+        if len(members) >= 2:
+            n_held = min(len(members) - 1, max(1, round(fraction * len(members))))
+            held |= (labels == c) & np.isin(units, rng.choice(members, n_held, replace=False))
+    return held
 
 
 # Label proportions ----------------------------------------------------------------------------

@@ -29,7 +29,7 @@ from wmjax.continual.results import EPOCH_LOG, REWARDS_LOG
 from wmjax.infra.io import append_jsonl, read_jsonl, write_json_atomic
 from wmjax.infra.progress import Log
 from wmjax.pipeline import provenance
-from wmjax.pipeline.stages import LOCATION_FIELDS, _changed_fields
+from wmjax.pipeline.rundir import LOCATION_FIELDS, _changed_fields
 
 FROM_REPLICATION_0 = ("vae", "latents", "provenance.json")
 """What the joined run takes from the run that trained replication 0 (the figures' replication)."""
@@ -168,21 +168,8 @@ def merge_runs(
     _copy_from_first(slices[0].path, tmp)
     groups: list[list[str]] = []
     for index, s in enumerate(slices):
-        offset = len(groups)
+        _copy_slice(s, tmp, offset=len(groups), index=index)
         groups += s.layout["groups"]
-        for folder in sorted((s.path / "checkpoints").glob("group*")):
-            k = int(folder.name.removeprefix("group"))
-            shutil.copytree(folder, tmp / "checkpoints" / f"group{k + offset}")
-        for record in read_jsonl(s.path / EPOCH_LOG):
-            append_jsonl(tmp / EPOCH_LOG, {**record, "group": record["group"] + offset})
-        if (s.path / REWARDS_LOG).exists():
-            for record in read_jsonl(s.path / REWARDS_LOG):
-                append_jsonl(tmp / REWARDS_LOG, record)
-        for name in FROM_EVERY_RUN:
-            if (s.path / name).is_dir():
-                shutil.copytree(s.path / name, tmp / name, dirs_exist_ok=True)
-        if (s.path / "tensorboard").is_dir():
-            shutil.copytree(s.path / "tensorboard", tmp / "tensorboard" / f"merged{index}")
         log(f"[merge] {s.path}: replications {s.ids.start}..{s.ids.stop - 1}")
     layout = {  # devices: at most this machine's, so it can analyse (and grow) the run
         "devices": min([int(s.layout["devices"]) for s in slices] + [local_devices]),
@@ -197,6 +184,25 @@ def merge_runs(
         out.rmdir()  # empty (checked above)
     tmp.rename(out)
     return config
+
+
+def _copy_slice(s: _Slice, tmp: Path, *, offset: int, index: int) -> None:
+    """One run's groups into the joined run `tmp`: its checkpoints and log.jsonl records with
+    the group numbers shifted by `offset`, its rewards, exposure parameters and TensorBoard
+    events (under `tensorboard/merged<index>/`)."""
+    for folder in sorted((s.path / "checkpoints").glob("group*")):
+        k = int(folder.name.removeprefix("group"))
+        shutil.copytree(folder, tmp / "checkpoints" / f"group{k + offset}")
+    for record in read_jsonl(s.path / EPOCH_LOG):
+        append_jsonl(tmp / EPOCH_LOG, {**record, "group": record["group"] + offset})
+    if (s.path / REWARDS_LOG).exists():
+        for record in read_jsonl(s.path / REWARDS_LOG):
+            append_jsonl(tmp / REWARDS_LOG, record)
+    for name in FROM_EVERY_RUN:
+        if (s.path / name).is_dir():
+            shutil.copytree(s.path / name, tmp / name, dirs_exist_ok=True)
+    if (s.path / "tensorboard").is_dir():
+        shutil.copytree(s.path / "tensorboard", tmp / "tensorboard" / f"merged{index}")
 
 
 def _copy_from_first(source: Path, destination: Path) -> None:

@@ -15,7 +15,7 @@ from pathlib import Path
 
 from wmjax.config import ExperimentConfig
 from wmjax.data.store import MANIFEST
-from wmjax.infra.io import DamagedFile, write_json_atomic
+from wmjax.infra.io import DamagedFile, file_sha256, write_json_atomic
 from wmjax.pipeline.experiments import EXPERIMENTS_DIR
 
 PROVENANCE = "provenance.json"
@@ -39,7 +39,7 @@ def dataset_digests(config: ExperimentConfig) -> dict[str, str | None]:
     digests: dict[str, str | None] = {}
     for game in dict.fromkeys(config.vae_games + config.tasks):
         path = Path(config.data_dir) / game / MANIFEST
-        digests[game] = hashlib.sha256(path.read_bytes()).hexdigest() if path.exists() else None
+        digests[game] = file_sha256(path) if path.exists() else None
     return digests
 
 
