@@ -18,6 +18,9 @@ Metrics:
 - `env_only_frames_per_s`: the same 16 riverraid envs (one lockstep `VectorAtari`, its default
   threads) stepped with random actions and nothing else: the emulators' ceiling on this machine.
 - `a2c_vs_env_only`: `a2c_frames_per_s` / `env_only_frames_per_s` (target >= 0.75).
+- `cores_busy`: the learning run's CPU seconds (every thread of the process: the emulators,
+  XLA's and Python's) over its wall seconds × the cores; 1.0 is both cores busy throughout, so
+  what the loop leaves idle is 1 - `cores_busy`.
 - `lockstep_frames_per_s`, `env_groups_frames_per_s`, `xla_frames_per_s` and the ratios
   `env_groups_vs_lockstep`, `xla_vs_lockstep`: C's whole loop (acting and updates) per way of
   stepping the envs: from Python in lockstep (`a2c.acting="host"`, `env_groups=1`), from Python
@@ -89,7 +92,7 @@ def run(report) -> None:
     )
     report("warmup_s", time.perf_counter() - start, "s")
 
-    start = time.perf_counter()
+    start, cpu_start = time.perf_counter(), time.process_time()
     _, episodes = train_controller(
         trainer,
         initial,
@@ -101,7 +104,9 @@ def run(report) -> None:
         progress=True,
     )
     elapsed = time.perf_counter() - start
+    cpu_s = time.process_time() - cpu_start  # every thread: the emulators', XLA's, Python's
     report("a2c_frames_per_s", LEARN_FRAMES / elapsed, "frames/s")
+    report("cores_busy", cpu_s / (elapsed * (os.cpu_count() or 1)), "x")
 
     windows = median_reward_windows(episodes, LEARN_FRAMES // 8, LEARN_FRAMES)
     for end, median, count in zip(

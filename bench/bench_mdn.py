@@ -5,6 +5,7 @@ against torch in bf16 autocast (`vs_torch_bf16_B16`)."""
 
 from __future__ import annotations
 
+import subprocess
 import time
 from collections.abc import Callable
 
@@ -146,7 +147,12 @@ def run(report) -> None:
     report("train_steps_per_s_bf16_B16", bf16, "steps/s")
     report("bf16_vs_f32", bf16 / f32, "x")
     if torch_available():  # both sides in bf16 (torch under CPU autocast), B = 16
-        rates = torch_rates_in_subprocess("bench.bench_mdn", "torch_steps_per_s", 16, True)
+        try:
+            rates = torch_rates_in_subprocess("bench.bench_mdn", "torch_steps_per_s", 16, True)
+        except subprocess.CalledProcessError as error:  # oneDNN's bf16 LSTM needs AVX-512
+            last = (error.stderr or "").strip().splitlines()[-1:] or ["no message"]
+            print(f"note: torch's bf16 LSTM did not run on this CPU ({last[0]})")
+            return
         _, bf16 = _jax_steps_per_s(16, "bfloat16")
         best = max(rates["default"], rates["1"])
         report("torch_train_steps_per_s_bf16_B16", best, "steps/s")

@@ -2,7 +2,12 @@
 (same parameters), and against a PyTorch reference of the same network and step.
 
 Metrics: compile_s_{fast,plain} (first call: trace + compile + one step), train_images_per_s_
-{fast,plain} (median step), speedup_fast_vs_plain (target >= 3), and, when torch is installed,
+{fast,plain} (median step), speedup_fast_vs_plain (target >= 3), train_images_per_s_xla_conv
+and patches_vs_xla_conv (the fast formulation with `vae.patch_products=false`: its stride-1
+convs left to XLA's convolution under the gradient), train_gflops_fast (V's own FLOPs per image,
+`bench.flops`, at the fast rate), fraction_of_peak (of the cores' float32 FMA peak),
+gemm_gflops (a 2048² float32 matrix product measured in the same run) and fraction_of_gemm
+(the fast step's FLOP rate against it), and, when torch is installed,
 torch_train_images_per_s (default threads), torch_train_images_per_s_1thread, fast_vs_torch
 (target >= 1.5, against the better of torch's two thread settings), train_images_per_s_bf16
 and bf16_vs_f32 (the fast step with `precision.compute_dtype=bfloat16` against float32), and
@@ -44,10 +49,17 @@ def _frames(seed: int = 0) -> np.ndarray:
     return np.repeat(np.repeat(coarse, 8, axis=1), 8, axis=2).astype(np.uint8)
 
 
-def _jax_step(formulation: str, compute_dtype: str = "float32") -> tuple[float, Callable[[], None]]:
+def _jax_step(
+    formulation: str, compute_dtype: str = "float32", patches: bool = True
+) -> tuple[float, Callable[[], None]]:
     """(first-call seconds, a callable running one blocking train step) for a formulation."""
     cfg = VAEConfig(formulation=formulation)
-    model = VAE(latent_dim=cfg.latent_dim, formulation=formulation, compute_dtype=compute_dtype)
+    model = VAE(
+        latent_dim=cfg.latent_dim,
+        formulation=formulation,
+        compute_dtype=compute_dtype,
+        patches=patches,
+    )
     optimizer = make_vae_optimizer(cfg.learning_rate)
     step = make_vae_train_step(model, optimizer, KL_TOLERANCE)
     state = init_vae_train_state(model, optimizer, jax.random.PRNGKey(0))
@@ -128,20 +140,50 @@ def torch_images_per_s(threads: int | None, bf16: bool = False) -> float:
     return BATCH / median
 
 
+def _fraction_of_peak(report: Callable[[str, float, str], None], images_per_s: float) -> None:
+    """V's FLOP rate at `images_per_s` against the FMA peak and a matrix product measured now."""
+    from bench.flops import (
+        clock_ghz,
+        fma_peak_flops,
+        gemm_flops,
+        is_zen1,
+        vae_train_flops_per_image,
+    )
+    from wmjax.infra.hardware import cpu_info
+
+    cpu, zen1 = cpu_info(), is_zen1()
+    rate = images_per_s * vae_train_flops_per_image()
+    peak, gemm = fma_peak_flops(cpu, clock_ghz(), zen1), gemm_flops()
+    report("train_gflops_fast", rate / 1e9, "GFLOP/s")
+    report("fraction_of_peak", rate / peak, "x")
+    report("gemm_gflops", gemm / 1e9, "GFLOP/s")
+    report("fraction_of_gemm", rate / gemm, "x")
+    print(
+        f"note: V's train step {vae_train_flops_per_image() / 1e6:.1f} MFLOP per image; peak "
+        f"{peak / 1e9:.1f} GFLOP/s ({cpu.describe()}{', Zen 1: 128-bit FMA units' if zen1 else ''}"
+        f", {clock_ghz():.3f} GHz); a 2048² float32 product reached {gemm / peak:.2f} of it"
+    )
+
+
 def run(report: Callable[[str, float, str], None]) -> None:
     print(f"note: load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores at the start")
     compile_fast, step_fast = _jax_step("fast")
     compile_plain, step_plain = _jax_step("plain")
+    _, step_xla_conv = _jax_step("fast", patches=False)
     _, step_bf16 = _jax_step("fast", "bfloat16")
     report("compile_s_fast", compile_fast, "s")
     report("compile_s_plain", compile_plain, "s")
-    medians = _interleaved_medians({"fast": step_fast, "plain": step_plain, "bf16": step_bf16})
+    runs = {"fast": step_fast, "plain": step_plain, "xla_conv": step_xla_conv, "bf16": step_bf16}
+    medians = _interleaved_medians(runs)
     fast_rate, plain_rate = BATCH / medians["fast"], BATCH / medians["plain"]
     report("train_images_per_s_fast", fast_rate, "images/s")
     report("train_images_per_s_plain", plain_rate, "images/s")
     report("speedup_fast_vs_plain", fast_rate / plain_rate, "x")
+    report("train_images_per_s_xla_conv", BATCH / medians["xla_conv"], "images/s")
+    report("patches_vs_xla_conv", medians["xla_conv"] / medians["fast"], "x")
     report("train_images_per_s_bf16", BATCH / medians["bf16"], "images/s")
     report("bf16_vs_f32", medians["fast"] / medians["bf16"], "x")
+    _fraction_of_peak(report, fast_rate)
 
     if not torch_available():
         print("note: torch is not installed; skipping the PyTorch reference (pip install torch)")

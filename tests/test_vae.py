@@ -24,6 +24,7 @@ from wmjax.world_model.train_vae import (
 )
 
 FAST, PLAIN = VAE(formulation="fast"), VAE(formulation="plain")
+FAST_XLA_CONV = VAE(formulation="fast", patches=False)  # vae.patch_products=false
 PARAM_COUNT = 4_348_547
 
 
@@ -145,9 +146,10 @@ def test_phase_conv_transpose_equals_flax_and_lax(size, kernel):
         )
 
 
-def test_fast_equals_plain_outputs_and_gradients(params, images):
+@pytest.mark.parametrize("fast", [FAST, FAST_XLA_CONV], ids=["patches", "xla_conv"])
+def test_fast_equals_plain_outputs_and_gradients(params, images, fast):
     key = jax.random.PRNGKey(4)
-    fast_out = jax.jit(FAST.apply)(params, images, key)
+    fast_out = jax.jit(fast.apply)(params, images, key)
     plain_out = jax.jit(PLAIN.apply)(params, images, key)
     assert tree_max_abs_diff(fast_out, plain_out) <= 1e-5
 
@@ -164,7 +166,7 @@ def test_fast_equals_plain_outputs_and_gradients(params, images):
                 jax.jit(jax.grad(lambda p: loss_fn(p, images64, key)[0]))(params64)
             )
 
-        fast_grads, plain_grads = grads(FAST), grads(PLAIN)
+        fast_grads, plain_grads = grads(fast), grads(PLAIN)
     pairs = zip(jax.tree.leaves(fast_grads), jax.tree.leaves(plain_grads), strict=True)
     for fast_leaf, plain_leaf in pairs:
         assert fast_leaf.dtype == np.float64

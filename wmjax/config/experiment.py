@@ -222,7 +222,8 @@ def upgrade_recorded(data: dict) -> dict:
     """config.json of an older run, in today's fields: a run recorded before `data.seed`
     existed collected its data with the master seed; one recorded before `grouping` existed
     grouped by condition; one recorded before `a2c.env_groups` existed stepped its envs in
-    lockstep. `stages.prepare_run_dir` and `wmjax.load_run` both read a recorded
+    lockstep; one recorded before `vae.patch_products` existed trained V with XLA's
+    convolutions. `stages.prepare_run_dir` and `wmjax.load_run` both read a recorded
     config through this."""
     data = copy.deepcopy(data)
     data.setdefault("grouping", "condition")  # before groups could hold several members
@@ -232,6 +233,8 @@ def upgrade_recorded(data: dict) -> dict:
         data["a2c"].setdefault("acting", "host")  # before acting inside XLA
     if isinstance(data.get("analysis"), dict):
         data["analysis"].setdefault("exposure_params", "first")  # before supp1 used every one
+    if isinstance(data.get("vae"), dict):
+        data["vae"].setdefault("patch_products", False)  # before V trained in patch products
     if "seed" in data and isinstance(data.get("data"), dict):
         data["data"].setdefault("seed", data["seed"])
     return data

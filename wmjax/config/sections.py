@@ -122,6 +122,10 @@ class VAEConfig:
     """KL floor per latent dim when kl_tolerance is on."""
     formulation: Literal["fast", "plain"] = "fast"
     """Conv formulation: `fast` (space-to-depth / phase convs, same parameters) or `plain` flax."""
+    patch_products: bool = True
+    """The fast formulation's stride-1 convs as patch matrix products in training too (false:
+    XLA's convolutions there; forward-only encoding uses the products either way). Faster on
+    the AMD EPYC (Zen 1) measured in docs/timings.md; the choice changes V's rounding only."""
     test_samples: int = 10_000
     """Test frames scored after every V epoch (a fixed subset)."""
     encode_batch: int = 256
@@ -155,6 +159,12 @@ class VAEConfig:
             "vae.formulation",
             "'fast' or 'plain'",
             self.formulation,
+        )
+        _check(
+            isinstance(self.patch_products, bool),
+            "vae.patch_products",
+            "true or false",
+            self.patch_products,
         )
         _check_positive_ints(self, "vae", ("test_samples", "encode_batch", "test_batch"))
 

@@ -12,8 +12,10 @@ network either way):
   stride-1 conv with the kernel regrouped; a stride-2 transposed conv is one stride-1 conv that
   computes all four output phases, then depth-to-space; the transposed conv of a 1×1 input is a
   dense layer. The kernels are rearranged inside the forward pass, so gradients flow to the Ha
-  layout. Both are exact reformulations (equal up to float rounding). Where V only runs
-  forward (`VAE.encode_frozen`), its stride-1 convs are patch matrix products instead.
+  layout. Both are exact reformulations (equal up to float rounding). Its stride-1 convs are
+  patch matrix products (`conv_stride1_valid(gemm=True)`): everywhere by default, and only
+  where V runs forward (`VAE.encode_frozen`) with `patches=False`, which leaves them to XLA's
+  convolution under the gradient (docs/timings.md: which is faster depends on the CPU).
 
 Inputs are float images in [0, 1], NHWC. Shape legend: B batch, L latent dims, H×W×C images.
 """
@@ -69,9 +71,10 @@ def conv_stride1_valid(
     """Stride-1 VALID cross-correlation, NHWC input and HWIO kernel.
 
     With `gemm`, as one matrix product of the input's k×k patches, (B·H'·W', k·k·C) in (row,
-    col, c) order, with the kernel as a (k·k·C, O) matrix: the same sums in another order. Used
-    where V only runs forward (`VAE.encode_frozen`): there it is faster on a CPU than XLA's
-    convolution, under a gradient slower (docs/timings.md).
+    col, c) order, with the kernel as a (k·k·C, O) matrix: the same sums in another order. Its
+    gradient is then matrix products too (the kernel's: patchesᵀ × output gradient, one
+    product with the batch's positions as its contraction), which XLA:CPU runs faster than a
+    convolution's kernel gradient on the CPUs measured (docs/timings.md).
     """
     if gemm:
         kh, kw, c, o = kernel.shape
@@ -116,7 +119,7 @@ def _pad_front_to_even(kernel: jax.Array) -> jax.Array:
 
 
 def conv_transpose_stride2_via_phases(
-    x: jax.Array, kernel: jax.Array, compute_dtype: str = "float32"
+    x: jax.Array, kernel: jax.Array, compute_dtype: str = "float32", gemm: bool = False
 ) -> jax.Array:
     """Flax `nn.ConvTranspose(strides=2, padding="VALID")` (kernel not flipped) as one stride-1
     conv producing the 4 output phases, then depth-to-space; output (B, 2H+k-2, 2W+k-2, O).
@@ -133,7 +136,7 @@ def conv_transpose_stride2_via_phases(
     kernel = kernel.reshape(half_h, 2, half_w, 2, c, o)[:, ::-1, :, ::-1]  # (t, 1-r, t', 1-r')
     kernel = kernel.transpose(0, 2, 4, 1, 3, 5).reshape(half_h, half_w, c, 4 * o)
     x = jnp.pad(x, ((0, 0), (half_h - 1, half_h - 1), (half_w - 1, half_w - 1), (0, 0)))
-    phases = conv_stride1_valid(x, kernel, compute_dtype)
+    phases = conv_stride1_valid(x, kernel, compute_dtype, gemm)
     return depth_to_space(phases)[:, :out_h, :out_w]
 
 
@@ -161,7 +164,7 @@ class FastConv(nn.Module):
     compute_dtype: str = "float32"
 
     @nn.compact
-    def __call__(self, x: jax.Array, gemm: bool = False) -> jax.Array:
+    def __call__(self, x: jax.Array, gemm: bool) -> jax.Array:
         """(B, H, W, C) → (B, (H-k)//2+1, (W-k)//2+1, features); `gemm` as in
         `conv_stride1_valid`."""
         shape = (self.kernel_size, self.kernel_size, x.shape[-1], self.features)
@@ -176,6 +179,8 @@ class FastConvTranspose(nn.Module):
     features: int
     kernel_size: int
     compute_dtype: str = "float32"
+    gemm: bool = True
+    """As in `conv_stride1_valid`."""
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
@@ -185,7 +190,8 @@ class FastConvTranspose(nn.Module):
         bias = self.param("bias", _bias_init, (self.features,))
         if x.shape[1] == x.shape[2] == 1:
             return conv_transpose_of_1x1_as_dense(x, kernel, self.compute_dtype) + bias
-        return conv_transpose_stride2_via_phases(x, kernel, self.compute_dtype) + bias
+        phases = conv_transpose_stride2_via_phases(x, kernel, self.compute_dtype, self.gemm)
+        return phases + bias
 
 
 def _conv(formulation: Formulation, features: int, compute_dtype: str) -> nn.Module:
@@ -196,12 +202,12 @@ def _conv(formulation: Formulation, features: int, compute_dtype: str) -> nn.Mod
 
 
 def _conv_transpose(
-    formulation: Formulation, features: int, kernel_size: int, compute_dtype: str
+    formulation: Formulation, features: int, kernel_size: int, compute_dtype: str, gemm: bool
 ) -> nn.Module:
     if formulation == "plain":
         k = kernel_size
         return nn.ConvTranspose(features, (k, k), (STRIDE, STRIDE), padding="VALID")
-    return FastConvTranspose(features, kernel_size, compute_dtype)
+    return FastConvTranspose(features, kernel_size, compute_dtype, gemm)
 
 
 def to_unit_float(images: jax.Array) -> jax.Array:
@@ -227,6 +233,9 @@ class VAE(nn.Module):
     latent_dim: int = 32
     formulation: Formulation = "fast"
     compute_dtype: str = "float32"
+    patches: bool = True
+    """The fast formulation's stride-1 convs as patch matrix products in `encode` and `decode`
+    (False: XLA's convolutions there); `encode_frozen` uses the products either way."""
 
     def setup(self) -> None:
         if self.formulation not in ("fast", "plain"):
@@ -241,12 +250,14 @@ class VAE(nn.Module):
         self.encoder_logvar = nn.Dense(self.latent_dim, **dense)
         self.decoder_dense = nn.Dense(4 * ENCODER_FILTERS[-1], **dense)
         self.decoder_deconvs = [
-            _conv_transpose(self.formulation, f, k, dtype) for f, k in DECODER_LAYERS
+            _conv_transpose(self.formulation, f, k, dtype, self.patches) for f, k in DECODER_LAYERS
         ]
 
-    def encode(self, x: jax.Array, gemm: bool = False) -> tuple[jax.Array, jax.Array]:
+    def encode(self, x: jax.Array, gemm: bool | None = None) -> tuple[jax.Array, jax.Array]:
         """Images (B, 64, 64, 3) in [0, 1] → (μ, log σ²), each (B, L). `gemm` (the fast
-        formulation only): its convs as patch matrix products (`conv_stride1_valid`)."""
+        formulation only; None: `patches`): its convs as patch matrix products
+        (`conv_stride1_valid`)."""
+        gemm = self.patches if gemm is None else gemm
         h = x
         for conv in self.encoder_convs:
             h = nn.relu(conv(h, gemm) if self.formulation == "fast" else conv(h))
@@ -255,8 +266,9 @@ class VAE(nn.Module):
 
     def encode_frozen(self, x: jax.Array) -> tuple[jax.Array, jax.Array]:
         """`encode` where V only runs forward (the latents of the dataset, C's and the agent's
-        frames): the fast formulation's convs as patch matrix products, the same sums in another
-        order; on the AMD CPU 1.5-1.6× faster at batches of 16 and 32 (docs/timings.md)."""
+        frames): the fast formulation's convs as patch matrix products whatever `patches` says;
+        on the AMD CPU 1.5-1.6× faster than XLA's convolution at batches of 16 and 32
+        (docs/timings.md)."""
         return self.encode(x, gemm=True)
 
     def decode(self, z: jax.Array) -> jax.Array:

@@ -70,9 +70,14 @@ def kl_tolerance_of(cfg: Any) -> float | None:
 
 
 def make_vae(cfg: Any, compute_dtype: str = "float32") -> VAE:
-    """The V module of a `VAEConfig` (latent size and formulation) computing in `compute_dtype`
-    (`precision.compute_dtype`, `wmjax.models.precision`)."""
-    return VAE(latent_dim=cfg.latent_dim, formulation=cfg.formulation, compute_dtype=compute_dtype)
+    """The V module of a `VAEConfig` (latent size, formulation, patch products) computing in
+    `compute_dtype` (`precision.compute_dtype`, `wmjax.models.precision`)."""
+    return VAE(
+        latent_dim=cfg.latent_dim,
+        formulation=cfg.formulation,
+        compute_dtype=compute_dtype,
+        patches=cfg.patch_products,
+    )
 
 
 def make_vae_optimizer(learning_rate: float = 1e-4) -> optax.GradientTransformation:
