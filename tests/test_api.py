@@ -153,6 +153,23 @@ def test_importing_the_plots_keeps_the_backend():
     assert result.stdout.split() == ["svg", "svg", "0"]
 
 
+def test_a_run_starts_without_the_plotting_and_statistics_libraries():
+    """Loading every experiment (what `python -m wmjax.run` does before its first stage) imports
+    neither matplotlib, scipy nor tensorboardX: each is imported where it is first used (a
+    figure, a CI, an event file), so a CLI error or a resumed stage does not wait for them."""
+    result = _python(
+        """
+        import sys
+        from wmjax.pipeline.experiments import load_experiment
+        for name in ("main", "methods", "supp1", "supp2"):
+            load_experiment(name)
+        print(sorted(m for m in ("matplotlib", "scipy", "tensorboardX") if m in sys.modules))
+        """
+    )
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert result.stdout.split() == ["[]"]
+
+
 def test_figures_in_pdf_from_the_run_directory(smoke_run, tmp_path):
     """The run's summary figures with figures.format pdf, from a copy of the finished run:
     every figure a .pdf, linked as such by the report."""

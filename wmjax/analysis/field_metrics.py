@@ -23,9 +23,8 @@ import math
 from collections.abc import Sequence
 
 import numpy as np
-from scipy import stats
 
-from wmjax.analysis.metrics import integrate, mean_ci95, share_undefined_reason
+from wmjax.analysis.metrics import integrate, mean_ci95, share_undefined_reason, t_975
 from wmjax.analysis.scorecard import degenerate, replications_needed
 from wmjax.continual.schedule import CONDITIONS, Exposure, exposure_spans
 
@@ -282,7 +281,7 @@ def ratio_of_means(numerators: Sequence[float], denominators: Sequence[float]) -
     out["mean"] = ratio
     if len(num) > 1:
         spread = np.std(num - ratio * den, ddof=1) / (np.sqrt(len(num)) * abs(np.mean(den)))
-        half = float(stats.t.ppf(0.975, len(num) - 1) * spread)
+        half = t_975(len(num) - 1) * float(spread)
         out["ci95"] = [ratio - half, ratio + half]
     return out
 

@@ -22,7 +22,6 @@ import math
 from collections.abc import Sequence
 
 import numpy as np
-from scipy import stats
 
 from wmjax.continual.schedule import CONDITIONS, Exposure, exposure_spans
 from wmjax.controller.reward import RewardWindows, median_reward_windows  # noqa: F401 (re-exported)
@@ -109,6 +108,14 @@ def mean_sem(values: Sequence[float]) -> dict:
     return {"mean": float(np.mean(x)), "sem": sem}
 
 
+def t_975(df: int) -> float:
+    """Student's t quantile 0.975 with `df` degrees of freedom: a two-sided 95% CI's half-width
+    in standard errors (scipy is imported here, not when a run starts)."""
+    from scipy import stats
+
+    return float(stats.t.ppf(0.975, df))
+
+
 def mean_ci95(values: Sequence[float]) -> dict:
     """Mean of the finite values and its two-sided 95% CI from Student's t with n - 1 degrees
     of freedom: {mean, ci95: [lo, hi], n} (NaN bounds for n < 2, NaN mean for n = 0)."""
@@ -119,7 +126,7 @@ def mean_ci95(values: Sequence[float]) -> dict:
     mean = float(np.mean(x))
     if len(x) < 2:
         return {"mean": mean, "ci95": [math.nan, math.nan], "n": 1}
-    half = float(stats.t.ppf(0.975, len(x) - 1) * np.std(x, ddof=1) / np.sqrt(len(x)))
+    half = float(t_975(len(x) - 1) * np.std(x, ddof=1) / np.sqrt(len(x)))
     return {"mean": mean, "ci95": [mean - half, mean + half], "n": int(len(x))}
 
 

@@ -15,15 +15,16 @@ from __future__ import annotations
 import os
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import matplotlib.colors as mcolors
 import numpy as np
-from matplotlib.backends.backend_agg import FigureCanvasAgg
-from matplotlib.figure import Figure
-from matplotlib.lines import Line2D
 
 from wmjax.analysis.scorecard import as_number
 from wmjax.continual.schedule import CONDITIONS, Exposure, exposure_spans
+
+if TYPE_CHECKING:  # matplotlib is imported where a figure is made: a run starts without it
+    from matplotlib.figure import Figure
+    from matplotlib.lines import Line2D
 
 TASK_COLOURS = (
     "#1f77b4",
@@ -60,9 +61,16 @@ def condition_handles() -> list[Line2D]:
     """Legend entries for the conditions' line styles, in black."""
     labels = ("with rehearsal", "without rehearsal")
     return [
-        Line2D([], [], color="k", linestyle=LINE_STYLES[c], label=label)
+        legend_line(color="k", linestyle=LINE_STYLES[c], label=label)
         for c, label in zip(CONDITIONS, labels, strict=True)
     ]
+
+
+def legend_line(**style) -> Line2D:
+    """A legend entry: a line with no data, drawn in `style` (color, linestyle, marker, label...)."""
+    from matplotlib.lines import Line2D
+
+    return Line2D([], [], **style)
 
 
 def task_colours(tasks: Sequence[str]) -> dict[str, str]:
@@ -70,13 +78,18 @@ def task_colours(tasks: Sequence[str]) -> dict[str, str]:
 
 
 def _desaturate(colour: str, amount: float = 0.55) -> tuple:
-    rgb = np.array(mcolors.to_rgb(colour))
+    from matplotlib.colors import to_rgb
+
+    rgb = np.array(to_rgb(colour))
     return tuple(rgb + (1.0 - rgb) * amount)
 
 
 def new_figure(**kwargs) -> Figure:
     """A `Figure(**kwargs)` with its own Agg canvas, outside pyplot: no backend is switched and
     nothing global holds it."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
     fig = Figure(**kwargs)
     FigureCanvasAgg(fig)
     return fig
@@ -161,7 +174,7 @@ def loss_curves(
         ax.set_ylabel(ylabel if j == len(tasks) // 2 else "")
         ax.grid(alpha=0.3)
     axes[-1, 0].set_xlabel("epoch")
-    handles = [Line2D([], [], color=colours[t], label=f"training {t}") for t in tasks]
+    handles = [legend_line(color=colours[t], label=f"training {t}") for t in tasks]
     handles += condition_handles()
     fig.legend(
         handles=handles,
@@ -376,10 +389,8 @@ def _plot_task_rewards(
 def _reward_handles() -> list[Line2D]:
     """Legend entries of `reward_curves`: filled markers with rehearsal, open ones without."""
     return [
-        Line2D([], [], color="k", linestyle="-", marker="o", label="with rehearsal (distillation)"),
-        Line2D(
-            [],
-            [],
+        legend_line(color="k", linestyle="-", marker="o", label="with rehearsal (distillation)"),
+        legend_line(
             color="k",
             linestyle="--",
             marker="o",

@@ -13,10 +13,9 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
-from matplotlib.lines import Line2D
 
 from wmjax.analysis.field_metrics import WITH, WITHOUT
-from wmjax.analysis.plots import PathLike, save_figure, subplots, task_colours
+from wmjax.analysis.plots import PathLike, legend_line, save_figure, subplots, task_colours
 from wmjax.analysis.scorecard import as_number, needed_text
 from wmjax.continual.schedule import Exposure, exposure_spans
 
@@ -93,7 +92,7 @@ def plot_method_curves(
         ax.grid(alpha=0.3)
     axes[-1, 0].set_xlabel(f"epoch (replication {replication}; grey: the task trains)")
     handles = [
-        Line2D([], [], color=colours[m], linestyle=METHOD_STYLES.get(m, "-"), label=method_label(m))
+        legend_line(color=colours[m], linestyle=METHOD_STYLES.get(m, "-"), label=method_label(m))
         for m in methods
     ]
     columns = min(len(methods), 4)

@@ -12,21 +12,24 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import TYPE_CHECKING
 
-import matplotlib
 import numpy as np
-from matplotlib.figure import Figure
-from matplotlib.lines import Line2D
 
 from wmjax.analysis.plots import (
     PathLike,
     _finish,
     condition_handles,
+    legend_line,
     new_figure,
     subplots,
     task_colours,
 )
 from wmjax.analysis.supp_stats import percent_from_initial
+
+if TYPE_CHECKING:  # matplotlib is imported where a figure is made (`wmjax.analysis.plots`)
+    from matplotlib.figure import Figure
+    from matplotlib.lines import Line2D
 
 GREY = "0.82"
 
@@ -61,6 +64,8 @@ def label_heatmap(
     if trained_tasks is not None:
         labels = [f"{label} ({t})" for label, t in zip(labels, trained_tasks, strict=True)]
     masked = np.ma.masked_where(~np.isfinite(proportions) | (proportions < threshold), proportions)
+    import matplotlib
+
     cmap = matplotlib.colormaps["viridis"].with_extremes(bad="white")
 
     fig, ax = subplots(figsize=(max(4.0, 0.62 * columns + 2.5), max(2.0, 0.5 * rows + 1.4)))
@@ -210,7 +215,7 @@ def loss_after_each_task(
     ax.tick_params(labelsize=8)
     ax.set_xlabel("after training task")
     ax.set_ylabel("% change from the loss after the task's training")
-    handles = [Line2D([], [], color=colours[j], label=games[j]) for j in dict.fromkeys(order)]
+    handles = [legend_line(color=colours[j], label=games[j]) for j in dict.fromkeys(order)]
     handles += condition_handles()
     ax.legend(handles=handles, fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     ax.grid(alpha=0.3, which="both")
@@ -253,7 +258,7 @@ def task_panels(
     for j in range(len(games), rows * columns):
         axes[j // columns, j % columns].axis("off")
     handles = [
-        Line2D([], [], color=c, label=f"training {g}") for g, c in zip(games, colours, strict=True)
+        legend_line(color=c, label=f"training {g}") for g, c in zip(games, colours, strict=True)
     ]
     _legend_above(fig, handles + condition_handles())
     return _finish(fig, path)

@@ -37,16 +37,15 @@ import time
 import uuid
 from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
-from typing import Any
-
-from tensorboardX.event_file_writer import EventsWriter
-from tensorboardX.proto.event_pb2 import Event
-from tensorboardX.proto.summary_pb2 import Summary
-from tensorboardX.record_writer import masked_crc32c
-from tensorboardX.summary import text as text_summary
+from typing import TYPE_CHECKING, Any
 
 from wmjax.config import ConfigError
 from wmjax.infra.io import write_text_atomic
+
+if TYPE_CHECKING:  # tensorboardX is imported at the first read or write, not when a run starts
+    from tensorboardX.event_file_writer import EventsWriter
+    from tensorboardX.proto.event_pb2 import Event
+    from tensorboardX.proto.summary_pb2 import Summary
 
 EVENTS_DIR = "tensorboard"
 """The run directory's folder of TensorBoard event files (`tensorboard --logdir runs/`)."""
@@ -61,6 +60,9 @@ _HEADER = 12  # a TFRecord: uint64 length, uint32 masked CRC of it, data, uint32
 def read_event_file(path: str | os.PathLike) -> tuple[list[Event], int]:
     """The complete records of a TFRecord event file, parsed, and the bytes they span: a record a
     kill tore at the end (and anything after it) is left out."""
+    from tensorboardX.proto.event_pb2 import Event
+    from tensorboardX.record_writer import masked_crc32c
+
     data = Path(path).read_bytes()
     events, offset = [], 0
     while offset + _HEADER <= len(data):
@@ -129,6 +131,8 @@ class Tracker:
         }
         if not kept:
             return
+        from tensorboardX.proto.summary_pb2 import Summary
+
         self._write(
             Summary(value=[Summary.Value(tag=t, simple_value=v) for t, v in kept.items()]), step
         )
@@ -136,6 +140,8 @@ class Tracker:
 
     def text(self, tag: str, markdown: str, step: int) -> None:
         """A markdown text (TensorBoard's Text tab; not sent to W&B)."""
+        from tensorboardX.summary import text as text_summary
+
         summary = text_summary(tag, markdown)
         if self._is_new(summary.value[0].tag, step):
             self._write(summary, step)
@@ -145,6 +151,7 @@ class Tracker:
         if not self._is_new(tag, step):
             return
         from PIL import Image  # matplotlib's dependency
+        from tensorboardX.proto.summary_pb2 import Summary
 
         path = Path(path)
         with Image.open(path) as opened:
@@ -183,6 +190,9 @@ class Tracker:
         return True
 
     def _write(self, summary: Summary, step: int) -> None:
+        from tensorboardX.event_file_writer import EventsWriter
+        from tensorboardX.proto.event_pb2 import Event
+
         if self._writer is None:
             # numbered by the files already there: two trackers opened in the same second (the
             # file name's time) never share a file
