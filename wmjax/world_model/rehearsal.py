@@ -260,17 +260,19 @@ def make_rollout_decoder(
 ) -> Callable[[Any, jax.Array], jax.Array]:
     """Jitted `decode(vae_params, z (N, T, L)) -> frames (N, T, 64, 64, 3) uint8`, where
     `decode_fn(vae_params, z (n, L)) -> images (n, 64, 64, 3)` in [0, 1] (V's decoder), run in
-    chunks of `chunk_size` latents with `lax.map` so memory stays bounded."""
+    chunks of at most `chunk_size` latents with `lax.map` so memory stays bounded (fewer
+    latents than that are one chunk of their own size: nothing decoded is padding)."""
 
     def decode(vae_params: Any, z: jax.Array) -> jax.Array:
         flat = z.reshape(-1, z.shape[-1])
         n = flat.shape[0]
-        n_chunks = -(-n // chunk_size)
-        flat = jnp.pad(flat, [(0, n_chunks * chunk_size - n), (0, 0)])
+        size = max(1, min(chunk_size, n))
+        n_chunks = -(-n // size)
+        flat = jnp.pad(flat, [(0, n_chunks * size - n), (0, 0)])
         images = jax.lax.map(
-            lambda chunk: decode_fn(vae_params, chunk), flat.reshape(n_chunks, chunk_size, -1)
+            lambda chunk: decode_fn(vae_params, chunk), flat.reshape(n_chunks, size, -1)
         )
-        images = images.reshape(n_chunks * chunk_size, *images.shape[2:])[:n]
+        images = images.reshape(n_chunks * size, *images.shape[2:])[:n]
         frames = jnp.round(jnp.clip(images, 0.0, 1.0) * 255.0).astype(jnp.uint8)
         return frames.reshape(*z.shape[:-1], *frames.shape[1:])
 
