@@ -182,7 +182,7 @@ def test_main_claims_inconclusive_at_the_smoke_scale_name_the_scale():
     assert _verdicts(rows) == [INCONCLUSIVE] * 6
     assert all("replications: 2 of the paper's 10" in r["scale"] for r in rows)
     assert "data (rollouts per game): 4 of the paper's 1,000" in rows[0]["scale"]
-    assert "frames per exposure: 240 of the paper's 1,000,000" in rows[3]["scale"]
+    assert "frames per exposure: 120 of the paper's 1,000,000" in rows[3]["scale"]
     # at the paper's scale the same null result is a failure to reproduce the M claims
     paper_rows = claims.main_claims(_main_metrics(10, 0.0, noise=0.05), PAPER)
     assert [r["verdict"] for r in paper_rows[:3]] == [NOT_REPRODUCED] * 3

@@ -107,11 +107,13 @@ def _smoke() -> ExperimentConfig:
             base.a2c,
             hidden_size=32,
             n_envs=2,
-            frames_per_exposure=240,
-            distill_every=120,
-            distill_frames=120,
-            reward_window=120,
-            max_episode_steps=60,
+            # two distillation phases and two reward windows per exposure, each window long
+            # enough for every env to end an episode
+            frames_per_exposure=120,
+            distill_every=60,
+            distill_frames=60,
+            reward_window=60,
+            max_episode_steps=30,
             distill_batch_rollouts=4,
         ),
         rehearsal=_replace(
