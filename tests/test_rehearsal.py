@@ -355,6 +355,15 @@ def test_decoder_and_gif(tmp_path) -> None:
     assert frames.dtype == jnp.uint8
     expected = np.round(np.asarray(jax.nn.sigmoid(z[..., :3] * 2.0)) * 255).astype(np.uint8)
     np.testing.assert_allclose(frames[:, :, 0, 0].astype(int), expected.astype(int), atol=1)
+    chunks = []  # the latents V's decoder is given per chunk, as traced
+
+    def recording(params, z):
+        chunks.append(z.shape[0])
+        return decode_fn(params, z)
+
+    whole = make_rollout_decoder(recording, chunk_size=256)(2.0, z)  # fewer than one chunk
+    assert chunks == [35]  # one chunk of their own size: no padding decoded
+    np.testing.assert_array_equal(whole, frames)
     mask = np.ones((5, 7))
     mask[0, 3:] = 0
     path = write_rollout_gif(tmp_path, 2, "riverraid", np.asarray(frames), mask)
