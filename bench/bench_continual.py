@@ -103,7 +103,7 @@ def _setup():
             memory_weights(config, members, plans),
             jnp.stack([jax.random.PRNGKey(i) for i in range(n_members)]),
             jnp.stack([jax.random.PRNGKey(100 + i) for i in range(n_members)])
-            if variant.records
+            if variant.fills_reservoir
             else None,
             jnp.ones((n_members,), bool),
             test_segments,

@@ -290,12 +290,12 @@ def test_entry_points_trace_once_across_exposures(setup, tmp_path, monkeypatch, 
     results = run_once()
     assert len(results[0]["schedule"]) == config.schedule.exposures_per_task * len(config.tasks)
     counts = dict(programs.trace_counts)
-    once = ("make_pools", "train_and_score[with_sim=True]")
+    once = ("make_pools", "train_and_score[rows=pool,penalty=none,fills_reservoir=False]")
     assert {name: counts.get(name) for name in once} == dict.fromkeys(once, 1)
     # one freeze program per group state's structure: plain, with a reservoir, with a Fisher
     assert counts["begin_epoch"] == (1 if methods == PAPER_METHODS else 3)
     # without rehearsal (and in the first exposure): one trace, whatever the group's pools
-    assert counts["train_and_score[with_sim=False]"] == 1
+    assert counts["train_and_score[rows=none,penalty=none,fills_reservoir=False]"] == 1
     epochs = {name for name in counts if name.startswith("train_and_score")}
     assert epochs == {variant_name(v) for v in run_variants(config)}
     assert all(counts[name] == 1 for name in epochs), counts

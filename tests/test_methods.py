@@ -221,7 +221,7 @@ def test_variants_and_plans_of_each_method():
     expected = {
         "with_rehearsal": (Variant(), Variant("pool")),
         "without_rehearsal": (Variant(), Variant()),
-        "real_replay": (Variant(records=True), Variant("replay", records=True)),
+        "real_replay": (Variant(fills_reservoir=True), Variant("replay", fills_reservoir=True)),
         "noise_rehearsal": (Variant(), Variant("pool")),
         "ewc": (Variant(penalty="ewc"), Variant(penalty="ewc")),
         "l2_snapshot": (Variant(), Variant(penalty="l2")),

@@ -234,7 +234,7 @@ def test_each_group_kept_what_its_method_says(methods_run):
     ):
         template = initial_state(programs, members)
         found = restore_latest_verified(methods_run / "checkpoints" / f"group{index}", template)
-        final[members[0].condition] = (template, found[1])
+        final[members[0].method] = (template, found[1])
     epochs = config.schedule.epochs_per_task * len(config.tasks)
     offered = epochs * config.mdn.batches_per_epoch * config.rehearsal.real_per_batch
 
@@ -303,7 +303,7 @@ def test_every_method_with_c_keeps_c_star_its_own_way(methods_run):
     layout = json.loads((out / "layout.json").read_text())
     groups = member_groups(config, layout["devices"] * layout["per_device"])
     for index, members in enumerate(groups):
-        if members[0].condition in ("with_rehearsal", "without_rehearsal"):
+        if members[0].method in ("with_rehearsal", "without_rehearsal"):
             continue
         template = initial_state(programs, members)
         _, final, _ = restore_latest_verified(out / "checkpoints" / f"group{index}", template)
@@ -313,7 +313,7 @@ def test_every_method_with_c_keeps_c_star_its_own_way(methods_run):
             strict=True,
         )
         same = [np.array_equal(a, b) for a, b in pairs]
-        if members[0].condition == "noise_rehearsal":
+        if members[0].method == "noise_rehearsal":
             assert all(same)  # C* never left the untrained initial C
         else:
             assert not all(same)  # C* is frozen from C at each boundary
@@ -323,7 +323,7 @@ def test_every_method_with_c_keeps_c_star_its_own_way(methods_run):
             strict=True,
         )
         assert any(np.any(np.asarray(a) != np.asarray(b)) for a, b in moved)  # C trained
-        if members[0].condition == "ewc":  # the Fisher of C's loss, consolidated and >= 0
+        if members[0].method == "ewc":  # the Fisher of C's loss, consolidated and >= 0
             total = np.concatenate(
                 [np.ravel(x) for x in jax.tree.leaves(final.controller.fisher.total)]
             )

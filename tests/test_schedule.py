@@ -101,7 +101,7 @@ def test_member_groups_fill_devices_and_pad_never_drop():
     ]
     stacked = member_groups(config, 4)  # e.g. --vmap-replications on 2 devices: 2 per device
     assert [len(g) for g in stacked] == [4, 4]
-    assert [{m.condition for m in g} for g in stacked] == [
+    assert [{m.method for m in g} for g in stacked] == [
         {"with_rehearsal"},
         {"without_rehearsal"},
     ]

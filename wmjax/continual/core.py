@@ -355,13 +355,10 @@ def run_variants(config: ExperimentConfig) -> list[Variant]:
 
 
 def variant_name(variant: Variant) -> str:
-    """The trace-count name of a variant's program (the paper's keep their names)."""
-    if variant == Variant("pool"):
-        return "train_and_score[with_sim=True]"
-    if variant == Variant():
-        return "train_and_score[with_sim=False]"
+    """The trace-count name of a variant's program: what it declares, field by field."""
     return (
-        f"train_and_score[rows={variant.rows},penalty={variant.penalty},records={variant.records}]"
+        f"train_and_score[rows={variant.rows},penalty={variant.penalty},"
+        f"fills_reservoir={variant.fills_reservoir}]"
     )
 
 

@@ -87,7 +87,7 @@ def make_member_epoch(
         keys = jax.random.split(key, real.actions.shape[0])
         (state, fisher), losses = jax.lax.scan(body, (state, memory.fisher), (real, keys))
         memory = memory._replace(fisher=fisher)
-        if variant.records:
+        if variant.fills_reservoir:
             flat = jax.tree.map(lambda x: x.reshape(-1, *x.shape[2:]), real)
             memory = memory._replace(reservoir=reservoir_add(memory.reservoir, flat, record_key))
         return state, memory, losses

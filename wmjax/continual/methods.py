@@ -58,11 +58,12 @@ assert tuple(SPECS) == METHODS, "every configurable method has a spec"
 
 class Variant(NamedTuple):
     """Which compiled epoch program a device runs: the extra rows it builds, the penalty it
-    adds, and whether it offers the epoch's real segments to a reservoir."""
+    adds, and whether it offers the epoch's real segments to a reservoir (`fills_reservoir`;
+    the log records are `wmjax.continual.records`'s)."""
 
     rows: str = "none"
     penalty: str = "none"
-    records: bool = False
+    fills_reservoir: bool = False
 
 
 def epoch_variant(specs: list[MethodSpec], remembers: np.ndarray) -> Variant:
@@ -75,7 +76,7 @@ def epoch_variant(specs: list[MethodSpec], remembers: np.ndarray) -> Variant:
     return Variant(
         rows=spec.rows if on else "none",
         penalty="ewc" if spec.penalty == "ewc" else (spec.penalty if on else "none"),
-        records=spec.rows == "replay",
+        fills_reservoir=spec.rows == "replay",
     )
 
 

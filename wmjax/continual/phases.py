@@ -125,7 +125,7 @@ def _controller_penalty(
     penalty = member.spec.penalty
     if penalty == "none" or (penalty == "l2" and not plan.remembers):
         return None
-    strength = method_strength(member.condition, programs.config.baselines)
+    strength = method_strength(member.method, programs.config.baselines)
     anchor = member_slice(state.controller_snapshot, index)
     return ControllerPenalty(anchor, jnp.asarray(strength, jnp.float32))
 
@@ -136,7 +136,7 @@ def reward_entry(programs: LoopPrograms, member: Member, plan: MemberPlan, episo
     windows = median_reward_windows(episodes, a2c.reward_window, a2c.frames_per_exposure)
     return {
         "replication": member.replication,
-        "condition": member.condition,
+        "condition": member.method,
         "exposure": plan.position.exposure,
         "task": plan.position.task,
         "end_frame": windows.end_frame.tolist(),
@@ -199,7 +199,7 @@ class RealData:
         config, pos = self.programs.config, plan.position
         if config.rehearsal.data_mode != "agent" or pos.exposure == 0:
             return self.train_latents[pos.task]
-        name = Member(member.replication, member.condition).name  # a padding copy shares it
+        name = Member(member.replication, member.method).name  # a padding copy shares it
         key = (name, pos.exposure)
         if key not in self._played:
             # one exposure's data per member at a time

@@ -47,7 +47,7 @@ def epoch_record(
         "members": [
             {
                 "replication": m.replication,
-                "condition": m.condition,
+                "condition": m.method,
                 "task": p.position.task,
                 "exposure": p.position.exposure,
                 "trained": bool(active[i]),

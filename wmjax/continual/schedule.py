@@ -187,18 +187,19 @@ def schedules_for(config: ExperimentConfig) -> list[list[Exposure]]:
 
 @dataclass(frozen=True)
 class Member:
-    """One (replication, condition) of the experiment; a `padding` member is a masked copy
-    that fills a group's last devices (`member_groups`): it computes but never trains, and
-    nothing of it is logged or saved."""
+    """One (replication, method) of the experiment (`method`: a name of
+    `wmjax.config.methods.METHODS`, the paper's two conditions among them); a `padding` member
+    is a masked copy that fills a group's last devices (`member_groups`): it computes but never
+    trains, and nothing of it is logged or saved."""
 
     replication: int
-    condition: str
+    method: str
     padding: bool = False
 
     @property
     def spec(self) -> MethodSpec:
         """How the member's method keeps earlier tasks (`wmjax.continual.methods`)."""
-        return SPECS[method_base(self.condition)]
+        return SPECS[method_base(self.method)]
 
     @property
     def rehearses(self) -> bool:
@@ -213,7 +214,7 @@ class Member:
 
     @property
     def name(self) -> str:
-        return f"rep{self.replication}.{self.condition}" + (".padding" if self.padding else "")
+        return f"rep{self.replication}.{self.method}" + (".padding" if self.padding else "")
 
     @classmethod
     def from_name(cls, name: str) -> Member:
@@ -264,7 +265,6 @@ def member_groups(
         ]
     return [
         chunk
-        + [Member(chunk[0].replication, chunk[0].condition, padding=True)]
-        * (group_size - len(chunk))
+        + [Member(chunk[0].replication, chunk[0].method, padding=True)] * (group_size - len(chunk))
         for chunk in chunks
     ]

@@ -152,7 +152,7 @@ def run_continual(
     for index, members in enumerate(groups):
         if processes.owns(index):
             times = run_group(loop, index, members, n_groups=len(groups))
-            seconds.setdefault(members[0].condition, []).extend(times)
+            seconds.setdefault(members[0].method, []).extend(times)
     _write_epoch_seconds(out, seconds, processes.index)
     distributed.barrier("continual-done")
     if not processes.is_main:
@@ -393,7 +393,7 @@ def _device_epoch(
             pools if variant.rows == "pool" else None,
             weights,
             keys,
-            record_keys if variant.records else None,
+            record_keys if variant.fills_reservoir else None,
             active_d,
             segments,
         )
@@ -426,7 +426,7 @@ def _real_batches(
     sources = loop.real_data.sources(members, plans, state)
     by_key: dict[Any, MDNBatch] = {}
     for member, plan, source in zip(members, plans, sources, strict=True):
-        key = (member.replication, member.condition if agent else None)
+        key = (member.replication, member.method if agent else None)
         if key not in by_key:
             by_key[key] = real_epoch_batches(
                 source,
@@ -437,7 +437,7 @@ def _real_batches(
                 batch_size=config.rehearsal.real_per_batch,
                 seq_len=config.mdn.seq_len,
             )
-    return stack_members([by_key[(m.replication, m.condition if agent else None)] for m in members])
+    return stack_members([by_key[(m.replication, m.method if agent else None)] for m in members])
 
 
 def _save_exposure_params(
@@ -460,7 +460,7 @@ def _save_exposure_params(
             continue
         try:
             save_checkpoint(
-                exposure_params_dir(loop.out, member.replication, member.condition, folder),
+                exposure_params_dir(loop.out, member.replication, member.method, folder),
                 exposure,
                 member_slice(tree, index),
                 {"exposure": exposure},

@@ -261,7 +261,7 @@ def memory_weights(
     is not in use (`plan.remembers`), else λ for a penalty method (`method_strength`) and 1 for
     the others (the mask of the extra rows)."""
     weights = [
-        (method_strength(m.condition, config.baselines) if m.spec.penalty != "none" else 1.0)
+        (method_strength(m.method, config.baselines) if m.spec.penalty != "none" else 1.0)
         * p.remembers
         for m, p in zip(members, plans, strict=True)
     ]
