@@ -19,6 +19,7 @@ import numpy as np
 
 from wmjax.analysis import plots
 from wmjax.analysis.report import Figures
+from wmjax.analysis.rollout_gifs import make_rollout_decoder, rollout_gif_name, write_rollout_gif
 from wmjax.config import ExperimentConfig
 from wmjax.continual import LoopPrograms, controller_template, param_template, pseudo_samples
 from wmjax.continual.schedule import CONDITIONS, schedules_for
@@ -27,7 +28,6 @@ from wmjax.data.latents import load_latents
 from wmjax.infra.checkpoint import restore_or_move_aside
 from wmjax.infra.progress import Log
 from wmjax.models.vae import VAE
-from wmjax.world_model.rehearsal import make_rollout_decoder, rollout_gif_name, write_rollout_gif
 
 
 def _mixture_mean(outputs) -> jax.Array:

@@ -37,15 +37,12 @@ Shape legend: N rollouts, T time, L latent (32), G mixtures (5), A actions (6), 
 from __future__ import annotations
 
 import functools
-import os
 from collections.abc import Callable
-from pathlib import Path
 from typing import Any, NamedTuple
 
 import flax.struct
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from wmjax.models.losses import clamp_log_sigma
 from wmjax.models.mdn_rnn import MDNRNN, MDNOutputs, zero_carry
@@ -250,77 +247,3 @@ def make_rehearsal_batch(
         mask=sim.mask[index],
     )
     return concat_rows(real_batch, simulated)
-
-
-# ---- decoding and GIFs -------------------------------------------------------------------------
-
-
-def make_rollout_decoder(
-    decode_fn: Callable[[Any, jax.Array], jax.Array], chunk_size: int = 256
-) -> Callable[[Any, jax.Array], jax.Array]:
-    """Jitted `decode(vae_params, z (N, T, L)) -> frames (N, T, 64, 64, 3) uint8`, where
-    `decode_fn(vae_params, z (n, L)) -> images (n, 64, 64, 3)` in [0, 1] (V's decoder), run in
-    chunks of at most `chunk_size` latents with `lax.map` so memory stays bounded (fewer
-    latents than that are one chunk of their own size: nothing decoded is padding)."""
-
-    def decode(vae_params: Any, z: jax.Array) -> jax.Array:
-        flat = z.reshape(-1, z.shape[-1])
-        n = flat.shape[0]
-        size = max(1, min(chunk_size, n))
-        n_chunks = -(-n // size)
-        flat = jnp.pad(flat, [(0, n_chunks * size - n), (0, 0)])
-        images = jax.lax.map(
-            lambda chunk: decode_fn(vae_params, chunk), flat.reshape(n_chunks, size, -1)
-        )
-        images = images.reshape(n_chunks * size, *images.shape[2:])[:n]
-        frames = jnp.round(jnp.clip(images, 0.0, 1.0) * 255.0).astype(jnp.uint8)
-        return frames.reshape(*z.shape[:-1], *frames.shape[1:])
-
-    return jax.jit(decode)
-
-
-def decode_rollouts(
-    decode_fn: Callable[[Any, jax.Array], jax.Array], vae_params: Any, z: jax.Array
-) -> np.ndarray:
-    """One-off decode of simulated latents z (N, T, L) to uint8 frames (N, T, 64, 64, 3); build
-    `make_rollout_decoder` once instead when decoding repeatedly."""
-    return np.asarray(make_rollout_decoder(decode_fn)(vae_params, z))
-
-
-def rollout_gif_name(iteration: int, task: str | int) -> str:
-    """design §7's name for the GIF of iteration X's simulated rollouts of task Y: `m.X.Y.gif`."""
-    return f"m.{iteration}.{task}.gif"
-
-
-def write_rollout_gif(
-    directory: str | os.PathLike,
-    iteration: int,
-    task: str | int,
-    frames: np.ndarray,
-    mask: np.ndarray | None = None,
-    *,
-    max_rollouts: int = 16,
-    fps: float = 15.0,
-) -> Path:
-    """Write frames (N, T, h, w, 3) uint8 of up to `max_rollouts` rollouts, tiled in a grid, as
-    `directory/m.X.Y.gif`; steps masked out (after a done) are shown black. Returns the path."""
-    import imageio.v3 as iio
-
-    frames = np.asarray(frames)[:max_rollouts]
-    if mask is not None:
-        frames = frames * np.asarray(mask)[: len(frames), :, None, None, None].astype(np.uint8)
-    n, steps, height, width, channels = frames.shape
-    columns = int(np.ceil(np.sqrt(n)))
-    rows = -(-n // columns)
-    grid = np.zeros((steps, rows * height, columns * width, channels), np.uint8)
-    for index in range(n):
-        row, column = divmod(index, columns)
-        grid[:, row * height : (row + 1) * height, column * width : (column + 1) * width] = frames[
-            index
-        ]
-    path = Path(directory) / rollout_gif_name(iteration, task)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")  # a kill never leaves a torn GIF under its name
-    iio.imwrite(tmp, grid, extension=".gif", duration=1000.0 / fps, loop=0)
-    os.replace(tmp, path)
-    return path
