@@ -63,7 +63,7 @@ def test_a_run_resolves_auto_once_and_resumes_with_it(tmp_path) -> None:
 
     from wmjax.config import PrecisionConfig
     from wmjax.config.presets import preset
-    from wmjax.pipeline.stages import resolve_precision
+    from wmjax.pipeline.machine import resolve_precision
 
     config = dataclasses.replace(
         preset("cpu"), out=str(tmp_path / "run"), precision=PrecisionConfig("auto")

@@ -8,7 +8,6 @@ command resumes a killed run. `run_experiment` runs them in order for an experim
 from __future__ import annotations
 
 import dataclasses
-import json
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -48,12 +47,12 @@ from wmjax.data.latents import (
 )
 from wmjax.infra import distributed
 from wmjax.infra.guards import check_stop, exclusive
-from wmjax.infra.hardware import cpu_info, resolve_compute_dtype
 from wmjax.infra.io import write_json_atomic, write_text_atomic
 from wmjax.infra.progress import Log, progress_iter
 from wmjax.infra.rng import Domain, VaeStream, named_rng
 from wmjax.infra.tracking import Tracker, open_tracker, summary_scalars
 from wmjax.pipeline import provenance
+from wmjax.pipeline.machine import machine_record, resolve_precision
 from wmjax.pipeline.rundir import (  # noqa: F401 (LOCATION_FIELDS, prepare_run_dir: re-exported)
     LOCATION_FIELDS,
     prepare_run_dir,
@@ -294,44 +293,6 @@ class FinishedRun:
         self.timings[name] = time.perf_counter() - start
         check_stop()
         return value
-
-
-def resolve_precision(config: ExperimentConfig, log: Log = print) -> ExperimentConfig:
-    """`config` with `precision.compute_dtype` concrete: "auto" becomes the dtype a run in
-    `config.run_dir` started with (its config.json), or else what this device computes
-    natively (`wmjax.infra.hardware`); one log line names the dtype, why, and the CPU."""
-    import jax
-
-    requested, cpu = config.precision.compute_dtype, cpu_info()
-    recorded = _recorded(config).get("precision", {}).get("compute_dtype")
-    if requested == "auto" and recorded in ("float32", "bfloat16"):
-        dtype, why = recorded, "auto: the dtype this run directory started with"
-    else:
-        dtype, why = resolve_compute_dtype(requested, jax.default_backend(), cpu)
-    log(f"[run] computing in {dtype} ({why}); CPU: {cpu.describe()}")
-    return dataclasses.replace(
-        config, precision=dataclasses.replace(config.precision, compute_dtype=dtype)
-    )
-
-
-def _recorded(config: ExperimentConfig) -> dict:
-    path = Path(config.run_dir).absolute() / "config.json"
-    try:
-        return json.loads(path.read_text())
-    except (OSError, ValueError):
-        return {}  # no run there yet (a damaged one is reported by prepare_run_dir)
-
-
-def machine_record(config: ExperimentConfig) -> dict:
-    """What the timings were measured on: the CPU, JAX's backend and devices, the dtype."""
-    import jax
-
-    return {
-        "cpu": cpu_info().to_dict(),
-        "backend": jax.default_backend(),
-        "devices": sorted({d.device_kind for d in jax.local_devices()}),
-        "compute_dtype": config.precision.compute_dtype,
-    }
 
 
 def run_experiment(
