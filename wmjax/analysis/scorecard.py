@@ -81,7 +81,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from wmjax.analysis.metrics import share_undefined_reason
+from wmjax.analysis.metrics import share_undefined_reason, t_975
 
 REPRODUCED = "reproduced"
 NOT_REPRODUCED = "not reproduced"
@@ -173,14 +173,12 @@ def replications_needed(mean: float, ci: Sequence[float | None], n: int | None) 
     """For a paired CI over `n` pairs that contains 0: {replications: n', text}, without
     `replications` where no n' up to `MAX_REPLICATIONS` does (the text says why); None where
     the CI excludes 0 or is undefined. See the module docstring for the formula."""
-    from scipy import stats
-
     if n is None or n < 2 or not ci_defined(ci) or not math.isfinite(mean):
         return None
     lo, hi = ci_bounds(ci)
     if lo > 0 or hi < 0:
         return None
-    sd = (hi - lo) * math.sqrt(n) / (2 * float(stats.t.ppf(0.975, n - 1)))
+    sd = (hi - lo) * math.sqrt(n) / (2 * t_975(n - 1))
     if sd <= 0:
         return {"text": "no spread: the replications needed are undefined"}
     effect = abs(mean) / sd
