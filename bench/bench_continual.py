@@ -22,18 +22,17 @@ import jax.numpy as jnp
 import numpy as np
 
 from bench.common import time_call
-from wmjax.config import METHODS
 from wmjax.config.presets import preset
 from wmjax.continual import build_loop_programs, initial_state, pseudo_samples
 from wmjax.continual.core import member_slice, slim, stack_members
-from wmjax.continual.epoch import Memory
-from wmjax.continual.methods import epoch_variant
+from wmjax.continual.epoch import Memory, epoch_variant
 from wmjax.continual.placement import Placement
 from wmjax.continual.plan import plan_member
 from wmjax.continual.schedule import Exposure, Member, Position
 from wmjax.continual.segments import fixed_test_segments, real_epoch_batches
 from wmjax.continual.state import memory_weights
 from wmjax.data.latents import Latents
+from wmjax.methods import METHODS
 
 REPLICATIONS = 3
 
@@ -94,10 +93,12 @@ def _setup():
             for m in members
         ]
         start = initial_state(programs, members)
-        variant = epoch_variant([m.spec for m in members], np.ones(n_members, bool))
+        variant = epoch_variant(
+            [m.spec for m in members], np.ones(n_members, bool), programs.config.baselines
+        )
         args = (
             start.train,
-            Memory(start.snapshot, start.reservoir, start.fisher),
+            Memory(start.snapshot, start.reservoir, start.penalty_state),
             stack_members([real] * n_members),
             stack_members([pool] * n_members) if variant.rows == "pool" else None,
             memory_weights(config, members, plans),

@@ -2,10 +2,10 @@
 experiment's games (docs/methods.md).
 
 M learns riverraid, tutankham and crazy_climber in the main experiment's 9 shuffled exposures,
-once per method of `wmjax.config.methods.METHODS`: without rehearsal (fine-tuning), with the
+once per method of `wmjax.methods.METHODS`: without rehearsal (fine-tuning), with the
 paper's pseudo-rehearsal, with real replay from a memory-matched reservoir, with the noise
-control (pseudo-rollouts of the untrained M*), and with online EWC and the plain L2 penalty
-toward M*. Every method of a replication shares its schedule, real batches, initial parameters
+control (pseudo-rollouts of the untrained M*), and with the penalties toward M*: online EWC,
+plain L2, synaptic intelligence and memory-aware synapses. Every method of a replication shares its schedule, real batches, initial parameters
 and keys. C is off (`a2c.enabled`): the baselines are compared on M, the paper's significant
 result. Analysis: the field's metrics with paired CIs (`metrics["field_metrics"]`), a verdict
 per method against pseudo-rehearsal, the paired-difference figure and the loss curves per
@@ -18,8 +18,9 @@ import dataclasses
 
 from wmjax.analysis import claims
 from wmjax.analysis.plots_methods import plot_method_curves, plot_method_differences
-from wmjax.config import METHODS, ExperimentConfig
+from wmjax.config import ExperimentConfig
 from wmjax.config.presets import preset
+from wmjax.methods import METHODS
 from wmjax.pipeline.stages import Figures, FinishedRun, run_experiment
 
 REPLICATIONS = {"smoke": 2, "cpu": 6, "paper": 10}

@@ -1,5 +1,5 @@
-"""The λ sweep of the penalty baselines (docs/methods.md): online EWC and the L2 penalty toward
-M*, each at several strengths side by side in one run, on three games that are not the main
+"""The λ sweep of the penalty baselines (docs/methods.md): online EWC, the L2 penalty toward M*,
+synaptic intelligence and MAS, each at several strengths side by side in one run, on three games that are not the main
 experiment's, so the strengths the methods harness uses are not tuned on its own test data.
 
 M only, the main experiment's schedule at the preset's data size, 2 replications on the cpu
@@ -28,6 +28,9 @@ L2_LAMBDAS = (0.001, 0.01, 0.1, 1.0, 10.0)
 method's smallest or largest strength, so each grid goes two decades (EWC) or one (L2) past
 that edge; those edges were measured in a run of the sweep's methods at 1e5..1e8 and
 0.001, 0.01 (`--methods`)."""
+SI_LAMBDAS = (0.01, 0.1, 1.0, 10.0, 100.0)
+MAS_LAMBDAS = (0.01, 0.1, 1.0, 10.0, 100.0)
+"""Not run yet: four decades around their papers' λ = 1 (SI's c, MAS's λ)."""
 REPLICATIONS = {"smoke": 1, "cpu": 2, "paper": 5}
 
 
@@ -38,6 +41,8 @@ def sweep_methods() -> tuple[str, ...]:
         "without_rehearsal",
         *(f"ewc@{lam:g}" for lam in EWC_LAMBDAS),
         *(f"l2_snapshot@{lam:g}" for lam in L2_LAMBDAS),
+        *(f"si@{lam:g}" for lam in SI_LAMBDAS),
+        *(f"mas@{lam:g}" for lam in MAS_LAMBDAS),
     )
 
 

@@ -144,7 +144,8 @@ def test_methods_sweep_definition(name):
     """The λ sweep: valid at every preset, on games outside the main experiment's, M only,
     and each penalty method's default strength is one of its grid's."""
     from wmjax.config.checks import MAIN_GAMES
-    from wmjax.config.methods import BaselinesConfig, method_strength
+    from wmjax.config.methods import BaselinesConfig
+    from wmjax.methods import method_strength
 
     sweep = load_experiment("methods_sweep")
     config = sweep.config(name)
@@ -152,8 +153,14 @@ def test_methods_sweep_definition(name):
     assert not config.a2c.enabled and config.methods[:2] == ("with_rehearsal", "without_rehearsal")
     strengths = {
         base: {method_strength(m, config.baselines) for m in config.methods if m.startswith(base)}
-        for base in ("ewc@", "l2_snapshot@")
+        for base in ("ewc@", "l2_snapshot@", "si@", "mas@")
     }
-    assert strengths == {"ewc@": set(sweep.EWC_LAMBDAS), "l2_snapshot@": set(sweep.L2_LAMBDAS)}
+    assert strengths == {
+        "ewc@": set(sweep.EWC_LAMBDAS),
+        "l2_snapshot@": set(sweep.L2_LAMBDAS),
+        "si@": set(sweep.SI_LAMBDAS),
+        "mas@": set(sweep.MAS_LAMBDAS),
+    }
     defaults = BaselinesConfig()
     assert defaults.ewc_lambda in sweep.EWC_LAMBDAS and defaults.l2_lambda in sweep.L2_LAMBDAS
+    assert defaults.si_lambda in sweep.SI_LAMBDAS and defaults.mas_lambda in sweep.MAS_LAMBDAS

@@ -12,12 +12,13 @@ import numpy as np
 import pytest
 
 import wmjax.continual.shell as shell
-from wmjax.config import METHODS, PAPER_METHODS, ConfigError, ScheduleConfig
+from wmjax.config import PAPER_METHODS, ConfigError, ScheduleConfig
 from wmjax.config.presets import preset
 from wmjax.continual import build_loop_programs, run_continual
 from wmjax.continual.core import run_variants, variant_name
 from wmjax.continual.schedule import schedules_for
 from wmjax.infra import distributed
+from wmjax.methods import METHODS
 
 
 def total_epochs(config) -> int:
@@ -292,8 +293,9 @@ def test_entry_points_trace_once_across_exposures(setup, tmp_path, monkeypatch, 
     counts = dict(programs.trace_counts)
     once = ("make_pools", "train_and_score[rows=pool,penalty=none,fills_reservoir=False]")
     assert {name: counts.get(name) for name in once} == dict.fromkeys(once, 1)
-    # one freeze program per group state's structure: plain, with a reservoir, with a Fisher
-    assert counts["begin_epoch"] == (1 if methods == PAPER_METHODS else 3)
+    # one freeze program per state structure and penalty: plain, with a reservoir, and each
+    # of the four penalties (EWC, L2, SI, MAS)
+    assert counts["begin_epoch"] == (1 if methods == PAPER_METHODS else 6)
     # without rehearsal (and in the first exposure): one trace, whatever the group's pools
     assert counts["train_and_score[rows=none,penalty=none,fills_reservoir=False]"] == 1
     epochs = {name for name in counts if name.startswith("train_and_score")}

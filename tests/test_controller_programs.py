@@ -32,9 +32,11 @@ from wmjax.controller import (
     make_a2c_step,
     make_distill_step,
 )
+from wmjax.methods.base import empty_importance
+from wmjax.methods.ewc import OnlineEWC
+from wmjax.methods.si import SynapticIntelligence
 from wmjax.models.losses import a2c_loss, controller_distillation_loss, nstep_returns
 from wmjax.models.mdn_rnn import zero_carry
-from wmjax.models.penalty import empty_fisher
 from wmjax.models.vae import VAE
 
 # ---- distillation -------------------------------------------------------------------------------
@@ -101,20 +103,21 @@ def test_penalized_a2c_step_is_the_plain_step_at_zero_strength_pulls_toward_c_st
 
     assert distance(pulled.params) < 0.9 * distance(state.params) < distance(free.params)
 
-    fisher = empty_fisher(params)
+    fisher = empty_importance(params)
     fisher = fisher._replace(total=jax.tree.map(lambda x: jnp.full_like(x, 2.0), params))
-    ewc_state = state._replace(fisher=fisher)
-    after, _ = penalized(ewc_state, rollout, ControllerPenalty(anchor, jnp.float32(0.5)))
+    ewc_state = state._replace(penalty_state=fisher)
+    ewc = ControllerPenalty(anchor, jnp.float32(0.5), OnlineEWC())
+    after, _ = penalized(ewc_state, rollout, ewc)
     returns = nstep_returns(rollout.rewards, rollout.dones, rollout.bootstrap_value, 0.99)
     batch = A2CBatch(rollout.z, rollout.h, rollout.actions, returns, rollout.mask)
     loss_fn = functools.partial(a2c_loss, model=CONTROLLER, value_weight=0.5, entropy_weight=0.01)
     grads = jax.grad(lambda p: loss_fn(p, batch)[0])(params)
     for summed, g in zip(
-        jax.tree.leaves(after.fisher.exposure_sum), jax.tree.leaves(grads), strict=True
+        jax.tree.leaves(after.penalty_state.exposure_sum), jax.tree.leaves(grads), strict=True
     ):
         np.testing.assert_allclose(summed, np.square(np.asarray(g)), rtol=1e-4, atol=1e-9)
-    assert float(after.fisher.steps) == 1.0
-    chex.assert_trees_all_equal(after.fisher.total, fisher.total)  # consolidated at boundaries
+    assert float(after.penalty_state.steps) == 1.0
+    chex.assert_trees_all_equal(after.penalty_state.total, fisher.total)  # at the boundaries
     assert plain._cache_size() == 1
 
 
@@ -158,3 +161,31 @@ def test_act_shapes_and_carry_reset(world) -> None:
     again, _ = trainer.policy(state.params, outputs.z, outputs.h, carry)
     np.testing.assert_allclose(again.logits, outputs.logits, rtol=1e-6, atol=1e-6)
     np.testing.assert_array_equal(again.actions, outputs.actions)
+
+
+def _flat_tree(tree) -> np.ndarray:
+    return np.concatenate([np.ravel(np.asarray(x, np.float64)) for x in jax.tree.leaves(tree)])
+
+
+def test_penalized_a2c_step_with_si_accumulates_the_path_integral_of_c():
+    """C's side: one penalized A2C step with SI's rule adds −g · Δθ to C's ω, g the A2C loss's
+    own gradient (numpy), and leaves Ω for the boundary."""
+    optimizer = optax.chain(optax.clip_by_global_norm(5.0), optax.rmsprop(1e-3, 0.99, 1e-5))
+    kw = dict(gamma=0.99, value_weight=0.5, entropy_weight=0.01)
+    penalized = make_a2c_step(CONTROLLER, optimizer, **kw, penalized=True)
+    params, anchor = controller_params(0), controller_params(1)
+    si = SynapticIntelligence()
+    state = ControllerState(
+        params, optimizer.init(params), (), jnp.zeros((), jnp.int32), si.init(params)
+    )
+    rollout = _rollout(0)
+    after, _ = penalized(state, rollout, ControllerPenalty(anchor, jnp.float32(0.5), si))
+    returns = nstep_returns(rollout.rewards, rollout.dones, rollout.bootstrap_value, 0.99)
+    batch = A2CBatch(rollout.z, rollout.h, rollout.actions, returns, rollout.mask)
+    loss_fn = functools.partial(a2c_loss, model=CONTROLLER, value_weight=0.5, entropy_weight=0.01)
+    grads = jax.grad(lambda p: loss_fn(p, batch)[0])(params)
+    expected = -_flat_tree(grads) * (_flat_tree(after.params) - _flat_tree(params))
+    np.testing.assert_allclose(
+        _flat_tree(after.penalty_state.omega), expected, rtol=1e-4, atol=1e-10
+    )
+    np.testing.assert_array_equal(_flat_tree(after.penalty_state.big_omega), 0.0)

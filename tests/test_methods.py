@@ -1,4 +1,4 @@
-"""The baselines of the methods harness (`wmjax.continual.methods`, `wmjax.continual.epoch`):
+"""The baselines of the methods harness (`wmjax.methods`, `wmjax.continual.epoch`):
 reservoir sampling against algorithm R and its inclusion probability, the memory matching's
 arithmetic, the penalty and the online Fisher against numpy, the epoch variants, and the
 config's refusals."""
@@ -14,27 +14,19 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from wmjax.config import METHODS, ConfigError, ExperimentConfig
+from wmjax.config import BaselinesConfig, ConfigError, ExperimentConfig
 from wmjax.config.presets import preset
 from wmjax.continual.core import build_loop_programs
-from wmjax.continual.methods import (
-    SPECS,
-    Variant,
-    empty_reservoir,
-    epoch_variant,
-    replay_rows,
-    reservoir_add,
-)
+from wmjax.continual.epoch import Variant, epoch_variant
 from wmjax.continual.plan import plan_member
 from wmjax.continual.schedule import Exposure, Member
 from wmjax.continual.state import memory_sizes
-from wmjax.models.penalty import (
-    empty_fisher,
-    fisher_accumulate,
-    fisher_consolidate,
-    penalty_grad,
-    penalty_value,
-)
+from wmjax.methods import METHODS, REGISTRY, Penalty, Step
+from wmjax.methods.ewc import OnlineEWC
+from wmjax.methods.mas import MemoryAwareSynapses
+from wmjax.methods.replay import empty_reservoir, replay_rows, reservoir_add
+from wmjax.methods.si import SynapticIntelligence
+from wmjax.models.penalty import penalty_grad, penalty_value
 from wmjax.world_model.batches import MDNBatch
 from wmjax.world_model.train_mdn import init_mdn_state
 
@@ -163,6 +155,7 @@ def test_memory_matching_arithmetic():
         every = dataclasses.replace(config if c_on else m_only, methods=METHODS)
         stored = memory_sizes(build_loop_programs(every))["stored_bytes"]
         assert stored["ewc"] == 2 * snapshot and stored["l2_snapshot"] == snapshot
+        assert stored["si"] == stored["mas"] == 2 * snapshot  # θ* and Ω
         assert stored["noise_rehearsal"] == stored["with_rehearsal"] == snapshot
 
 
@@ -196,12 +189,17 @@ def test_online_fisher_against_numpy():
     consolidations; the exposure's sum restarts at each."""
     rng = np.random.default_rng(1)
     grads = [_tree(rng) for _ in range(3)]
-    gamma = 0.7
-    fisher = empty_fisher(grads[0])
-    fisher = fisher_accumulate(fisher_accumulate(fisher, grads[0]), grads[1])
-    fisher = jax.jit(fisher_consolidate, static_argnums=1)(fisher, gamma)
+    ewc = OnlineEWC(decay=0.7)
+    gamma = ewc.decay
+
+    def step(g):
+        return Step(g, None, None, None)
+
+    fisher = ewc.init(grads[0])
+    fisher = ewc.accumulate(ewc.accumulate(fisher, step(grads[0])), step(grads[1]))
+    fisher = jax.jit(ewc.consolidate)(fisher, grads[0], grads[0])
     assert float(fisher.steps) == 0.0
-    fisher = fisher_consolidate(fisher_accumulate(fisher, grads[2]), gamma)
+    fisher = ewc.consolidate(ewc.accumulate(fisher, step(grads[2])), None, None)
     for path in (("a",), ("b", "c")):
 
         def leaf(t, path=path):
@@ -218,21 +216,27 @@ def test_online_fisher_against_numpy():
 
 def test_variants_and_plans_of_each_method():
     off, on = np.array([False]), np.array([True])
+    baselines = BaselinesConfig(ewc_decay=0.8, si_damping=0.5, mas_decay=0.6)
+    ewc, si = OnlineEWC(decay=0.8), SynapticIntelligence(damping=0.5)
+    mas = MemoryAwareSynapses(decay=0.6)
     expected = {
         "with_rehearsal": (Variant(), Variant("pool")),
         "without_rehearsal": (Variant(), Variant()),
         "real_replay": (Variant(fills_reservoir=True), Variant("replay", fills_reservoir=True)),
         "noise_rehearsal": (Variant(), Variant("pool")),
-        "ewc": (Variant(penalty="ewc"), Variant(penalty="ewc")),
-        "l2_snapshot": (Variant(), Variant(penalty="l2")),
+        "ewc": (Variant(penalty=ewc), Variant(penalty=ewc)),
+        "l2_snapshot": (Variant(), Variant(penalty=Penalty())),
+        "si": (Variant(penalty=si), Variant(penalty=si)),
+        "mas": (Variant(penalty=mas), Variant(penalty=mas)),
     }
-    assert set(expected) == set(METHODS) == set(SPECS)
+    assert set(expected) == set(METHODS) <= set(REGISTRY)  # (a test may register its own)
     for method, (before, after) in expected.items():
-        spec = SPECS[method]
-        assert epoch_variant([spec], off) == before, method
-        assert epoch_variant([spec, spec], np.array([False, True])) == after, method
+        spec = REGISTRY[method]
+        assert epoch_variant([spec], off, baselines) == before, method
+        assert epoch_variant([spec, spec], np.array([False, True]), baselines) == after, method
+    assert Variant(penalty=ewc) != Variant(penalty=mas)  # one program each
     with pytest.raises(ValueError, match="one method"):
-        epoch_variant([SPECS["ewc"], SPECS["real_replay"]], on)
+        epoch_variant([REGISTRY["ewc"], REGISTRY["real_replay"]], on, baselines)
     schedule = [Exposure("a", 2), Exposure("b", 2)]
     kw = dict(first_epoch=0, on_demand=False)
     noise = plan_member(schedule, Member(0, "noise_rehearsal"), 2, **kw)
@@ -284,7 +288,8 @@ def test_penalized_step_at_zero_strength_is_the_plain_step_and_pulls_toward_the_
         np.ones((4, 8), np.float32),
     )
     plain, _ = make_mdn_train_step(model, optimizer)(state, batch, jax.random.key(1))
-    step = jax.jit(make_penalized_train_step(model, optimizer, penalty_grad))
+    penalized = make_penalized_train_step(model, optimizer, penalty_grad)
+    step = jax.jit(lambda *args: penalized(*args)[:3])
     anchor = jax.tree.map(lambda x: x + 1.0, state.params)
     zero, _, grads = step(state, batch, jax.random.key(1), anchor, None, 0.0)
     for x, y in zip(jax.tree.leaves(plain.params), jax.tree.leaves(zero.params), strict=True):
@@ -301,8 +306,8 @@ def test_penalized_step_at_zero_strength_is_the_plain_step_and_pulls_toward_the_
 
 
 def test_a_penalty_method_may_name_its_strength():
-    from wmjax.config.methods import method_base, method_strength
     from wmjax.continual.state import memory_weights
+    from wmjax.methods import method_base, method_strength
 
     base = preset("smoke")
     m_only = dataclasses.replace(base.a2c, enabled=False)
@@ -342,50 +347,25 @@ def test_ewc_epoch_accumulates_the_squared_gradients_of_its_own_steps():
     step with the plain train step and jax.grad, summed in numpy."""
     import functools
 
-    from wmjax.continual.epoch import Memory, make_member_epoch
+    from epoch_helpers import smoke_epoch
+
     from wmjax.models.losses import mdn_loss
-    from wmjax.world_model.train_mdn import init_mdn_state, make_mdn_train_step, sample_z
 
-    config = preset("smoke")
-    programs = build_loop_programs(config)
-    model, optimizer = programs.model, programs.optimizer
-    state = init_mdn_state(model, optimizer, jax.random.key(0), config.mdn.seq_len)
-    rng = np.random.default_rng(0)
-    steps, batch, t, latent = 3, 4, config.mdn.seq_len, config.vae.latent_dim
-    real = MDNBatch(
-        mu=rng.standard_normal((steps, batch, t, latent)).astype(np.float16),
-        logvar=np.full((steps, batch, t, latent), -2.0, np.float16),
-        actions=rng.integers(0, 6, (steps, batch, t)).astype(np.int32),
-        rewards=rng.choice([0.0, 1.0], (steps, batch, t)).astype(np.float32),
-        dones=np.zeros((steps, batch, t), np.float32),
-        mask=np.ones((steps, batch, t), np.float32),
-    )
-    epoch = make_member_epoch(model, optimizer, Variant(penalty="ewc"), n_real=4, n_extra=4)
-    memory = Memory(snapshot=state.params, fisher=empty_fisher(state.params))
-    key = jax.random.key(5)
-    _, memory, _ = jax.jit(epoch)(state, memory, real, None, 0.0, key, None)
-
-    plain = make_mdn_train_step(model, optimizer)
+    model, _, _, memory, trajectory = smoke_epoch(OnlineEWC())
     loss = functools.partial(mdn_loss, model=model)
-    expected, current = None, state
-    for s, step_key in enumerate(jax.random.split(key, steps)):
-        _, z_key = jax.random.split(step_key)
-        step = jax.tree.map(lambda x, s=s: x[s], real)
-        z = sample_z(step.mu, step.logvar, z_key)
+    expected = None
+    for old, _, step, z in trajectory:
         grads = jax.grad(
-            lambda p, step=step, z=z: loss(p, z, step.actions, step.rewards, step.dones, step.mask)[
-                0
-            ]
-        )(current.params)
+            lambda p, st=step, z=z: loss(p, z, st.actions, st.rewards, st.dones, st.mask)[0]
+        )(old)
         squares = [np.square(np.asarray(g, np.float64)) for g in jax.tree.leaves(grads)]
         expected = (
             squares if expected is None else [a + b for a, b in zip(expected, squares, strict=True)]
         )
-        current, _ = plain(current, step, z_key)
-    got = jax.tree.leaves(memory.fisher.exposure_sum)
+    got = jax.tree.leaves(memory.penalty_state.exposure_sum)
     for g, e in zip(got, expected, strict=True):
         np.testing.assert_allclose(np.asarray(g), e, rtol=2e-4, atol=1e-12)
-    assert float(memory.fisher.steps) == steps
+    assert float(memory.penalty_state.steps) == len(trajectory)
 
 
 def test_replay_teachers_targets_are_m_star_h_and_c_star_logits_on_stored_segments():

@@ -14,7 +14,7 @@ from cli_helpers import before_the_loop, run_cli
 from scipy import stats
 
 from wmjax.analysis import field_metrics
-from wmjax.config import METHODS
+from wmjax.methods import METHODS
 
 TASK_METRICS = (*field_metrics.TASK_METRICS, "gap_closed")
 
@@ -189,7 +189,9 @@ def test_methods_share_data_and_start_but_differ_after_the_first_exposure(method
                 rtol=1e-6,
                 err_msg=method,
             )
-        for method in ("with_rehearsal", "real_replay", "noise_rehearsal", "ewc", "l2_snapshot"):
+        for method in METHODS:
+            if method == "without_rehearsal":
+                continue
             assert not np.allclose(curves[(r, method)], reference, rtol=0, atol=0), method
 
 
@@ -251,9 +253,14 @@ def test_each_group_kept_what_its_method_says(methods_run):
     start, noise = final["noise_rehearsal"]
     for a, b in zip(jax.tree.leaves(start.snapshot), jax.tree.leaves(noise.snapshot), strict=True):
         np.testing.assert_array_equal(a, b)  # M* never left the untrained initial M
-    fisher = final["ewc"][1].fisher.total
-    total = np.concatenate([np.ravel(x) for x in jax.tree.leaves(fisher)])
-    assert np.all(np.isfinite(total)) and np.all(total >= 0) and total.max() > 0
+    for method, importances in [
+        ("ewc", final["ewc"][1].penalty_state.total),  # the Fisher
+        ("mas", final["mas"][1].penalty_state.total),  # the output sensitivities
+        ("si", final["si"][1].penalty_state.big_omega),  # Ω (>= 0 only where the loss fell)
+    ]:
+        total = np.concatenate([np.ravel(x) for x in jax.tree.leaves(importances)])
+        assert np.all(np.isfinite(total)) and total.max() > 0, method
+        assert method == "si" or np.all(total >= 0), method
     start, paper = final["with_rehearsal"]
     pairs = zip(jax.tree.leaves(start.snapshot), jax.tree.leaves(paper.snapshot), strict=True)
     assert any(np.any(np.asarray(a) != np.asarray(b)) for a, b in pairs)
@@ -284,6 +291,8 @@ def test_every_method_with_c_keeps_c_star_its_own_way(methods_run):
         ("real_replay", "(distilled from C*)"),
         ("ewc", "(penalty toward C*)"),
         ("l2_snapshot", "(penalty toward C*)"),
+        ("si", "(penalty toward C*)"),
+        ("mas", "(penalty toward C*)"),
         ("without_rehearsal", None),
     ]:
         lines = [line for line in c_lines if f".{method} exposure" in line]
@@ -323,10 +332,12 @@ def test_every_method_with_c_keeps_c_star_its_own_way(methods_run):
             strict=True,
         )
         assert any(np.any(np.asarray(a) != np.asarray(b)) for a, b in moved)  # C trained
-        if members[0].method == "ewc":  # the Fisher of C's loss, consolidated and >= 0
-            total = np.concatenate(
-                [np.ravel(x) for x in jax.tree.leaves(final.controller.fisher.total)]
-            )
+        kept = final.controller.penalty_state
+        if members[0].method in ("ewc", "mas"):  # C's own importances, consolidated, >= 0
+            total = np.concatenate([np.ravel(x) for x in jax.tree.leaves(kept.total)])
             assert np.all(np.isfinite(total)) and np.all(total >= 0) and total.max() > 0
+        elif members[0].method == "si":
+            total = np.concatenate([np.ravel(x) for x in jax.tree.leaves(kept.big_omega)])
+            assert np.all(np.isfinite(total)) and np.any(total != 0)
         else:
-            assert final.controller.fisher is None
+            assert kept is None

@@ -19,7 +19,7 @@ from wmjax.config.checks import (
     check_games,
 )
 from wmjax.config.experiment import ExperimentConfig, upgrade_recorded
-from wmjax.config.methods import METHODS, PAPER_METHODS, BaselinesConfig
+from wmjax.config.methods import PAPER_METHODS, BaselinesConfig
 from wmjax.config.sections import (
     ACTING,
     A2CConfig,
@@ -39,7 +39,6 @@ __all__ = [
     "ACTING",
     "ALL_GAMES",
     "MAIN_GAMES",
-    "METHODS",
     "PAPER_METHODS",
     "PRESETS",
     "SUPP1_GAMES",

@@ -1,17 +1,5 @@
-"""The continual-learning methods a run compares (design §5 and the methods harness), and the
-settings of the baselines among them.
-
-A *method* is a way to keep earlier tasks while M learns the current one. Every method of a
-replication shares its schedule, real batches, initial parameters and keys, so any two are
-paired. The paper's two conditions are the first two; the others are the field's baselines:
-
-- `with_rehearsal`: the paper's pseudo-rehearsal, simulated rollouts of the frozen M*/C*;
-- `without_rehearsal`: plain fine-tuning, the lower bound;
-- `real_replay`: a task-agnostic reservoir of real training segments (memory-matched);
-- `noise_rehearsal`: the same generator run from the untrained initial M*/C* (the control:
-  does the effect need a learned world model, or any extra sequences?);
-- `ewc`: online EWC toward M* (diagonal Fisher accumulated with a decay);
-- `l2_snapshot`: the same penalty with F = 1.
+"""The methods a run compares (`methods`: names of `wmjax.methods`, one module per method) and
+the settings of the baselines among them (`BaselinesConfig`).
 
 A penalty method may name its own λ, `ewc@1000` or `l2_snapshot@0.1` (else `baselines` gives
 it), so one run can hold several strengths side by side (the λ sweep, docs/methods.md).
@@ -26,46 +14,22 @@ from wmjax.config.checks import _check
 PAPER_METHODS = ("with_rehearsal", "without_rehearsal")
 """The paper's paired conditions: every run has both (every metric pairs against them)."""
 
-METHODS = PAPER_METHODS + ("real_replay", "noise_rehearsal", "ewc", "l2_snapshot")
-"""Every method wmjax knows, in the order reports list them."""
-
-
-PENALTY_METHODS = ("ewc", "l2_snapshot")
-"""The methods whose strength λ a name may set (`ewc@λ`)."""
-
-
-def method_base(name: str) -> str:
-    """The method a name stands for: `ewc@1000` is `ewc`."""
-    return name.split("@", 1)[0]
-
-
-def method_strength(name: str, baselines: BaselinesConfig) -> float:
-    """λ of a penalty method's name (its `@λ`, else the `baselines` default); 0 for others."""
-    base, _, value = name.partition("@")
-    if value:
-        return float(value)
-    return {"ewc": baselines.ewc_lambda, "l2_snapshot": baselines.l2_lambda}.get(base, 0.0)
-
-
-def _known(name: str) -> bool:
-    base, at, value = name.partition("@")
-    if not at:
-        return base in METHODS
-    try:
-        return base in PENALTY_METHODS and float(value) >= 0
-    except ValueError:
-        return False
-
 
 def check_methods(methods: tuple[str, ...]) -> None:
-    """`methods` must name known methods, each once, both of the paper's among them."""
-    unknown = [m for m in methods if not _known(m)]
-    _check(
-        not unknown,
-        "methods",
-        f"names among {' | '.join(METHODS)} (a penalty method also as ewc@λ, l2_snapshot@λ)",
-        methods,
-    )
+    """`methods` must name known methods (`wmjax.methods`), each once, both of the paper's
+    among them."""
+    others = [m for m in methods if m not in PAPER_METHODS]
+    if others:  # the registry imports JAX: a config of the paper's two alone loads without it
+        from wmjax.methods import REGISTRY, is_known  # (and the methods import config)
+
+        penalties = [name for name, method in REGISTRY.items() if method.penalty is not None]
+        _check(
+            all(is_known(m) for m in others),
+            "methods",
+            f"names among {' | '.join(REGISTRY)} (a penalty method also as "
+            f"{', '.join(f'{m}@λ' for m in penalties)})",
+            methods,
+        )
     _check(len(set(methods)) == len(methods), "methods", "each method at most once", methods)
     missing = [m for m in PAPER_METHODS if m not in methods]
     _check(
@@ -95,17 +59,24 @@ class BaselinesConfig:
     l2_lambda: float = 0.01
     """λ of l2_snapshot's penalty λ/2 · Σ (θ − θ*)²: the best of the same sweep's first run
     (its second could not tell 0.001 from it)."""
+    si_lambda: float = 1.0
+    """λ of synaptic intelligence's penalty λ/2 · Σ Ω (θ − θ*)² (not yet swept: the paper's
+    c = 1 order; docs/methods.md)."""
+    si_damping: float = 1e-3
+    """ξ of SI's Ω ← Ω + ω / ((Δθ)² + ξ) (Zenke et al.'s 1e-3)."""
+    mas_lambda: float = 1.0
+    """λ of MAS's penalty λ/2 · Σ Ω (θ − θ*)² (not yet swept: Aljundi et al.'s λ = 1)."""
+    mas_decay: float = 0.9
+    """γ of MAS's online importances: Ω ← γ Ω + Ω_exposure (as EWC's)."""
 
     def __post_init__(self) -> None:
         for name in ("replay_segments", "replay_bytes"):
             value = getattr(self, name)
             _check(value >= 0, f"baselines.{name}", "an integer >= 0 (0: memory-matched)", value)
-        for name in ("ewc_lambda", "l2_lambda"):
+        for name in ("ewc_lambda", "l2_lambda", "si_lambda", "mas_lambda"):
             value = getattr(self, name)
             _check(value >= 0, f"baselines.{name}", "a number >= 0", value)
-        _check(
-            0.0 <= self.ewc_decay <= 1.0,
-            "baselines.ewc_decay",
-            "a number in [0, 1]",
-            self.ewc_decay,
-        )
+        for name in ("ewc_decay", "mas_decay"):
+            value = getattr(self, name)
+            _check(0.0 <= value <= 1.0, f"baselines.{name}", "a number in [0, 1]", value)
+        _check(self.si_damping > 0, "baselines.si_damping", "a number > 0", self.si_damping)

@@ -6,8 +6,10 @@ M* (the snapshot frozen at the last exposure boundary), C's state and C* when th
 enabled, and early stopping. Per epoch the shell (`wmjax.continual.shell`) calls, with the
 member-axis masks of the epoch's plan (`wmjax.continual.plan`):
 
-1. `begin_epoch(state, freezes, new_exposure)`: M*, C* := M, C for the members that start an
-   exposure after the first; early stopping restarts for those that start any exposure;
+1. `begin_epoch(state, freezes, new_exposure, penalty)`: the group's penalty consolidates its
+   state (`wmjax.methods.base.Penalty.consolidate`, M's and C's), then M*, C* := M, C for the
+   members that start an exposure after the first; early stopping restarts for those that
+   start any exposure;
 2. `make_pools(M*, C*, keys, regenerates, pools)`: the members' pools of simulated rollouts,
    regenerated from M*/C* where the plan says so (`jax.vmap` over members of the generator,
    itself a `vmap` over rollouts of a `lax.scan` over time);
@@ -17,7 +19,7 @@ member-axis masks of the epoch's plan (`wmjax.continual.plan`):
    simulated rollouts or replayed segments, masked out where the memory weight is 0; a penalty
    method adds its penalty toward M*, λ times the weight), then every member's test loss on every task; or
    `score(params, test_segments)` when no member trains. `variant` is the group's method at
-   this epoch (`wmjax.continual.methods.Variant`); the paper's conditions are
+   this epoch (`wmjax.continual.epoch.Variant`); the paper's conditions are
    `Variant("pool")` and `Variant()`.
 
 Every selection between members is a `jnp.where` over the member axis, so each program
@@ -37,20 +39,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from wmjax.config import ExperimentConfig, MDNConfig, RehearsalConfig
-from wmjax.config.methods import method_base
-from wmjax.continual.epoch import make_member_epoch
-from wmjax.continual.methods import (
-    SPECS,
-    Reservoir,
-    Variant,
-    epoch_variant,
-    replay_rows,
-    replay_teacher,
-)
+from wmjax.continual.epoch import Variant, epoch_variant, make_member_epoch
 from wmjax.controller import ControllerTrainer, make_controller_trainer
 from wmjax.infra.guards import finite_per_member
+from wmjax.methods import Penalty, method_of
+from wmjax.methods.replay import Reservoir, replay_rows, replay_teacher
 from wmjax.models.mdn_rnn import MDNRNN
-from wmjax.models.penalty import fisher_consolidate
 from wmjax.world_model.batches import MDNBatch
 from wmjax.world_model.rehearsal import Rollouts, Snapshot, make_generate_fn, make_generator
 from wmjax.world_model.train_mdn import (
@@ -100,8 +94,8 @@ class GroupState(NamedTuple):
     controller: Any = None  # C's ControllerState (None without the controller)
     controller_snapshot: Any = None  # C* parameters, frozen with M*
     stopping: Any = None  # EarlyStopping of every member
-    reservoir: Any = None  # real_replay's Reservoir (`wmjax.continual.methods`), else None
-    fisher: Any = None  # ewc's Fisher, else None
+    reservoir: Any = None  # a replay method's Reservoir (`wmjax.methods.replay`), else None
+    penalty_state: Any = None  # a penalty method's state of M (`Penalty.init`), else None
 
 
 # ---- member-axis helpers -------------------------------------------------------------------
@@ -188,7 +182,7 @@ class LoopPrograms:
     vae_encoder: Callable | None  # V's jitted encoder, for data_mode 'agent'
     vae_model: Any
     generate: Callable[..., Rollouts]  # one snapshot's pool (figures, analysis, C's phase)
-    begin_epoch: Callable[[GroupState, jax.Array, jax.Array], GroupState]
+    begin_epoch: Callable[..., GroupState]  # (state, freezes, new_exposure, penalty=None)
     make_pools: Callable[..., Rollouts]
     train_and_score: dict[Variant, Callable]  # the epoch program of each variant the run uses
     score: Callable[[Any, MDNBatch], dict]
@@ -219,7 +213,7 @@ def build_loop_programs(
         vae_encoder=vae.encoder if config.rehearsal.data_mode == "agent" else None,
         vae_model=vae.model,
         generate=make_generator(model, controller_model),
-        begin_epoch=make_begin_epoch(trace_counts, config.baselines.ewc_decay),
+        begin_epoch=make_begin_epoch(trace_counts),
         make_pools=make_pools_program(model, controller_model, config.rehearsal, trace_counts),
         train_and_score={
             variant: make_train_and_score(model, optimizer, config, score_fn, trace_counts, variant)
@@ -259,7 +253,7 @@ def _make_controller(
     )
 
 
-def _traced(trace_counts: Counter, name: str, fn: Callable) -> Callable:
+def _traced(trace_counts: Counter, name: str, fn: Callable, static_argnums=()) -> Callable:
     """`fn`, jitted, counting in `trace_counts[name]` each time JAX traces it."""
 
     @functools.wraps(fn)
@@ -267,15 +261,18 @@ def _traced(trace_counts: Counter, name: str, fn: Callable) -> Callable:
         trace_counts[name] += 1
         return fn(*args)
 
-    return jax.jit(counted)
+    return jax.jit(counted, static_argnums=static_argnums)
 
 
-def make_begin_epoch(
-    trace_counts: Counter, ewc_decay: float = 1.0
-) -> Callable[[GroupState, jax.Array, jax.Array], GroupState]:
-    """Jitted `begin_epoch(state, freezes, new_exposure)` with EWC's decay `ewc_decay` (traces
-    counted as "begin_epoch")."""
-    return _traced(trace_counts, "begin_epoch", functools.partial(begin_epoch, ewc_decay=ewc_decay))
+def make_begin_epoch(trace_counts: Counter) -> Callable[..., GroupState]:
+    """Jitted `begin_epoch(state, freezes, new_exposure, penalty=None)`, the penalty static (one
+    trace per penalty and state structure, counted as "begin_epoch")."""
+    jitted = _traced(trace_counts, "begin_epoch", begin_epoch, static_argnums=(3,))
+
+    def call(state: GroupState, freezes, new_exposure, penalty: Penalty | None = None):
+        return jitted(state, freezes, new_exposure, penalty)
+
+    return call
 
 
 def make_replay_teacher(
@@ -285,7 +282,7 @@ def make_replay_teacher(
     real replay's C distils on at the end of an exposure, one member's `rehearsal.n_rollouts`
     segments (at most the reservoir's capacity) drawn without replacement from its reservoir
     (`replay_rows`: unfilled slots masked out), with M*'s h and C*'s logits (`replay_teacher` of
-    `wmjax.continual.methods`; traces counted as "replay_teacher")."""
+    `wmjax.methods.replay`; traces counted as "replay_teacher")."""
 
     def teacher(
         mdn_params: Any, controller_params: Any, reservoir: Reservoir, key: jax.Array
@@ -343,12 +340,12 @@ def make_score(score_fn: Callable, trace_counts: Counter) -> Callable[[Any, MDNB
 
 
 def run_variants(config: ExperimentConfig) -> list[Variant]:
-    """Every epoch variant the methods of `config` use (`wmjax.continual.methods.epoch_variant`
+    """Every epoch variant the methods of `config` use (`wmjax.continual.epoch.epoch_variant`
     before and after the first exposure)."""
     variants = []
     for method in config.methods:
         for on in (False, True):
-            variant = epoch_variant([SPECS[method_base(method)]], np.array([on]))
+            variant = epoch_variant([method_of(method)], np.array([on]), config.baselines)
             if variant not in variants:
                 variants.append(variant)
     return variants
@@ -356,8 +353,9 @@ def run_variants(config: ExperimentConfig) -> list[Variant]:
 
 def variant_name(variant: Variant) -> str:
     """The trace-count name of a variant's program: what it declares, field by field."""
+    penalty = "none" if variant.penalty is None else variant.penalty.name
     return (
-        f"train_and_score[rows={variant.rows},penalty={variant.penalty},"
+        f"train_and_score[rows={variant.rows},penalty={penalty},"
         f"fills_reservoir={variant.fills_reservoir}]"
     )
 
@@ -403,34 +401,43 @@ def make_finite_per_member(trace_counts: Counter) -> Callable[[Any], jax.Array]:
 
 
 def begin_epoch(
-    state: GroupState, freezes: jax.Array, new_exposure: jax.Array, ewc_decay: float = 1.0
+    state: GroupState,
+    freezes: jax.Array,
+    new_exposure: jax.Array,
+    penalty: Penalty | None = None,
 ) -> GroupState:
-    """Freeze M*, C* := M, C where `freezes` (and consolidate EWC's Fishers, M's and C's, with
-    `ewc_decay`); restart early stopping where `new_exposure`."""
-    snapshot = select_members(freezes, state.train.params, state.snapshot)
+    """Where `freezes`: `penalty` consolidates its states of M and C over the exposure just
+    ended (`Penalty.consolidate`, θ against the M*/C* frozen at its start), then M*, C* := M, C;
+    restart early stopping where `new_exposure`."""
+    penalty_state = _consolidated(
+        penalty, state.penalty_state, state.train.params, state.snapshot, freezes
+    )
+    controller = state.controller
     c_snapshot = state.controller_snapshot
-    if state.controller is not None:
+    if controller is not None:
+        controller = controller._replace(
+            penalty_state=_consolidated(
+                penalty, controller.penalty_state, controller.params, c_snapshot, freezes
+            )
+        )
         c_snapshot = select_members(freezes, state.controller.params, c_snapshot)
+    snapshot = select_members(freezes, state.train.params, state.snapshot)
     n = freezes.shape[0]
     stopping = select_members(new_exposure, EarlyStopping.fresh(n), state.stopping)
-    fisher = _consolidated(state.fisher, freezes, ewc_decay)
-    controller = state.controller
-    if controller is not None and controller.fisher is not None:  # EWC's C
-        controller = controller._replace(
-            fisher=_consolidated(controller.fisher, freezes, ewc_decay)
-        )
     return state._replace(
         snapshot=snapshot,
         controller=controller,
         controller_snapshot=c_snapshot,
         stopping=stopping,
-        fisher=fisher,
+        penalty_state=penalty_state,
     )
 
 
-def _consolidated(fisher: Any, freezes: jax.Array, ewc_decay: float) -> Any:
-    """Each member's Fisher consolidated (`fisher_consolidate`) where `freezes`; None stays."""
-    if fisher is None:
-        return None
-    consolidated = jax.vmap(lambda f: fisher_consolidate(f, ewc_decay))(fisher)
-    return select_members(freezes, consolidated, fisher)
+def _consolidated(
+    penalty: Penalty | None, penalty_state: Any, params: Any, anchor: Any, freezes: jax.Array
+) -> Any:
+    """Each member's penalty state consolidated where `freezes`; None stays None."""
+    if penalty is None or penalty_state is None:
+        return penalty_state
+    consolidated = jax.vmap(penalty.consolidate)(penalty_state, params, anchor)
+    return select_members(freezes, consolidated, penalty_state)

@@ -1,24 +1,27 @@
-"""One member's epoch of M for every method (`wmjax.continual.methods.Variant`): a `lax.scan`
-over its training steps, each batch the real segments followed by the method's extra rows
-(simulated rollouts of its pool, or segments of its reservoir; masked out where its memory is
-not in use), each step with the method's penalty toward M* when it has one (its λ an input, so
-one program serves every strength); afterwards the
-epoch's real segments are offered to the reservoir of a replay method.
+"""One member's epoch of M for every method (`Variant`, derived from the method's declarations,
+`wmjax.methods`): a `lax.scan` over its training steps, each batch the real segments followed by
+the method's extra rows (simulated rollouts of its pool, or segments of its reservoir; masked out
+where its memory is not in use), each step with the method's penalty toward M* when it has one
+(its λ an input, so one program serves every strength) and the penalty state's update;
+afterwards the epoch's real segments are offered to the reservoir of a replay method.
 
 `Memory` is what a method keeps besides M's train state, per member: M* (the penalty's anchor),
-the reservoir and EWC's Fisher; a field is None where the group's method has none.
+the reservoir and the penalty's state (EWC's Fisher, SI's path integrals, MAS's importances); a
+field is None where the group's method has none.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any, NamedTuple
 
 import jax
+import numpy as np
 
-from wmjax.continual.methods import Reservoir, Variant, replay_rows, reservoir_add
+from wmjax.methods import Method, Penalty, Step
+from wmjax.methods.replay import Reservoir, replay_rows, reservoir_add
 from wmjax.models.mdn_rnn import MDNRNN
-from wmjax.models.penalty import Fisher, fisher_accumulate, penalty_grad
+from wmjax.models.penalty import penalty_grad
 from wmjax.world_model.batches import MDNBatch, concat_rows
 from wmjax.world_model.rehearsal import Rollouts, make_rehearsal_batch
 from wmjax.world_model.train_mdn import (
@@ -33,7 +36,37 @@ class Memory(NamedTuple):
 
     snapshot: Any = None  # M*'s parameters: the anchor of a penalty
     reservoir: Reservoir | None = None
-    fisher: Fisher | None = None
+    penalty_state: Any = None  # the penalty's state (`Penalty.init`)
+
+
+class Variant(NamedTuple):
+    """Which compiled epoch program a device runs: the extra rows it builds (`Method.rows`),
+    the penalty it adds (None: none), and whether it offers the epoch's real segments to a
+    reservoir (`fills_reservoir`; the log records are `wmjax.continual.records`'s)."""
+
+    rows: str = "none"
+    penalty: Penalty | None = None
+    fills_reservoir: bool = False
+
+
+def epoch_variant(methods: Sequence[Method], remembers: np.ndarray, baselines: Any) -> Variant:
+    """The variant for members of `methods` (one method; padding copies share it) whose memory
+    is in use where `remembers`: rows only once memory is in use; a penalty then too, or from
+    the first exposure where it `accumulates_from_start` (EWC's Fisher, SI's path integral); a
+    reservoir always records."""
+    if len({m.name for m in methods}) != 1:
+        raise ValueError(
+            f"members of one device follow one method, got {sorted({m.name for m in methods})}"
+        )
+    method, on = methods[0], bool(np.any(remembers))
+    penalty = None if method.penalty is None else method.penalty(baselines)
+    if penalty is not None and not (on or penalty.accumulates_from_start):
+        penalty = None
+    return Variant(
+        rows=method.rows if on else "none",
+        penalty=penalty,
+        fills_reservoir=method.has_reservoir,
+    )
 
 
 def _replay_batch(real: MDNBatch, reservoir: Reservoir, key: jax.Array, n_rows: int) -> MDNBatch:
@@ -68,25 +101,27 @@ def make_member_epoch(
         return batch._replace(mask=batch.mask.at[n_real:].multiply(weight))
 
     def member_epoch(state: MDNTrainState, memory: Memory, real, pool, weight, key, record_key):
+        penalty = variant.penalty
+
         def body(carry, inputs):
-            state, fisher = carry
+            state, penalty_state = carry
             real_step, step_key = inputs
             pick_key, z_key = jax.random.split(step_key)
             batch = batch_of(real_step, memory, pool, weight, pick_key)
-            if variant.penalty == "none":
+            if penalty is None:
                 state, metrics = plain_step(state, batch, z_key)
-                return (state, fisher), metrics["loss"]
-            weights = fisher.total if variant.penalty == "ewc" else None
-            state, metrics, grads = penalized_step(
+                return (state, penalty_state), metrics["loss"]
+            weights = penalty.weights(penalty_state)
+            new_state, metrics, grads, output_grad = penalized_step(
                 state, batch, z_key, memory.snapshot, weights, weight
             )
-            if variant.penalty == "ewc":
-                fisher = fisher_accumulate(fisher, grads)
-            return (state, fisher), metrics["loss"]
+            step = Step(grads, state.params, new_state.params, output_grad)
+            return (new_state, penalty.accumulate(penalty_state, step)), metrics["loss"]
 
         keys = jax.random.split(key, real.actions.shape[0])
-        (state, fisher), losses = jax.lax.scan(body, (state, memory.fisher), (real, keys))
-        memory = memory._replace(fisher=fisher)
+        carry = (state, memory.penalty_state)
+        (state, penalty_state), losses = jax.lax.scan(body, carry, (real, keys))
+        memory = memory._replace(penalty_state=penalty_state)
         if variant.fills_reservoir:
             flat = jax.tree.map(lambda x: x.reshape(-1, *x.shape[2:]), real)
             memory = memory._replace(reservoir=reservoir_add(memory.reservoir, flat, record_key))

@@ -8,9 +8,10 @@ with rehearsal (after the first exposure) C also distills from C* on the exposur
 pseudo-samples, which M*/C* generated (the very rollouts M rehearsed on: the same key
 regenerates them, so the pool is never stored twice); so does the noise control, from its
 untrained M*/C*, and real replay on segments of its reservoir as the exposure leaves it (M*'s h,
-C*'s logits: `wmjax.continual.methods.replay_teacher`). The penalty methods' C adds the pull
-toward C* to its A2C loss instead (`ControllerPenalty`: EWC with the Fisher of C's own loss, L2
-with F = 1), with the strength λ of M's. Env seeds and action draws come from (seed,
+C*'s logits: `wmjax.methods.replay.replay_teacher`). The penalty methods' C adds the pull
+toward C* to its A2C loss instead (`ControllerPenalty`, with the method's penalty and its own
+state of C: EWC's Fisher of C's loss, SI's path integral, MAS's output sensitivities; L2 with
+F = 1), with the strength λ of M's. Env seeds and action draws come from (seed,
 replication, exposure) alone, so the methods stay paired.
 """
 
@@ -23,7 +24,6 @@ from typing import Any
 import jax.numpy as jnp
 import numpy as np
 
-from wmjax.config.methods import method_strength
 from wmjax.continual.agent_data import collect_agent_latents
 from wmjax.continual.core import GroupState, LoopPrograms, member_slice, set_member
 from wmjax.continual.plan import MemberPlan
@@ -37,6 +37,7 @@ from wmjax.infra.guards import Diverged
 from wmjax.infra.io import append_jsonl
 from wmjax.infra.rng import ExposureStream, exposure_seed
 from wmjax.infra.tracking import Tracker, controller_episode_scalars, controller_window_scalars
+from wmjax.methods import method_strength
 from wmjax.world_model.encode import encode_dataset
 
 
@@ -102,15 +103,15 @@ def _teacher_samples(
     """What member `index`'s C distils from C* on at the end of this exposure (module
     docstring): M*/C*'s rollouts for the pool methods, reservoir segments for real replay;
     None before the method keeps anything, and for the other methods."""
-    rows = member.spec.rows
-    if not plan.rehearses or rows == "none":
+    method = member.spec
+    if not plan.rehearses or not method.rehearses:
         return None
     snapshot = member_slice(state.snapshot, index)
     teacher = member_slice(state.controller_snapshot, index)
     pos = plan.position
-    if rows == "pool":  # the very rollouts M rehearsed on in this exposure
+    if method.has_pool:  # the very rollouts M rehearsed on in this exposure
         return pseudo_samples(programs, snapshot, member.replication, pos.exposure, 0, teacher)
-    reservoir = member_slice(state.reservoir, index)  # rows == "replay"
+    reservoir = member_slice(state.reservoir, index)  # a replay method's
     return replayed_samples(
         programs, reservoir, snapshot, teacher, member.replication, pos.exposure
     )
@@ -120,14 +121,18 @@ def _controller_penalty(
     programs: LoopPrograms, member: Member, plan: MemberPlan, state: GroupState, index: int
 ) -> ControllerPenalty | None:
     """The pull toward C* on member `index`'s A2C loss for the penalty methods, None for the
-    others: EWC's in every exposure (its Fisher of C's loss accumulates from the first on, and
-    is 0 until the first boundary, as M's), L2's once C* is a trained C (as M's)."""
-    penalty = member.spec.penalty
-    if penalty == "none" or (penalty == "l2" and not plan.remembers):
+    others: in every exposure where the penalty `accumulates_from_start` (EWC's Fisher of C's
+    loss, SI's path integral, MAS's sensitivities gather from the first on, and are 0 until the
+    first boundary, as M's), else (L2) once C* is a trained C (as M's)."""
+    method = member.spec
+    if method.penalty is None:
+        return None
+    penalty = method.penalty(programs.config.baselines)
+    if not (plan.remembers or penalty.accumulates_from_start):
         return None
     strength = method_strength(member.method, programs.config.baselines)
     anchor = member_slice(state.controller_snapshot, index)
-    return ControllerPenalty(anchor, jnp.asarray(strength, jnp.float32))
+    return ControllerPenalty(anchor, jnp.asarray(strength, jnp.float32), penalty)
 
 
 def reward_entry(programs: LoopPrograms, member: Member, plan: MemberPlan, episodes) -> dict:

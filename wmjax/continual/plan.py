@@ -60,7 +60,7 @@ def plan_member(
         freezes=starts and pos.exposure >= 1 and member.spec.freezes,
         new_exposure=starts,
         rehearses=rehearses,
-        regenerates=rehearses and member.spec.rows == "pool" and fresh_pool,
+        regenerates=rehearses and member.spec.has_pool and fresh_pool,
         draw=pos.epoch_in_exposure if on_demand else 0,
         ends_exposure=pos.epoch_in_exposure == schedule[pos.exposure].epochs - 1,
         remembers=member.remembers and pos.exposure >= 1,

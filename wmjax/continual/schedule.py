@@ -19,9 +19,9 @@ from typing import NamedTuple
 import numpy as np
 
 from wmjax.config import ConfigError, ExperimentConfig
-from wmjax.config.methods import PAPER_METHODS, method_base
-from wmjax.continual.methods import SPECS, MethodSpec
+from wmjax.config.methods import PAPER_METHODS
 from wmjax.infra.rng import first_exposure_entropy, replication_seed
+from wmjax.methods import Method, method_of
 
 CONDITIONS = PAPER_METHODS
 """The paper's paired conditions, in every run (`config.methods` may add baselines)."""
@@ -188,7 +188,7 @@ def schedules_for(config: ExperimentConfig) -> list[list[Exposure]]:
 @dataclass(frozen=True)
 class Member:
     """One (replication, method) of the experiment (`method`: a name of
-    `wmjax.config.methods.METHODS`, the paper's two conditions among them); a `padding` member
+    `wmjax.methods.METHODS`, the paper's two conditions among them); a `padding` member
     is a masked copy that fills a group's last devices (`member_groups`): it computes but never
     trains, and nothing of it is logged or saved."""
 
@@ -197,20 +197,20 @@ class Member:
     padding: bool = False
 
     @property
-    def spec(self) -> MethodSpec:
-        """How the member's method keeps earlier tasks (`wmjax.continual.methods`)."""
-        return SPECS[method_base(self.method)]
+    def spec(self) -> Method:
+        """How the member's method keeps earlier tasks (`wmjax.methods`)."""
+        return method_of(self.method)
 
     @property
     def rehearses(self) -> bool:
         """Its batches get extra rows (simulated rollouts or replayed segments) after the first
         exposure."""
-        return self.spec.rows != "none"
+        return self.spec.rehearses
 
     @property
     def remembers(self) -> bool:
         """Its method keeps earlier tasks after the first exposure (extra rows or a penalty)."""
-        return self.spec.rows != "none" or self.spec.penalty != "none"
+        return self.spec.remembers
 
     @property
     def name(self) -> str:

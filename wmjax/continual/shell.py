@@ -44,8 +44,7 @@ from wmjax.continual.core import (
     member_slice,
     stack_members,
 )
-from wmjax.continual.epoch import Memory
-from wmjax.continual.methods import epoch_variant
+from wmjax.continual.epoch import Memory, epoch_variant
 from wmjax.continual.phases import RealData, train_controllers
 from wmjax.continual.placement import LAYOUT_FILE, Placement, member_layout  # noqa: F401 (re-exported)
 from wmjax.continual.plan import MemberPlan, member_mask, plan_epoch
@@ -301,8 +300,10 @@ def _begin_epoch(
     device for its own members."""
     programs, placement = loop.programs, loop.placement
     freezes = member_mask(plans, "freezes")
+    method = members[0].spec  # one penalty method per group (`ExperimentConfig` checks it)
+    penalty = None if method.penalty is None else method.penalty(loop.config.baselines)
     state = programs.begin_epoch(  # elementwise: one call over every device
-        state, jnp.asarray(freezes), jnp.asarray(member_mask(plans, "new_exposure"))
+        state, jnp.asarray(freezes), jnp.asarray(member_mask(plans, "new_exposure")), penalty
     )
     state = placement.place(state)  # XLA may return a leaf replicated: keep members apart
     for i in np.flatnonzero(freezes):
@@ -338,12 +339,12 @@ def _train_and_score(
     """One epoch of M for the group's active members (early-stopped ones and padding keep
     their state), every member's test loss, early stopping's update; returns the state and
     the log record (of the real members). Each device runs its own members' program: the
-    variant of their method at this epoch (`wmjax.continual.methods.epoch_variant`), the test
+    variant of their method at this epoch (`wmjax.continual.epoch.epoch_variant`), the test
     loss alone when none trains."""
     config = loop.config
     padding = np.array([m.padding for m in members])
     active = ~np.asarray(state.stopping.stopped) & ~padding
-    memory = Memory(state.snapshot, state.reservoir, state.fisher)
+    memory = Memory(state.snapshot, state.reservoir, state.penalty_state)
     train, memory, losses, scores = loop.placement.map(
         _device_epoch(loop, members, plans, active),
         state.train,
@@ -354,7 +355,7 @@ def _train_and_score(
         train_keys(config, members, plans),
         # the reservoir's keys, only where a member records (no key work on other groups)
         train_keys(config, members, plans, EpochStream.RESERVOIR)
-        if any(m.spec.rows == "replay" for m in members)
+        if any(m.spec.has_reservoir for m in members)
         else None,
         active,
         shared=loop.test_segments,
@@ -363,7 +364,10 @@ def _train_and_score(
     stopping = _update_stopping(loop, plans, state.stopping, scores, active)
     record = epoch_record(group_index, epoch, members, plans, active, losses, scores)
     state = state._replace(
-        train=train, reservoir=memory.reservoir, fisher=memory.fisher, stopping=stopping
+        train=train,
+        reservoir=memory.reservoir,
+        penalty_state=memory.penalty_state,
+        stopping=stopping,
     )
     return state, record
 
@@ -385,7 +389,9 @@ def _device_epoch(
                 np.zeros((len(rows), n_steps), np.float32), placement.devices[d]
             )
             return train, memory, losses, programs.score(train.params, segments)
-        variant = epoch_variant([members[i].spec for i in rows], remembers[rows])
+        variant = epoch_variant(
+            [members[i].spec for i in rows], remembers[rows], loop.config.baselines
+        )
         return programs.train_and_score[variant](
             train,
             memory,

@@ -12,15 +12,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from wmjax.config import ExperimentConfig
-from wmjax.config.methods import method_base, method_strength
 from wmjax.continual.core import EarlyStopping, GroupState, LoopPrograms, stack_members
 from wmjax.continual.epoch import Memory
-from wmjax.continual.methods import (
-    empty_reservoir,
-    replay_capacity,
-    segment_bytes,
-    tree_bytes,
-)
 from wmjax.continual.plan import MemberPlan
 from wmjax.continual.schedule import Member
 from wmjax.continual.segments import segment_template
@@ -33,7 +26,9 @@ from wmjax.infra.rng import (
     exposure_seed,
     replication_seed,
 )
-from wmjax.models.penalty import empty_fisher
+from wmjax.methods import Sizes, method_of, method_strength
+from wmjax.methods.base import tree_bytes
+from wmjax.methods.replay import empty_reservoir, replay_capacity, segment_bytes
 from wmjax.world_model.batches import MDNBatch
 from wmjax.world_model.rehearsal import Rollouts, Snapshot
 from wmjax.world_model.train_mdn import init_mdn_state
@@ -55,7 +50,7 @@ def initial_state(programs: LoopPrograms, members: Sequence[Member]) -> GroupSta
             snapshot=train.params,
             stopping=stopping,
             reservoir=memory.reservoir,
-            fisher=memory.fisher,
+            penalty_state=memory.penalty_state,
         )
     controller = stack_members(
         [
@@ -68,8 +63,10 @@ def initial_state(programs: LoopPrograms, members: Sequence[Member]) -> GroupSta
             for m in members
         ]
     )
-    if memory.fisher is not None:  # EWC's C keeps a Fisher of its A2C loss too
-        controller = controller._replace(fisher=jax.vmap(empty_fisher)(controller.params))
+    penalty = _group_penalty(programs, members)
+    if penalty is not None:  # C keeps a state of the penalty on its A2C loss too
+        c_state = jax.vmap(penalty.init)(controller.params)
+        controller = controller._replace(penalty_state=c_state)
     return GroupState(
         train,
         train.params,
@@ -77,23 +74,36 @@ def initial_state(programs: LoopPrograms, members: Sequence[Member]) -> GroupSta
         controller.params,
         stopping,
         memory.reservoir,
-        memory.fisher,
+        memory.penalty_state,
     )
 
 
+def _group_penalty(programs: LoopPrograms, members: Sequence[Member]) -> Any:
+    """The penalty of the group's method, None where it has none (a group of several methods,
+    `grouping = "replication"`, holds the paper's two alone: `ExperimentConfig` checks it)."""
+    methods = {m.spec.name: m.spec for m in members if m.spec.penalty is not None}
+    if len(methods) > 1:
+        raise ValueError(f"a group holds one penalty method, got {sorted(methods)}")
+    if not methods:
+        return None
+    (method,) = methods.values()
+    return method.penalty(programs.config.baselines)
+
+
 def _initial_memory(programs: LoopPrograms, members: Sequence[Member], params: Any) -> Memory:
-    """The group method's empty reservoir or zero Fisher (None fields where it has none)."""
-    specs = {m.spec for m in members}
-    reservoir = fisher = None
-    if any(spec.rows == "replay" for spec in specs):
+    """The group method's empty reservoir and its penalty's initial state (None fields where it
+    has none)."""
+    reservoir = penalty_state = None
+    if any(m.spec.has_reservoir for m in members):
         config = programs.config
         template = segment_template(config.mdn.seq_len, config.vae.latent_dim)
         capacity = memory_sizes(programs)["replay_capacity"]
         one = empty_reservoir(template, capacity)
         reservoir = stack_members([one] * len(members))
-    if any(spec.penalty == "ewc" for spec in specs):
-        fisher = jax.vmap(empty_fisher)(params)
-    return Memory(reservoir=reservoir, fisher=fisher)
+    penalty = _group_penalty(programs, members)
+    if penalty is not None:
+        penalty_state = jax.vmap(penalty.init)(params)
+    return Memory(reservoir=reservoir, penalty_state=penalty_state)
 
 
 def memory_sizes(programs: LoopPrograms) -> dict[str, int]:
@@ -101,8 +111,8 @@ def memory_sizes(programs: LoopPrograms) -> dict[str, int]:
     (M*, and C* with the controller: what pseudo-rehearsal stores), `segment_bytes` (one real
     segment), `replay_capacity` (segments; memory-matched unless `baselines` says otherwise),
     `segments_offered` (every real segment a member trains on over the run) and
-    `stored_bytes` per method (with C, the penalty methods keep C*'s parameters too, and EWC
-    C's Fisher)."""
+    `stored_bytes` per method (`Method.stored_bytes`; with C, the penalty methods keep C*'s
+    parameters too, and their importances of C)."""
     config = programs.config
     m_bytes = tree_bytes(param_template(programs))
     c_params = controller_template(programs)
@@ -115,20 +125,13 @@ def memory_sizes(programs: LoopPrograms) -> dict[str, int]:
         * config.rehearsal.real_per_batch
     )
     capacity = replay_capacity(config, snapshot, one, offered)
-    stored = {
-        "with_rehearsal": snapshot,
-        "without_rehearsal": 0,
-        "real_replay": capacity * one,
-        "noise_rehearsal": snapshot,
-        "ewc": 2 * snapshot,  # θ* and F, of M (and C)
-        "l2_snapshot": snapshot,  # θ* of M (and C)
-    }
+    sizes = Sizes(snapshot=snapshot, segment=one, capacity=capacity)
     return {
         "snapshot_bytes": snapshot,
         "segment_bytes": one,
         "replay_capacity": capacity,
         "segments_offered": offered,
-        "stored_bytes": {m: stored[method_base(m)] for m in config.methods},
+        "stored_bytes": {m: int(method_of(m).stored_bytes(sizes)) for m in config.methods},
     }
 
 
@@ -205,7 +208,7 @@ def replayed_samples(
 def empty_pools(config: ExperimentConfig, members: Sequence[Member]) -> Rollouts:
     """Zero pools for a group (one rollout each where no member's method has a pool: never
     read)."""
-    n = config.rehearsal.n_rollouts if any(m.spec.rows == "pool" for m in members) else 1
+    n = config.rehearsal.n_rollouts if any(m.spec.has_pool for m in members) else 1
     t, latent = config.rehearsal.length, config.vae.latent_dim
     zeros = jnp.zeros((len(members), n, t), jnp.float32)
     empty = jnp.zeros((len(members), n, t, 0), jnp.float32)
@@ -261,7 +264,7 @@ def memory_weights(
     is not in use (`plan.remembers`), else λ for a penalty method (`method_strength`) and 1 for
     the others (the mask of the extra rows)."""
     weights = [
-        (method_strength(m.method, config.baselines) if m.spec.penalty != "none" else 1.0)
+        (method_strength(m.method, config.baselines) if m.spec.penalty is not None else 1.0)
         * p.remembers
         for m, p in zip(members, plans, strict=True)
     ]

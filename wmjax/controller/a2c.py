@@ -24,12 +24,14 @@ from __future__ import annotations
 
 from typing import Any, NamedTuple
 
+import flax.struct
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
 
 from wmjax.config import A2CConfig
+from wmjax.methods.base import Penalty
 from wmjax.models.controller import Controller
 from wmjax.models.mdn_rnn import Carry
 
@@ -51,16 +53,19 @@ class ControllerState(NamedTuple):
     opt_state: Any  # RMSprop (+ clip) state of the A2C updates
     distill_opt_state: Any  # RMSprop (+ clip) state of the distillation updates
     step: jax.Array  # () int32, A2C updates so far
-    fisher: Any = None  # EWC's Fisher of the A2C loss (`wmjax.models.penalty`) with C; else None
+    penalty_state: Any = None  # a penalty method's state of C (`Penalty.init`); else None
 
 
-class ControllerPenalty(NamedTuple):
-    """The EWC / L2 baselines' penalty on C's A2C loss, λ/2 · Σ F (θ − θ*)² toward C*
-    (`wmjax.models.penalty`): F is the state's online Fisher (`ControllerState.fisher`, EWC) or
-    1 where the state has none (L2)."""
+@flax.struct.dataclass
+class ControllerPenalty:
+    """A penalty method's pull on C's A2C loss, λ/2 · Σ Ω (θ − θ*)² toward C*
+    (`wmjax.models.penalty`): Ω from the state's `penalty_state` by `rule`
+    (`wmjax.methods.base.Penalty`: the default L2 has none, Ω = 1), which every penalized update
+    also accumulates into. `rule` is static: each penalty compiles its own step."""
 
     anchor: Any  # C*'s parameters θ*
     strength: jax.Array  # () λ
+    rule: Penalty = flax.struct.field(pytree_node=False, default=Penalty())
 
 
 class ActorCarry(NamedTuple):

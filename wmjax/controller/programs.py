@@ -55,10 +55,11 @@ from wmjax.controller.a2c import (
     make_controller_optimizer,
 )
 from wmjax.data.envs import EnvPool, xla_env_step
+from wmjax.methods.base import Step
 from wmjax.models.controller import Controller
 from wmjax.models.losses import a2c_loss, controller_distillation_loss, nstep_returns
 from wmjax.models.mdn_rnn import MDNRNN, Carry, zero_carry
-from wmjax.models.penalty import fisher_accumulate, penalty_grad
+from wmjax.models.penalty import output_sq_norm, penalty_grad
 from wmjax.models.vae import VAE, to_unit_float
 
 
@@ -130,8 +131,9 @@ def make_a2c_step(
     Metrics (before the update): loss, policy, value, entropy, grad_norm (of the loss alone).
 
     `penalized`: `a2c_step(state, rollout, penalty: ControllerPenalty)`, the penalty's gradient
-    added to the loss's before the clip and RMSprop (as M's `make_penalized_train_step`); with
-    a Fisher in the state, the loss's own squared gradient is added to the exposure's sum."""
+    added to the loss's before the clip and RMSprop (as M's `make_penalized_train_step`); the
+    penalty's rule then accumulates the step into the state's `penalty_state` (EWC: the loss's
+    own squared gradient; SI: −g·Δθ; MAS: |∂‖C(z, h)‖²/∂θ| on the rollout)."""
     loss_fn = functools.partial(
         a2c_loss, model=model, value_weight=value_weight, entropy_weight=entropy_weight
     )
@@ -142,17 +144,26 @@ def make_a2c_step(
         returns = nstep_returns(rollout.rewards, rollout.dones, rollout.bootstrap_value, gamma)
         batch = A2CBatch(rollout.z, rollout.h, rollout.actions, returns, rollout.mask)
         (loss, terms), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params, batch)
-        total, fisher = grads, state.fisher
+        total, penalty_state = grads, state.penalty_state
         if penalty is not None:
-            weights = None if fisher is None else fisher.total
+            weights = penalty.rule.weights(penalty_state)
             pull = penalty_grad(state.params, penalty.anchor, weights, penalty.strength)
             total = jax.tree.map(jnp.add, grads, pull)
-            fisher = None if fisher is None else fisher_accumulate(fisher, grads)
         updates, opt_state = optimizer.update(total, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
+        if penalty is not None:
+
+            def output_grad() -> Any:
+                def sq_norm(p: Any) -> jax.Array:
+                    return output_sq_norm(model.apply(p, batch.z, batch.h), batch.mask)
+
+                return jax.grad(sq_norm)(state.params)
+
+            step = Step(grads, state.params, params, output_grad)
+            penalty_state = penalty.rule.accumulate(penalty_state, step)
         metrics = {"loss": loss, **terms, "grad_norm": optax.tree.norm(grads)}
         state = state._replace(params=params, opt_state=opt_state, step=state.step + 1)
-        return state._replace(fisher=fisher), metrics
+        return state._replace(penalty_state=penalty_state), metrics
 
     if penalized:
         return jax.jit(a2c_step)

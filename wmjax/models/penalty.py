@@ -1,50 +1,15 @@
-"""The snapshot penalty of the EWC and L2 baselines, pure: online EWC's diagonal Fisher and the
-penalty λ/2 · Σ F (θ − θ*)² toward a frozen anchor θ* with its gradient. M's loss
-(`wmjax.continual.epoch`) and C's A2C loss (`wmjax.controller.programs`) use the same functions
-(`wmjax.continual.methods` says which method uses what).
-
-Online EWC (Schwarz et al. 2018): at each exposure boundary F ← γ F + F_e, where F_e is the mean
-squared gradient of the loss over the exposure's own training steps (the minibatch-gradient
-Fisher, accumulated while training, as EWC++ does: no extra pass); F = 1 gives the L2 penalty.
+"""The snapshot penalty of the penalty methods, pure: λ/2 · Σ F (θ − θ*)² toward a frozen anchor
+θ* with its gradient, F the method's importances (`wmjax.methods.base.Penalty.weights`: EWC's
+Fisher, SI's and MAS's Ω; F = 1 is the L2 penalty). M's loss (`wmjax.continual.epoch`) and C's
+A2C loss (`wmjax.controller.programs`) use the same functions.
 """
 
 from __future__ import annotations
 
-from typing import Any, NamedTuple
+from typing import Any
 
 import jax
 import jax.numpy as jnp
-
-
-class Fisher(NamedTuple):
-    """One member's online-EWC Fisher: `total` (F, consolidated at the boundaries), and the
-    current exposure's sum of squared gradients over `steps` training steps."""
-
-    total: Any
-    exposure_sum: Any
-    steps: jax.Array
-
-
-def empty_fisher(params: Any) -> Fisher:
-    zeros = jax.tree.map(jnp.zeros_like, params)
-    return Fisher(zeros, zeros, jnp.zeros((), jnp.float32))
-
-
-def fisher_accumulate(fisher: Fisher, grads: Any) -> Fisher:
-    """The exposure's sum after one more training step with gradient `grads`."""
-    summed = jax.tree.map(
-        lambda s, g: s + jnp.square(g.astype(jnp.float32)), fisher.exposure_sum, grads
-    )
-    return fisher._replace(exposure_sum=summed, steps=fisher.steps + 1)
-
-
-def fisher_consolidate(fisher: Fisher, decay: float) -> Fisher:
-    """At an exposure boundary: F ← γ F + (the exposure's mean squared gradient); the exposure's
-    sum restarts."""
-    mean = jax.tree.map(lambda s: s / jnp.maximum(fisher.steps, 1.0), fisher.exposure_sum)
-    total = jax.tree.map(lambda f, m: decay * f + m, fisher.total, mean)
-    zeros = jax.tree.map(jnp.zeros_like, fisher.exposure_sum)
-    return Fisher(total, zeros, jnp.zeros((), jnp.float32))
 
 
 def penalty_value(params: Any, anchor: Any, weights: Any, strength: jax.Array) -> jax.Array:
@@ -62,3 +27,17 @@ def penalty_grad(params: Any, anchor: Any, weights: Any, strength: jax.Array) ->
     if weights is None:
         return jax.tree.map(lambda p, a: strength * (p - a), params, anchor)
     return jax.tree.map(lambda p, a, f: strength * f * (p - a), params, anchor, weights)
+
+
+def output_sq_norm(outputs: Any, mask: jax.Array) -> jax.Array:
+    """‖f(x)‖² of a model's outputs (every leaf of `outputs`, summed over its dims after
+    `mask`'s), averaged over the steps where `mask` is 1: the quantity whose gradient MAS's
+    importances take (M's mixture head, reward and done; C's logits and value)."""
+    mask = mask.astype(jnp.float32)
+
+    def per_step(x: jax.Array) -> jax.Array:
+        x = jnp.square(x.astype(jnp.float32))
+        return jnp.sum(x, axis=tuple(range(mask.ndim, x.ndim)))
+
+    total = sum(per_step(x) for x in jax.tree.leaves(outputs))
+    return jnp.sum(total * mask) / jnp.maximum(jnp.sum(mask), 1.0)

@@ -20,6 +20,7 @@ import jax.numpy as jnp
 import optax
 
 from wmjax.models.losses import MDN_TERMS, mdn_loss, mdn_loss_sums
+from wmjax.models.penalty import output_sq_norm
 from wmjax.world_model.batches import MDNBatch
 
 
@@ -84,11 +85,13 @@ def make_mdn_train_step(
 
 def make_penalized_train_step(
     model: Any, optimizer: optax.GradientTransformation, penalty_grad: Callable[..., Any]
-) -> Callable[..., tuple[MDNTrainState, dict[str, jax.Array], Any]]:
-    """`train_step(state, batch, key, *penalty_args) -> (state, metrics, grads)`: the step of
-    `make_mdn_train_step` with `penalty_grad(params, *penalty_args)` (the gradient of a penalty
-    on the parameters, e.g. EWC's) added to the loss's gradient before the clip and Adam. The
-    metrics are M's loss terms alone; `grads` is the loss's own gradient (for EWC's Fisher)."""
+) -> Callable[..., tuple[MDNTrainState, dict[str, jax.Array], Any, Callable[[], Any]]]:
+    """`train_step(state, batch, key, *penalty_args) -> (state, metrics, grads, output_grad)`:
+    the step of `make_mdn_train_step` with `penalty_grad(params, *penalty_args)` (the gradient
+    of a penalty on the parameters, e.g. EWC's) added to the loss's gradient before the clip and
+    Adam. The metrics are M's loss terms alone; `grads` is the loss's own gradient (EWC's
+    Fisher, SI's path integral); `output_grad()` traces, where it is called, the gradient of
+    `output_sq_norm` of M's outputs on the step's inputs at the step's parameters (MAS's importances)."""
     loss_fn = functools.partial(mdn_loss, model=model)
 
     def train_step(state: MDNTrainState, batch: MDNBatch, key: jax.Array, *penalty_args):
@@ -97,12 +100,19 @@ def make_penalized_train_step(
         def objective(params: Any) -> tuple[jax.Array, dict[str, jax.Array]]:
             return loss_fn(params, z, batch.actions, batch.rewards, batch.dones, batch.mask)
 
+        def output_grad() -> Any:
+            def sq_norm(params: Any) -> jax.Array:
+                outputs, _ = model.apply(params, z, batch.actions)
+                return output_sq_norm(outputs, batch.mask)
+
+            return jax.grad(sq_norm)(state.params)
+
         (loss, terms), grads = jax.value_and_grad(objective, has_aux=True)(state.params)
         total = jax.tree.map(jnp.add, grads, penalty_grad(state.params, *penalty_args))
         updates, opt_state = optimizer.update(total, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
         metrics = {"loss": loss, **terms, "grad_norm": optax.tree.norm(grads)}
-        return MDNTrainState(params, opt_state, state.step + 1), metrics, grads
+        return MDNTrainState(params, opt_state, state.step + 1), metrics, grads, output_grad
 
     return train_step
 

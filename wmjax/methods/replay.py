@@ -1,25 +1,14 @@
-"""How each method (`wmjax.config.methods`) keeps earlier tasks, as data the loop reads, and the
-pure parts of the baselines: the reservoir of real segments and the snapshot penalty.
+"""`real_replay`: a task-agnostic reservoir of the real training segments M trained on, whose
+segments fill the extra rows of M's batches (memory-matched: as many bytes as M*/C* by default).
 
-A method either fills the extra rows of M's batches (`rows`: simulated rollouts of a pool, or
-real segments of a reservoir), or adds a penalty toward M* to M's loss (`penalty`), or neither
-(fine-tuning). Every method is inactive during the first exposure: there is nothing to keep yet.
+Reservoir sampling (Vitter's algorithm R) over every real segment M trained on: the i-th segment
+of the stream (from 0) takes slot i while the reservoir fills, then a uniform slot of [0, i]
+(dropped when that is >= K): each segment seen stays with probability K / n. `reservoir_add`
+does a whole epoch's segments in one vectorised step: the slots are drawn independently of the
+contents, so the last writer of a slot is what the sequential algorithm would have left there.
 
-- Pool methods (`with_rehearsal`, `noise_rehearsal`) share the generator; `noise_rehearsal`
-  never updates its M*/C* (`freezes`), so they stay the untrained initial parameters.
-- `real_replay`: reservoir sampling (Vitter's algorithm R) over every real segment M trained
-  on, task-agnostic. The i-th segment of the stream (from 0) takes slot i while the reservoir
-  fills, then a uniform slot of [0, i] (dropped when that is >= K): each segment seen stays with
-  probability K / n. `reservoir_add` does a whole epoch's segments in one vectorised step: the
-  slots are drawn independently of the contents, so the last writer of a slot is what the
-  sequential algorithm would have left there.
-- `ewc`: online EWC (Schwarz et al. 2018): at each exposure boundary F ← γ F + F_e, where F_e is
-  the mean squared gradient of M's loss over the exposure's own training steps (the
-  minibatch-gradient Fisher, accumulated while training, as EWC++ does: no extra pass); the
-  penalty is λ/2 · Σ F (θ − θ*)² toward the M* frozen at that boundary. `l2_snapshot`: F = 1.
-
-With C (`a2c.enabled`), real replay's C distils from C* on segments of the reservoir as the
-pool methods' C does on simulated rollouts: `replay_teacher` gives them M*'s h and C*'s logits.
+With C (`a2c.enabled`), real replay's C distils from C* on segments of the reservoir as the pool
+methods' C does on simulated rollouts: `replay_teacher` gives them M*'s h and C*'s logits.
 """
 
 from __future__ import annotations
@@ -29,63 +18,18 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from wmjax.config import ConfigError, ExperimentConfig
-from wmjax.config.methods import METHODS
+from wmjax.methods.base import Method, tree_bytes
 from wmjax.world_model.batches import MDNBatch
 from wmjax.world_model.rehearsal import Rollouts
 
-
-class MethodSpec(NamedTuple):
-    """What a method does after the first exposure (module docstring)."""
-
-    rows: str  # "none" | "pool" | "replay": what fills a batch's extra rows
-    penalty: str  # "none" | "ewc" | "l2": a penalty toward M* on M's loss
-    freezes: bool  # M*/C* := M/C at each exposure boundary
-
-
-SPECS = {
-    "with_rehearsal": MethodSpec("pool", "none", True),
-    "without_rehearsal": MethodSpec("none", "none", True),
-    "real_replay": MethodSpec("replay", "none", True),
-    "noise_rehearsal": MethodSpec("pool", "none", False),
-    "ewc": MethodSpec("none", "ewc", True),
-    "l2_snapshot": MethodSpec("none", "l2", True),
-}
-assert tuple(SPECS) == METHODS, "every configurable method has a spec"
-
-
-class Variant(NamedTuple):
-    """Which compiled epoch program a device runs: the extra rows it builds, the penalty it
-    adds, and whether it offers the epoch's real segments to a reservoir (`fills_reservoir`;
-    the log records are `wmjax.continual.records`'s)."""
-
-    rows: str = "none"
-    penalty: str = "none"
-    fills_reservoir: bool = False
-
-
-def epoch_variant(specs: list[MethodSpec], remembers: np.ndarray) -> Variant:
-    """The variant for members of `specs` (one method; padding copies share it) whose memory is
-    in use where `remembers`: rows and the l2 penalty only once memory is in use; EWC always
-    (its Fisher accumulates from the first exposure on); a reservoir always records."""
-    if len(set(specs)) != 1:
-        raise ValueError(f"members of one device follow one method, got {sorted(set(specs))}")
-    spec, on = specs[0], bool(np.any(remembers))
-    return Variant(
-        rows=spec.rows if on else "none",
-        penalty="ewc" if spec.penalty == "ewc" else (spec.penalty if on else "none"),
-        fills_reservoir=spec.rows == "replay",
-    )
-
-
-# ---- memory sizes ----------------------------------------------------------------------------
-
-
-def tree_bytes(tree: Any) -> int:
-    """Bytes of every array leaf of `tree` (shapes and dtypes only)."""
-    return int(sum(np.prod(x.shape) * np.dtype(x.dtype).itemsize for x in jax.tree.leaves(tree)))
+METHOD = Method(
+    name="real_replay",
+    summary="a task-agnostic reservoir of real training segments (memory-matched)",
+    rows="replay",
+    stored_bytes=lambda sizes: sizes.capacity * sizes.segment,
+)
 
 
 def segment_bytes(segment: MDNBatch) -> int:
