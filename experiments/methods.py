@@ -4,10 +4,11 @@ experiment's games (docs/methods.md).
 M learns riverraid, tutankham and crazy_climber in the main experiment's 9 shuffled exposures,
 once per method of `wmjax.methods.METHODS`: without rehearsal (fine-tuning), with the
 paper's pseudo-rehearsal, with real replay from a memory-matched reservoir, with the noise
-control (pseudo-rollouts of the untrained M*), and with the penalties toward M*: online EWC,
-plain L2, synaptic intelligence and memory-aware synapses. Every method of a replication shares its schedule, real batches, initial parameters
-and keys. C is off (`a2c.enabled`): the baselines are compared on M, the paper's significant
-result. Analysis: the field's metrics with paired CIs (`metrics["field_metrics"]`), a verdict
+control (pseudo-rollouts of the untrained M*), with the penalties toward M* (online EWC, plain
+L2, synaptic intelligence and memory-aware synapses), and with joint training, the upper bound.
+Every method of a replication shares its schedule, initial parameters and keys, and all but
+joint training share their real batches. C is off (`a2c.enabled`): the baselines are compared
+on M, the paper's significant result. Analysis: the field's metrics with paired CIs (`metrics["field_metrics"]`), a verdict
 per method against pseudo-rehearsal, the paired-difference figure and the loss curves per
 method, and the main experiment's scorecard of its M claims.
 """

@@ -190,6 +190,31 @@ def test_gap_closed_summary_is_the_ratio_of_the_means():
     assert vs_without["mean"] == pytest.approx(got["mean"])
 
 
+def test_gap_closed_toward_joint_training_beside_real_replay():
+    """With a `joint` curve the gap closed is also measured against joint training: per
+    replication (I_without - I_m) / (I_without - I_joint), its summary the ratio of the means;
+    without one, the metric is absent."""
+    from wmjax.analysis.plots_methods import methods_report_section
+
+    numerators, denominators = [1.0, 20.0, -10.0, 2.0], [2.0, 4.0, 2.0, 5.0]
+    joint_gain = [4.0, 8.0, 6.0, 10.0]  # I_without - I_joint per replication
+    reps = gap_replications(numerators, denominators)
+    for rep, gain in zip(reps, joint_gain, strict=True):
+        rep["test_loss"]["joint"] = [[30.0 - gain]]
+    methods = [*METHODS, "joint"]
+    field = field_metrics(reps, ["A"], methods)
+    per_rep = np.array(field["per_member"]["with_rehearsal"]["gap_closed_joint"])[:, 0]
+    np.testing.assert_allclose(per_rep, np.divide(numerators, joint_gain))
+    got = field["summary"]["with_rehearsal"]["gap_closed_joint"]["A"]
+    assert got["mean"] == pytest.approx(np.mean(numerators) / np.mean(joint_gain))
+    replay = field["summary"]["real_replay"]["gap_closed_joint"]["A"]
+    assert replay["mean"] == pytest.approx(np.mean(denominators) / np.mean(joint_gain))
+    assert field["summary"]["joint"]["gap_closed_joint"]["A"]["mean"] == pytest.approx(1.0)
+    assert "gap_closed_joint" not in field_metrics(reps, ["A"], METHODS)["summary"]["real_replay"]
+    section = methods_report_section(field, ["A"], methods)
+    assert "Gap closed toward real replay" in section and "Gap closed toward joint" in section
+
+
 def test_gap_closed_is_undefined_where_the_denominators_ci_contains_zero():
     numerators, denominators = [1.0, 2.0, 1.5, 0.5], [2.0, -1.0, 3.0, -0.5]
     field = field_metrics(gap_replications(numerators, denominators), ["A"], METHODS)

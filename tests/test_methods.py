@@ -228,6 +228,7 @@ def test_variants_and_plans_of_each_method():
         "l2_snapshot": (Variant(), Variant(penalty=Penalty())),
         "si": (Variant(penalty=si), Variant(penalty=si)),
         "mas": (Variant(penalty=mas), Variant(penalty=mas)),
+        "joint": (Variant(), Variant()),  # its difference is its data (`Method.joint`)
     }
     assert set(expected) == set(METHODS) <= set(REGISTRY)  # (a test may register its own)
     for method, (before, after) in expected.items():
@@ -409,3 +410,53 @@ def test_replay_teachers_targets_are_m_star_h_and_c_star_logits_on_stored_segmen
             logits, c_model.apply(c_params, z, jnp.stack(hs)).logits, rtol=1e-4, atol=1e-5
         )
     assert programs.trace_counts["replay_teacher"] == 1
+
+
+def test_joint_training_draws_every_task_from_the_first_epoch(fake_latents):
+    """The joint method's real data is the union of every task's (concat_latents: each rollout
+    intact), so the first epoch's batches already hold segments of all three tasks, in about
+    equal shares, where fine-tuning's hold the first task's alone."""
+    from wmjax.continual.phases import RealData
+    from wmjax.continual.segments import real_epoch_batches
+    from wmjax.data.latents import concat_latents, latents_bytes
+
+    base = preset("smoke")
+    config = dataclasses.replace(
+        base,
+        methods=("with_rehearsal", "without_rehearsal", "joint"),
+        a2c=dataclasses.replace(base.a2c, enabled=False),
+    )
+    rng = np.random.default_rng(0)
+    train = {t: fake_latents(rng, 10 * i, n_rollouts=4 + i) for i, t in enumerate(config.tasks)}
+    union = concat_latents([train[t] for t in config.tasks])
+    assert union.n_rollouts == sum(x.n_rollouts for x in train.values())
+    last = train[config.tasks[-1]]
+    np.testing.assert_array_equal(union.mu[-len(last.mu) :], last.mu)  # rollouts intact
+    assert latents_bytes(union) == sum(latents_bytes(x) for x in train.values())
+
+    programs = build_loop_programs(config)
+    members = [Member(0, "joint"), Member(0, "without_rehearsal")]
+    schedule = [Exposure(config.tasks[0], 2), Exposure(config.tasks[1], 2)]
+    plans = [plan_member(schedule, m, 0, first_epoch=0, on_demand=False) for m in members]
+    sources = RealData(programs, train, None, print).sources(members, plans, None)
+    shares = []
+    for source, plan in zip(sources, plans, strict=True):
+        batches = real_epoch_batches(
+            source,
+            seed=config.seed,
+            replication=0,
+            position=plan.position,
+            n_steps=30,
+            batch_size=4,
+            seq_len=config.mdn.seq_len,
+        )
+        task = np.rint(np.asarray(batches.mu, np.float32).mean(axis=(2, 3)) / 10).ravel()
+        shares.append(np.bincount(task.astype(int), minlength=3) / task.size)
+    joint, fine_tuning = shares
+    assert np.all(joint > 0.15), joint  # every task, from the first epoch
+    assert fine_tuning.tolist() == [1.0, 0.0, 0.0]
+    stored = memory_sizes(programs, train)["stored_bytes"]
+    assert (
+        stored["joint"] == latents_bytes(union)
+        and memory_sizes(programs)["stored_bytes"]["joint"] == 0
+    )

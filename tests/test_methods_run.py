@@ -114,11 +114,12 @@ def _ci(values):
     return x.mean(), x.mean() - half, x.mean() + half
 
 
-def _check_ratio_of_means(summary, per_rep):
-    """Gap closed over replications: mean(I_without - I_m) / mean(I_without - I_real), or
-    undefined where the denominator's Student-t 95% CI contains 0."""
+def _check_ratio_of_means(summary, per_rep, upper="replay_area"):
+    """Gap closed over replications: mean(I_without - I_m) / mean(I_without - I_upper) (real
+    replay's area, or joint training's), or undefined where the denominator's Student-t 95% CI
+    contains 0."""
     numerators = [p["without_area"] - p["integrated_loss"] for p in per_rep]
-    denominators = [p["without_area"] - p["replay_area"] for p in per_rep]
+    denominators = [p["without_area"] - p[upper] for p in per_rep]
     _, lo, hi = _ci(denominators)
     if lo <= 0 <= hi:
         assert summary["mean"] is None and "undefined" in summary
@@ -143,11 +144,16 @@ def test_every_method_and_metric_recomputed_from_the_recorded_losses(methods_run
                 mine = _expected(curves[(r, method)][:, j], order[r], task, untrained, schedule)
                 base = curves[(r, "without_rehearsal")][:, j].sum()
                 replay = curves[(r, "real_replay")][:, j].sum()
+                joint = curves[(r, "joint")][:, j].sum()
                 area = mine["integrated_loss"]
                 mine["integrated_loss_difference"] = area - base
                 mine["percent_integrated_loss"] = 100 * area / (area + base)
                 mine["gap_closed"] = (base - area) / (base - replay) if base != replay else math.nan
-                per_rep.append(mine | {"without_area": base, "replay_area": replay})
+                mine["gap_closed_joint"] = (
+                    (base - area) / (base - joint) if base != joint else math.nan
+                )
+                areas = {"without_area": base, "replay_area": replay, "joint_area": joint}
+                per_rep.append(mine | areas)
                 for name in mine:
                     got = field["per_member"][method][name][r][j]
                     got = math.nan if got is None else got
@@ -156,6 +162,8 @@ def test_every_method_and_metric_recomputed_from_the_recorded_losses(methods_run
                         task,
                         name,
                     )
+            joint_summary = field["summary"][method]["gap_closed_joint"][task]
+            _check_ratio_of_means(joint_summary, per_rep, upper="joint_area")
             for name in TASK_METRICS:
                 summary = field["summary"][method][name][task]
                 values = [p[name] for p in per_rep]
@@ -181,6 +189,10 @@ def test_methods_share_data_and_start_but_differ_after_the_first_exposure(method
         first_exposure = metrics["replications"][r]["schedule"][0]["epochs"]
         reference = curves[(r, "without_rehearsal")]
         for method in METHODS:
+            if method == "joint":  # every task's data from the first epoch: differs at once
+                joint = curves[(r, method)][:first_exposure]
+                assert not np.allclose(joint, reference[:first_exposure], rtol=0, atol=0)
+                continue
             # the first exposure keeps nothing yet: every method is fine-tuning there (EWC's
             # penalty is 0 until its first M*)
             np.testing.assert_allclose(
@@ -205,6 +217,11 @@ def test_memory_is_matched_and_reported(methods_run):
         < stored["real_replay"] + memory["segment_bytes"]
     )
     assert stored["without_rehearsal"] == 0
+    frame = 2 * 32 * 2 + 3 * 4  # μ, log σ² float16 (L = 32); action, reward, done
+    train_frames = sum(
+        int(np.load(path)["offsets"][-1]) for path in (methods_run / "latents").glob("*.train.npz")
+    )
+    assert stored["joint"] == train_frames * frame  # the whole encoded training data
     timings = json.loads((methods_run / "timings.json").read_text())
     assert set(timings["seconds_per_group_epoch"]) == set(METHODS)
     report = (methods_run / "report.md").read_text()
@@ -293,6 +310,7 @@ def test_every_method_with_c_keeps_c_star_its_own_way(methods_run):
         ("l2_snapshot", "(penalty toward C*)"),
         ("si", "(penalty toward C*)"),
         ("mas", "(penalty toward C*)"),
+        ("joint", None),  # its C trains as fine-tuning's (docs/methods.md)
         ("without_rehearsal", None),
     ]:
         lines = [line for line in c_lines if f".{method} exposure" in line]

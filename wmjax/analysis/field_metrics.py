@@ -1,6 +1,7 @@
 """The field's continual-learning metrics for several methods of one run, beside the paper's
 percent integrated loss: final loss, forgetting, backward and forward transfer, integrated loss,
-the share and difference against no rehearsal, and the gap closed towards real replay.
+the share and difference against no rehearsal, and the gap closed towards real replay and
+towards joint training (the upper bound), where the run has them.
 
 A *method* is a named condition of the run ("with_rehearsal", "without_rehearsal", and others
 such as "real_replay", "ewc"); each replication records one test-loss curve per method,
@@ -30,6 +31,9 @@ from wmjax.continual.schedule import CONDITIONS, Exposure, exposure_spans
 
 WITH, WITHOUT = CONDITIONS
 REAL_REPLAY = "real_replay"
+JOINT = "joint"
+GAPS = {"gap_closed": REAL_REPLAY, "gap_closed_joint": JOINT}
+"""Each gap-closed metric and the method whose integrated loss closes its gap (1 = as good)."""
 
 TASK_METRICS = (
     "final_loss",
@@ -40,7 +44,8 @@ TASK_METRICS = (
     "percent_integrated_loss",
     "integrated_loss_difference",
 )
-"""Metrics with one value per task; `gap_closed` joins them when real replay was run."""
+"""Metrics with one value per task; `gap_closed` joins them when real replay was run, and
+`gap_closed_joint` when joint training was."""
 
 DEFINITIONS = {
     "final_loss": "L[E-1][j]: the task's test loss after the last epoch",
@@ -76,6 +81,11 @@ DEFINITIONS = {
         "`undefined`) where the denominator's Student-t 95% CI contains 0; vs_with / vs_without: "
         "the same with numerator I_reference - I_m; 0 = no rehearsal, 1 = real replay (gap "
         "closed: this project's)"
+    ),
+    "gap_closed_joint": (
+        "gap_closed with joint training (every task's data from the first epoch: the upper "
+        "bound) in place of real replay: (I_without - I_m) / (I_without - I_joint); 1 = as "
+        "good as joint training"
     ),
     "final_mean_loss": "mean over tasks of final_loss",
 }
@@ -161,15 +171,16 @@ def _share(area: float, area_without: float) -> float:
     return 100.0 * area / (area + area_without)
 
 
-def _gap(area: float, area_without: float, area_real: float) -> float:
-    denominator = area_without - area_real
+def _gap(area: float, area_without: float, area_upper: float) -> float:
+    denominator = area_without - area_upper
     return math.nan if denominator == 0 else (area_without - area) / denominator
 
 
 def paired_metrics(areas: dict[str, list[float]]) -> dict[str, dict[str, list[float]]]:
     """Per method, the per-task metrics paired with the same replication's other methods from
     their integrated losses {method: [I per task]}: percent share and difference against
-    without_rehearsal, and the gap closed towards real replay where it was run."""
+    without_rehearsal, and the gap closed towards real replay and joint training where they
+    were run (`GAPS`)."""
     without = areas[WITHOUT]
     out = {}
     for method, area in areas.items():
@@ -178,9 +189,10 @@ def paired_metrics(areas: dict[str, list[float]]) -> dict[str, dict[str, list[fl
             "percent_integrated_loss": [_share(a, w) for a, w in pairs],
             "integrated_loss_difference": [float(a - w) for a, w in pairs],
         }
-        if REAL_REPLAY in areas:
-            triples = zip(area, without, areas[REAL_REPLAY], strict=True)
-            out[method]["gap_closed"] = [_gap(a, w, r) for a, w, r in triples]
+        for name, upper in GAPS.items():
+            if upper in areas:
+                triples = zip(area, without, areas[upper], strict=True)
+                out[method][name] = [_gap(a, w, u) for a, w, u in triples]
     return out
 
 
@@ -228,8 +240,9 @@ def _check(replications: Sequence[dict], tasks: Sequence[str], methods: Sequence
 
 
 def metric_names(methods: Sequence[str]) -> tuple[str, ...]:
-    """The per-task metrics reported for these methods (gap_closed only with real replay)."""
-    return TASK_METRICS + (("gap_closed",) if REAL_REPLAY in methods else ())
+    """The per-task metrics reported for these methods (a gap closed only with its upper
+    method, `GAPS`)."""
+    return TASK_METRICS + tuple(name for name, upper in GAPS.items() if upper in methods)
 
 
 def _per_member(replications, tasks, methods) -> dict:
@@ -287,19 +300,23 @@ def ratio_of_means(numerators: Sequence[float], denominators: Sequence[float]) -
 
 
 def gap_closed_summary(
-    per_member: dict, tasks: Sequence[str], method: str, reference: str | None = None
+    per_member: dict,
+    tasks: Sequence[str],
+    method: str,
+    reference: str | None = None,
+    upper: str = REAL_REPLAY,
 ) -> dict:
     """Per task, `ratio_of_means` over replications of the gap closed by `method`:
-    N_r = I_without - I_m, D_r = I_without - I_real_replay (same replication). With a
-    `reference`, of the paired difference gap(method) - gap(reference), whose numerator is
-    N_r = I_reference - I_m over the same D_r."""
+    N_r = I_without - I_m, D_r = I_without - I_upper (same replication; real replay, or joint
+    training for `gap_closed_joint`). With a `reference`, of the paired difference
+    gap(method) - gap(reference), whose numerator is N_r = I_reference - I_m over the same D_r."""
 
     def areas(m: str) -> np.ndarray:
         return np.asarray(per_member[m]["integrated_loss"], dtype=np.float64)
 
     base = areas(WITHOUT if reference is None else reference)
     numerators = base - areas(method)
-    denominators = areas(WITHOUT) - areas(REAL_REPLAY)
+    denominators = areas(WITHOUT) - areas(upper)
     return {
         task: ratio_of_means(numerators[:, j], denominators[:, j]) for j, task in enumerate(tasks)
     }
@@ -309,8 +326,9 @@ def _summaries(per_member: dict, tasks: Sequence[str], method: str) -> dict:
     """{metric: summary} of one method: mean_ci95 per task over replications (NaN values left
     out, n reduced), gap closed as `gap_closed_summary`'s ratio of means."""
     out = {k: _summarize(v, tasks) for k, v in per_member[method].items()}
-    if "gap_closed" in out:
-        out["gap_closed"] = gap_closed_summary(per_member, tasks, method)
+    for name, upper in GAPS.items():
+        if name in out:
+            out[name] = gap_closed_summary(per_member, tasks, method, upper=upper)
     return out
 
 
@@ -327,8 +345,9 @@ def _versus(per_member: dict, tasks: Sequence[str], reference: str) -> dict:
         for name, values in metrics.items():
             diff = np.asarray(values, dtype=np.float64) - np.asarray(base[name], dtype=np.float64)
             out[method][name] = _summarize(diff.tolist(), tasks)
-        if "gap_closed" in metrics:
-            out[method]["gap_closed"] = gap_closed_summary(per_member, tasks, method, reference)
+        for gap, upper in GAPS.items():
+            if gap in metrics:
+                out[method][gap] = gap_closed_summary(per_member, tasks, method, reference, upper)
     return out
 
 

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from wmjax.analysis.field_metrics import WITH, WITHOUT
+from wmjax.analysis.field_metrics import GAPS, WITH, WITHOUT
 from wmjax.analysis.plots import PathLike, legend_line, save_figure, subplots, task_colours
 from wmjax.analysis.scorecard import as_number, needed_text
 from wmjax.continual.schedule import Exposure, exposure_spans
@@ -168,7 +168,8 @@ def methods_report_section(
 ) -> str:
     """Markdown of the methods comparison: the integrated-loss difference against
     without_rehearsal and the forgetting per method and task (mean [95% CI] over
-    replications), the final mean loss with what each method stores and its time per epoch
+    replications), the gap closed toward real replay and joint training where they ran, the
+    final mean loss with what each method stores and its time per epoch
     where given, and one verdict per method against pseudo-rehearsal."""
     others = [m for m in methods if m != WITHOUT]
     lines = ["## Methods compared", ""]
@@ -183,6 +184,14 @@ def methods_report_section(
         "",
     ]
     lines += _task_table(field["summary"], methods, tasks, "forgetting") + [""]
+    for gap, upper in GAPS.items():
+        if upper in methods:
+            lines += [
+                f"Gap closed toward {method_label(upper)} (ratio of the means over replications "
+                f"[95% CI]: 0 = without rehearsal, 1 = as good as {method_label(upper)}):",
+                "",
+            ]
+            lines += _task_table(field["summary"], others, tasks, gap) + [""]
     lines += ["Final mean loss over tasks (mean [95% CI]), and each method's cost where given:", ""]
     lines += _cost_table(field, methods, memory, seconds_per_epoch) + [""]
     lines += ["Verdicts against pseudo-rehearsal (95% CI over replications):", ""]

@@ -32,7 +32,7 @@ from wmjax.continual.schedule import Member
 from wmjax.continual.state import pseudo_samples, replayed_samples
 from wmjax.controller import ControllerPenalty, train_controller
 from wmjax.controller.reward import median_reward_windows
-from wmjax.data.latents import Latents
+from wmjax.data.latents import Latents, concat_latents
 from wmjax.infra.guards import Diverged
 from wmjax.infra.io import append_jsonl
 from wmjax.infra.rng import ExposureStream, exposure_seed
@@ -176,7 +176,8 @@ def track_exposure(tracker: Tracker, entry: dict, out: Path, frames_per_exposure
 class RealData:
     """The real data M trains on per member and epoch: the task's stored random rollouts, or
     (data_mode 'agent', after the first exposure) rollouts M*/C* play in the task, collected
-    once per exposure and member and kept while that exposure lasts."""
+    once per exposure and member and kept while that exposure lasts; a `joint` method's are
+    every task's stored rollouts at once, whatever the epoch."""
 
     def __init__(
         self,
@@ -190,6 +191,7 @@ class RealData:
         self.vae_params = vae_params
         self.log = log
         self._played: dict[tuple[str, int], Latents] = {}
+        self._every_task: Latents | None = None
 
     def sources(
         self, members: Sequence[Member], plans: Sequence[MemberPlan], state: GroupState
@@ -202,6 +204,10 @@ class RealData:
 
     def _source(self, member: Member, plan: MemberPlan, state: GroupState, index: int) -> Latents:
         config, pos = self.programs.config, plan.position
+        if member.spec.joint:
+            if self._every_task is None:
+                self._every_task = concat_latents([self.train_latents[t] for t in config.tasks])
+            return self._every_task
         if config.rehearsal.data_mode != "agent" or pos.exposure == 0:
             return self.train_latents[pos.task]
         name = Member(member.replication, member.method).name  # a padding copy shares it

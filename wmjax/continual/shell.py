@@ -426,13 +426,18 @@ def _real_batches(
     loop: Loop, members: Sequence[Member], plans: Sequence[MemberPlan], state: GroupState
 ) -> MDNBatch:
     """The epoch's real segments of every member (S, B, T, ...) stacked over members; the
-    conditions of a replication share them, except on agent data."""
+    methods of a replication share them, except on agent data and for a joint method (every
+    task's data)."""
     config = loop.config
     agent = config.rehearsal.data_mode == "agent"
     sources = loop.real_data.sources(members, plans, state)
+
+    def key_of(member: Member) -> tuple:
+        return (member.replication, member.method if agent or member.spec.joint else None)
+
     by_key: dict[Any, MDNBatch] = {}
     for member, plan, source in zip(members, plans, sources, strict=True):
-        key = (member.replication, member.method if agent else None)
+        key = key_of(member)
         if key not in by_key:
             by_key[key] = real_epoch_batches(
                 source,
@@ -443,7 +448,7 @@ def _real_batches(
                 batch_size=config.rehearsal.real_per_batch,
                 seq_len=config.mdn.seq_len,
             )
-    return stack_members([by_key[(m.replication, m.method if agent else None)] for m in members])
+    return stack_members([by_key[key_of(m)] for m in members])
 
 
 def _save_exposure_params(

@@ -17,6 +17,7 @@ from wmjax.continual.epoch import Memory
 from wmjax.continual.plan import MemberPlan
 from wmjax.continual.schedule import Member
 from wmjax.continual.segments import segment_template
+from wmjax.data.latents import latents_bytes
 from wmjax.infra.checkpoint import restore_template
 from wmjax.infra.rng import (
     EpochStream,
@@ -106,13 +107,14 @@ def _initial_memory(programs: LoopPrograms, members: Sequence[Member], params: A
     return Memory(reservoir=reservoir, penalty_state=penalty_state)
 
 
-def memory_sizes(programs: LoopPrograms) -> dict[str, int]:
+def memory_sizes(programs: LoopPrograms, train_latents: dict | None = None) -> dict[str, int]:
     """The bytes each method keeps between tasks, and the reservoir's size: `snapshot_bytes`
     (M*, and C* with the controller: what pseudo-rehearsal stores), `segment_bytes` (one real
     segment), `replay_capacity` (segments; memory-matched unless `baselines` says otherwise),
     `segments_offered` (every real segment a member trains on over the run) and
     `stored_bytes` per method (`Method.stored_bytes`; with C, the penalty methods keep C*'s
-    parameters too, and their importances of C)."""
+    parameters too, and their importances of C; joint training the whole of `train_latents`,
+    every task's encoded training data: 0 where they are not given)."""
     config = programs.config
     m_bytes = tree_bytes(param_template(programs))
     c_params = controller_template(programs)
@@ -125,7 +127,8 @@ def memory_sizes(programs: LoopPrograms) -> dict[str, int]:
         * config.rehearsal.real_per_batch
     )
     capacity = replay_capacity(config, snapshot, one, offered)
-    sizes = Sizes(snapshot=snapshot, segment=one, capacity=capacity)
+    dataset = sum(latents_bytes(x) for x in (train_latents or {}).values())
+    sizes = Sizes(snapshot=snapshot, segment=one, capacity=capacity, dataset=dataset)
     return {
         "snapshot_bytes": snapshot,
         "segment_bytes": one,

@@ -57,6 +57,19 @@ class Latents:
         return self.windows(rollout, start, seq_len)
 
 
+def concat_latents(parts: list[Latents]) -> Latents:
+    """One Latents holding every rollout of `parts`, in order (joint training's union of the
+    tasks: a window drawn from it is a uniform draw over all their windows)."""
+    lengths = np.concatenate([p.lengths for p in parts]).astype(np.int64)
+    fields = {name: np.concatenate([getattr(p, name) for p in parts]) for name in FIELDS[:-1]}
+    return Latents(**fields, offsets=np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64))
+
+
+def latents_bytes(latents: Latents) -> int:
+    """Bytes of every per-frame field (what a method keeping the data would store)."""
+    return int(sum(getattr(latents, name).nbytes for name in FIELDS[:-1]))
+
+
 def latents_path(directory: str | os.PathLike, game: str, split: str) -> Path:
     return Path(directory).absolute() / f"{game}.{split}.npz"
 

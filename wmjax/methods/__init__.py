@@ -13,7 +13,8 @@ so any two are paired. The paper's two conditions come first; the others are the
 - `real_replay`: a task-agnostic reservoir of real segments (memory-matched);
 - `noise_rehearsal`: the generator run from the untrained M*/C* (the control);
 - `ewc`, `l2_snapshot`, `si`, `mas`: penalties toward M* (online EWC, L2, synaptic
-  intelligence, memory-aware synapses).
+  intelligence, memory-aware synapses);
+- `joint`: every task's real data from the first epoch, the upper bound (not continual).
 
 A penalty method may name its own λ, `ewc@1000` (else `baselines` gives it), so one run can
 hold several strengths side by side (the λ sweep, docs/methods.md).
@@ -24,6 +25,7 @@ from __future__ import annotations
 from wmjax.methods import (
     ewc,
     finetune,
+    joint,
     l2_snapshot,
     mas,
     noise_rehearsal,
@@ -35,7 +37,17 @@ from wmjax.methods.base import Method, Penalty, Sizes, Step
 
 REGISTRY: dict[str, Method] = {
     module.METHOD.name: module.METHOD
-    for module in (pseudo_rehearsal, finetune, replay, noise_rehearsal, ewc, l2_snapshot, si, mas)
+    for module in (
+        pseudo_rehearsal,
+        finetune,
+        replay,
+        noise_rehearsal,
+        ewc,
+        l2_snapshot,
+        si,
+        mas,
+        joint,
+    )
 }
 """Every method wmjax knows, by name, in the order reports list them."""
 

@@ -81,13 +81,15 @@ class Sizes:
     snapshot: int  # M*'s parameters (and C*'s with the controller)
     segment: int  # one real segment of the reservoir
     capacity: int  # the reservoir's segments
+    dataset: int = 0  # every task's encoded training data (what joint training keeps)
 
 
 @dataclass(frozen=True, eq=False)
 class Method:
     """A continual-learning method: what it adds to M's batches, the penalty it adds to the
-    losses, whether it freezes M*/C* at each boundary, and the bytes it keeps between tasks
-    (module docstring). One module of `wmjax.methods` defines one."""
+    losses, whether it freezes M*/C* at each boundary, the bytes it keeps between tasks, and
+    whether M's real data is every task's at once (`joint`, not a continual method: the upper
+    bound) (module docstring). One module of `wmjax.methods` defines one."""
 
     name: str
     summary: str  # one line, as reports and docs list it
@@ -96,6 +98,7 @@ class Method:
     penalty: Callable[[Any], Penalty] | None = None  # from `BaselinesConfig`
     strength: Callable[[Any], float] | None = None  # the default λ, from `BaselinesConfig`
     stored_bytes: Callable[[Sizes], int] = lambda sizes: 0
+    joint: bool = False  # M trains on every task's real data at every epoch (the upper bound)
 
     def __post_init__(self) -> None:
         if self.rows not in ROWS:

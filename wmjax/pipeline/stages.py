@@ -215,9 +215,10 @@ def continual_stage(
     `metrics.csv` (`wmjax.continual.results.metrics_rows`); returns the metrics. A `tracker`
     gets M's and C's curves as they train and the percent-loss summary at the end. In a run
     of several processes only process 0 writes the metrics (the others return {})."""
+    train_latents = load_task_latents(out, config.tasks, "train")
     replications = run_continual(
         programs,
-        load_task_latents(out, config.tasks, "train"),
+        train_latents,
         load_task_latents(out, config.tasks, "test"),
         out,
         vae_params=vae_params,
@@ -229,7 +230,7 @@ def continual_stage(
         return {}
     extra = {
         "methods": list(config.methods),
-        "memory": memory_sizes(programs),
+        "memory": memory_sizes(programs, train_latents),
         "field_metrics": field_metrics(replications, config.tasks, config.methods),
     }
     if config.replication_range:  # a slice of the run (`python -m wmjax.merge` joins them)
