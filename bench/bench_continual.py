@@ -25,7 +25,7 @@ from bench.common import time_call
 from wmjax.config.presets import preset
 from wmjax.continual import build_loop_programs, initial_state, pseudo_samples
 from wmjax.continual.core import member_slice, slim, stack_members
-from wmjax.continual.epoch import Memory, epoch_variant
+from wmjax.continual.epoch import Memory
 from wmjax.continual.placement import Placement
 from wmjax.continual.plan import plan_member
 from wmjax.continual.schedule import Exposure, Member, Position
@@ -33,6 +33,7 @@ from wmjax.continual.segments import fixed_test_segments, real_epoch_batches
 from wmjax.continual.state import memory_weights
 from wmjax.data.latents import Latents
 from wmjax.methods import METHODS
+from wmjax.methods.variant import epoch_variant
 
 REPLICATIONS = 3
 
@@ -100,7 +101,7 @@ def _setup():
             start.train,
             Memory(start.snapshot, start.reservoir, start.penalty_state),
             stack_members([real] * n_members),
-            stack_members([pool] * n_members) if variant.rows == "pool" else None,
+            stack_members([pool] * n_members) if variant.reads_pool else None,
             memory_weights(config, members, plans),
             jnp.stack([jax.random.PRNGKey(i) for i in range(n_members)]),
             jnp.stack([jax.random.PRNGKey(100 + i) for i in range(n_members)])

@@ -8,7 +8,8 @@ import numpy as np
 
 from wmjax.config.presets import preset
 from wmjax.continual.core import build_loop_programs
-from wmjax.continual.epoch import Memory, Variant, make_member_epoch
+from wmjax.continual.epoch import Memory, MemoryWeights, make_member_epoch
+from wmjax.methods.variant import Variant
 from wmjax.world_model.batches import MDNBatch
 from wmjax.world_model.train_mdn import init_mdn_state, make_mdn_train_step, sample_z
 
@@ -31,10 +32,11 @@ def smoke_epoch(penalty):
         dones=np.zeros((steps, batch, t), np.float32),
         mask=np.ones((steps, batch, t), np.float32),
     )
-    epoch = make_member_epoch(model, optimizer, Variant(penalty=penalty), n_real=4, n_extra=4)
+    epoch = make_member_epoch(model, optimizer, Variant(penalty=penalty), n_extra=4)
     memory = Memory(snapshot=state.params, penalty_state=penalty.init(state.params))
     key = jax.random.key(5)
-    after, memory, _ = jax.jit(epoch)(state, memory, real, None, 0.0, key, None)
+    weights = MemoryWeights(rows=0.0, strength=0.0)
+    after, memory, _ = jax.jit(epoch)(state, memory, real, None, weights, key, None)
 
     plain = make_mdn_train_step(model, optimizer)
     trajectory, current = [], state

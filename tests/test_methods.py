@@ -17,7 +17,6 @@ from scipy import stats
 from wmjax.config import BaselinesConfig, ConfigError, ExperimentConfig
 from wmjax.config.presets import preset
 from wmjax.continual.core import build_loop_programs
-from wmjax.continual.epoch import Variant, epoch_variant
 from wmjax.continual.plan import plan_member
 from wmjax.continual.schedule import Exposure, Member
 from wmjax.continual.state import memory_sizes
@@ -26,6 +25,7 @@ from wmjax.methods.ewc import OnlineEWC
 from wmjax.methods.mas import MemoryAwareSynapses
 from wmjax.methods.replay import empty_reservoir, replay_rows, reservoir_add
 from wmjax.methods.si import SynapticIntelligence
+from wmjax.methods.variant import Variant, epoch_variant
 from wmjax.models.penalty import penalty_grad, penalty_value
 from wmjax.world_model.batches import MDNBatch
 from wmjax.world_model.train_mdn import init_mdn_state
@@ -324,11 +324,14 @@ def test_a_penalty_method_may_name_its_strength():
     schedule = [Exposure("a", 2), Exposure("b", 2)]
     members = [Member(0, m) for m in methods]
     default = config.baselines.ewc_lambda
-    for epoch, expected in ((1, [0, 0, 0, 0, 0]), (2, [1, 0, 1000, 0.5, default])):
+    for epoch, rows, strength in (
+        (1, [0, 0, 0, 0, 0], [0, 0, 0, 0, 0]),  # the first exposure keeps nothing yet
+        (2, [1, 0, 1, 1, 1], [0, 0, 1000, 0.5, default]),
+    ):
         plans = [plan_member(schedule, m, epoch, first_epoch=0, on_demand=False) for m in members]
-        assert np.asarray(memory_weights(config, members, plans)).tolist() == pytest.approx(
-            expected
-        )
+        weights = memory_weights(config, members, plans)
+        assert np.asarray(weights.rows).tolist() == rows
+        assert np.asarray(weights.strength).tolist() == pytest.approx(strength)
 
 
 def test_seconds_per_epoch_is_the_median_and_survives_a_damaged_file(tmp_path):

@@ -16,10 +16,12 @@ member-axis masks of the epoch's plan (`wmjax.continual.plan`):
 3. `train_and_score[variant](train, memory, real, pools, weights, keys, record_keys, active,
    test_segments)`: one epoch of M for every active member (`wmjax.continual.epoch`: a
    `lax.scan` over its batches; with extra rows a batch is the real segments followed by
-   simulated rollouts or replayed segments, masked out where the memory weight is 0; a penalty
-   method adds its penalty toward M*, λ times the weight), then every member's test loss on every task; or
+   simulated rollouts or replayed segments, masked out where the memory's row weight is 0; a
+   penalty method adds its penalty toward M* with its strength weight λ, 0 where its memory
+   is not in use: `wmjax.continual.epoch.MemoryWeights`), then every member's test loss on
+   every task; or
    `score(params, test_segments)` when no member trains. `variant` is the group's method at
-   this epoch (`wmjax.continual.epoch.Variant`); the paper's conditions are
+   this epoch (`wmjax.methods.variant.Variant`); the paper's conditions are
    `Variant("pool")` and `Variant()`.
 
 Every selection between members is a `jnp.where` over the member axis, so each program
@@ -39,11 +41,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from wmjax.config import ExperimentConfig, MDNConfig, RehearsalConfig
-from wmjax.continual.epoch import Variant, epoch_variant, make_member_epoch
+from wmjax.continual.epoch import make_member_epoch
 from wmjax.controller import ControllerTrainer, make_controller_trainer
 from wmjax.infra.guards import finite_per_member
 from wmjax.methods import Penalty, method_of
 from wmjax.methods.replay import Reservoir, replay_rows, replay_teacher
+from wmjax.methods.variant import Variant, epoch_variant
 from wmjax.models.mdn_rnn import MDNRNN
 from wmjax.world_model.batches import MDNBatch
 from wmjax.world_model.rehearsal import Rollouts, Snapshot, make_generate_fn, make_generator
@@ -340,7 +343,7 @@ def make_score(score_fn: Callable, trace_counts: Counter) -> Callable[[Any, MDNB
 
 
 def run_variants(config: ExperimentConfig) -> list[Variant]:
-    """Every epoch variant the methods of `config` use (`wmjax.continual.epoch.epoch_variant`
+    """Every epoch variant the methods of `config` use (`wmjax.methods.variant.epoch_variant`
     before and after the first exposure)."""
     variants = []
     for method in config.methods:
@@ -377,7 +380,6 @@ def make_train_and_score(
         model,
         optimizer,
         variant,
-        n_real=rehearsal.real_per_batch,
         n_extra=rehearsal.sim_per_batch,
     )
 

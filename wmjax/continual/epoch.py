@@ -1,5 +1,5 @@
-"""One member's epoch of M for every method (`Variant`, derived from the method's declarations,
-`wmjax.methods`): a `lax.scan` over its training steps, each batch the real segments followed by
+"""One member's epoch of M for every method (`wmjax.methods.variant.Variant`, derived from the
+method's declarations): a `lax.scan` over its training steps, each batch the real segments followed by
 the method's extra rows (simulated rollouts of its pool, or segments of its reservoir; masked out
 where its memory is not in use), each step with the method's penalty toward M* when it has one
 (its λ an input, so one program serves every strength) and the penalty state's update;
@@ -12,18 +12,16 @@ field is None where the group's method has none.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from typing import Any, NamedTuple
 
 import jax
-import numpy as np
 
-from wmjax.methods import Method, Penalty, Step
-from wmjax.methods.replay import Reservoir, replay_rows, reservoir_add
+from wmjax.methods import Step
+from wmjax.methods.replay import Reservoir, reservoir_add
+from wmjax.methods.variant import Variant, with_extra_rows
 from wmjax.models.mdn_rnn import MDNRNN
 from wmjax.models.penalty import penalty_grad
-from wmjax.world_model.batches import MDNBatch, concat_rows
-from wmjax.world_model.rehearsal import Rollouts, make_rehearsal_batch
 from wmjax.world_model.train_mdn import (
     MDNTrainState,
     make_mdn_train_step,
@@ -39,39 +37,13 @@ class Memory(NamedTuple):
     penalty_state: Any = None  # the penalty's state (`Penalty.init`)
 
 
-class Variant(NamedTuple):
-    """Which compiled epoch program a device runs: the extra rows it builds (`Method.rows`),
-    the penalty it adds (None: none), and whether it offers the epoch's real segments to a
-    reservoir (`fills_reservoir`; the log records are `wmjax.continual.records`'s)."""
+class MemoryWeights(NamedTuple):
+    """How much of its memory a member uses in an epoch (`wmjax.continual.state.memory_weights`):
+    the mask of its extra rows (1, or 0 where the memory is not in use yet) and its penalty's
+    strength λ (0 likewise, and for a method without a penalty). Leaves: () per member."""
 
-    rows: str = "none"
-    penalty: Penalty | None = None
-    fills_reservoir: bool = False
-
-
-def epoch_variant(methods: Sequence[Method], remembers: np.ndarray, baselines: Any) -> Variant:
-    """The variant for members of `methods` (one method; padding copies share it) whose memory
-    is in use where `remembers`: rows only once memory is in use; a penalty then too, or from
-    the first exposure where it `accumulates_from_start` (EWC's Fisher, SI's path integral); a
-    reservoir always records."""
-    if len({m.name for m in methods}) != 1:
-        raise ValueError(
-            f"members of one device follow one method, got {sorted({m.name for m in methods})}"
-        )
-    method, on = methods[0], bool(np.any(remembers))
-    penalty = None if method.penalty is None else method.penalty(baselines)
-    if penalty is not None and not (on or penalty.accumulates_from_start):
-        penalty = None
-    return Variant(
-        rows=method.rows if on else "none",
-        penalty=penalty,
-        fills_reservoir=method.has_reservoir,
-    )
-
-
-def _replay_batch(real: MDNBatch, reservoir: Reservoir, key: jax.Array, n_rows: int) -> MDNBatch:
-    """The real segments followed by `n_rows` replayed ones."""
-    return concat_rows(real, replay_rows(reservoir, key, n_rows))
+    rows: Any
+    strength: Any
 
 
 def make_member_epoch(
@@ -79,41 +51,34 @@ def make_member_epoch(
     optimizer: Any,
     variant: Variant,
     *,
-    n_real: int,
     n_extra: int,
 ) -> Callable:
-    """`(state, memory, real, pool, weight, key, record_key) -> (state, memory, losses)` of one
+    """`(state, memory, real, pool, weights, key, record_key) -> (state, memory, losses)` of one
     member's epoch (module docstring). `pool` is read by pool variants, `record_key` by
-    recording ones (pass None otherwise). `weight` is the member's memory weight this epoch
-    (`wmjax.continual.state.memory_weights`): 0 where its memory is not in use, else 1 for the
-    extra rows (a mask) and λ for a penalty. The paper's two conditions are `Variant("pool")`
-    and `Variant()`."""
+    recording ones (pass None otherwise). `weights` are the member's `MemoryWeights` this
+    epoch: the extra rows' mask and the penalty's λ. The paper's two conditions are
+    `Variant("pool")` and `Variant()`."""
     plain_step = make_mdn_train_step(model, optimizer)
     penalized_step = make_penalized_train_step(model, optimizer, penalty_grad)
 
-    def batch_of(real_step: MDNBatch, memory: Memory, pool: Rollouts, weight, key) -> MDNBatch:
-        if variant.rows == "none":
-            return real_step
-        if variant.rows == "pool":
-            batch = make_rehearsal_batch(real_step, pool, key, n_sim=n_extra)
-        else:
-            batch = _replay_batch(real_step, memory.reservoir, key, n_extra)
-        return batch._replace(mask=batch.mask.at[n_real:].multiply(weight))
-
-    def member_epoch(state: MDNTrainState, memory: Memory, real, pool, weight, key, record_key):
+    def member_epoch(
+        state: MDNTrainState, memory: Memory, real, pool, weights: MemoryWeights, key, record_key
+    ):
         penalty = variant.penalty
 
         def body(carry, inputs):
             state, penalty_state = carry
             real_step, step_key = inputs
             pick_key, z_key = jax.random.split(step_key)
-            batch = batch_of(real_step, memory, pool, weight, pick_key)
+            batch = with_extra_rows(
+                variant, real_step, pool, memory.reservoir, pick_key, n_extra, weights.rows
+            )
             if penalty is None:
                 state, metrics = plain_step(state, batch, z_key)
                 return (state, penalty_state), metrics["loss"]
-            weights = penalty.weights(penalty_state)
+            importances = penalty.weights(penalty_state)
             new_state, metrics, grads, output_grad = penalized_step(
-                state, batch, z_key, memory.snapshot, weights, weight
+                state, batch, z_key, memory.snapshot, importances, weights.strength
             )
             step = Step(grads, state.params, new_state.params, output_grad)
             return (new_state, penalty.accumulate(penalty_state, step)), metrics["loss"]

@@ -44,7 +44,7 @@ from wmjax.continual.core import (
     member_slice,
     stack_members,
 )
-from wmjax.continual.epoch import Memory, epoch_variant
+from wmjax.continual.epoch import Memory
 from wmjax.continual.phases import RealData, train_controllers
 from wmjax.continual.placement import LAYOUT_FILE, Placement, member_layout  # noqa: F401 (re-exported)
 from wmjax.continual.plan import MemberPlan, member_mask, plan_epoch
@@ -78,6 +78,7 @@ from wmjax.infra.io import (
 from wmjax.infra.progress import progress_bar
 from wmjax.infra.rng import EpochStream, test_segments_seed
 from wmjax.infra.tracking import Tracker, mdn_epoch_scalars
+from wmjax.methods.variant import epoch_variant
 from wmjax.world_model.batches import MDNBatch
 
 
@@ -339,7 +340,7 @@ def _train_and_score(
     """One epoch of M for the group's active members (early-stopped ones and padding keep
     their state), every member's test loss, early stopping's update; returns the state and
     the log record (of the real members). Each device runs its own members' program: the
-    variant of their method at this epoch (`wmjax.continual.epoch.epoch_variant`), the test
+    variant of their method at this epoch (`wmjax.methods.variant.epoch_variant`), the test
     loss alone when none trains."""
     config = loop.config
     padding = np.array([m.padding for m in members])
@@ -396,7 +397,7 @@ def _device_epoch(
             train,
             memory,
             real,
-            pools if variant.rows == "pool" else None,
+            pools if variant.reads_pool else None,
             weights,
             keys,
             record_keys if variant.fills_reservoir else None,

@@ -13,7 +13,7 @@ import numpy as np
 
 from wmjax.config import ExperimentConfig
 from wmjax.continual.core import EarlyStopping, GroupState, LoopPrograms, stack_members
-from wmjax.continual.epoch import Memory
+from wmjax.continual.epoch import Memory, MemoryWeights
 from wmjax.continual.plan import MemberPlan
 from wmjax.continual.schedule import Member
 from wmjax.continual.segments import segment_template
@@ -39,10 +39,7 @@ def initial_state(programs: LoopPrograms, members: Sequence[Member]) -> GroupSta
     """The group's state before its first epoch: both conditions of a replication start from
     the same M (and C) parameters, drawn from the replication's seed."""
     config = programs.config
-    keys = [jax.random.PRNGKey(replication_seed(config.seed, m.replication)) for m in members]
-    train = stack_members(
-        [init_mdn_state(programs.model, programs.optimizer, k, config.mdn.seq_len) for k in keys]
-    )
+    train = _initial_train(programs, [m.replication for m in members])
     stopping = EarlyStopping.fresh(len(members))
     memory = _initial_memory(programs, members, train.params)
     if programs.controller is None:
@@ -76,6 +73,15 @@ def initial_state(programs: LoopPrograms, members: Sequence[Member]) -> GroupSta
         stopping,
         memory.reservoir,
         memory.penalty_state,
+    )
+
+
+def _initial_train(programs: LoopPrograms, replications: Sequence[int]) -> Any:
+    """M's initial train state of each replication (member-stacked), from its seed alone."""
+    config = programs.config
+    keys = [jax.random.PRNGKey(replication_seed(config.seed, r)) for r in replications]
+    return stack_members(
+        [init_mdn_state(programs.model, programs.optimizer, k, config.mdn.seq_len) for k in keys]
     )
 
 
@@ -141,9 +147,7 @@ def memory_sizes(programs: LoopPrograms, train_latents: dict | None = None) -> d
 def untrained_losses(programs: LoopPrograms, test_segments: MDNBatch) -> list[list[float]]:
     """Per replication of `config.replication_ids`, every task's test loss of M's initial
     parameters (shared by all its methods): the reference of forward transfer."""
-    config = programs.config
-    members = [Member(r, "without_rehearsal") for r in config.replication_ids]
-    params = initial_state(programs, members).train.params
+    params = _initial_train(programs, list(programs.config.replication_ids)).params
     losses = np.asarray(programs.score(params, test_segments)["loss"])
     return [[float(x) for x in row] for row in losses]
 
@@ -262,13 +266,14 @@ def train_keys(
 
 def memory_weights(
     config: ExperimentConfig, members: Sequence[Member], plans: Sequence[MemberPlan]
-) -> jax.Array:
-    """Every member's memory weight this epoch (member axis first): 0 where its method's memory
-    is not in use (`plan.remembers`), else λ for a penalty method (`method_strength`) and 1 for
-    the others (the mask of the extra rows)."""
-    weights = [
-        (method_strength(m.method, config.baselines) if m.spec.penalty is not None else 1.0)
+) -> MemoryWeights:
+    """Every member's `MemoryWeights` this epoch (member axis first): the extra rows' mask, 1
+    where its method's memory is in use (`plan.remembers`) else 0, and its penalty's λ
+    (`method_strength`) where that memory is in use, else 0 (and 0 without a penalty)."""
+    rows = [float(p.remembers) for p in plans]
+    strength = [
+        (method_strength(m.method, config.baselines) if m.spec.penalty is not None else 0.0)
         * p.remembers
         for m, p in zip(members, plans, strict=True)
     ]
-    return jnp.asarray(weights, jnp.float32)
+    return MemoryWeights(jnp.asarray(rows, jnp.float32), jnp.asarray(strength, jnp.float32))
