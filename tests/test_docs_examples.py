@@ -6,9 +6,14 @@ from __future__ import annotations
 import os
 import re
 import shutil
+import sys
+import types
 from pathlib import Path
 
 import pytest
+
+import wmjax.config.methods as config_methods
+import wmjax.methods
 
 ROOT = Path(__file__).resolve().parents[1]
 BLOCK = re.compile(r"```python\n(.*?)```", re.S)
@@ -38,4 +43,8 @@ def test_a_docs_block_runs(where, code, smoke_run, tmp_path, monkeypatch):
         shutil.copytree(smoke_run / "data", tmp_path / name)
     monkeypatch.chdir(tmp_path)  # the blocks' relative paths, and what they write, stay here
     monkeypatch.setitem(os.environ, "MPLBACKEND", "Agg")
-    exec(compile(code, where, "exec"), {"__name__": "__docs__"})
+    module = types.ModuleType("__docs__")  # a block runs as a module would (dataclasses
+    monkeypatch.setitem(sys.modules, "__docs__", module)  # look their module up)
+    monkeypatch.setattr(wmjax.methods, "REGISTRY", dict(wmjax.methods.REGISTRY))
+    monkeypatch.setattr(config_methods, "_REGISTERED", dict(config_methods._REGISTERED))
+    exec(compile(code, where, "exec"), module.__dict__)

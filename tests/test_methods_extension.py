@@ -13,6 +13,7 @@ import jax
 import numpy as np
 import pytest
 
+import wmjax.config.methods as config_methods
 import wmjax.methods
 from wmjax.config import ConfigError, ExperimentConfig
 from wmjax.continual import build_loop_programs, run_continual
@@ -37,6 +38,7 @@ def example_code() -> str:
 def registry(monkeypatch):
     """The methods' registry, restored after the test (the example registers a method)."""
     monkeypatch.setattr(wmjax.methods, "REGISTRY", dict(REGISTRY))
+    monkeypatch.setattr(config_methods, "_REGISTERED", dict(config_methods._REGISTERED))
     return wmjax.methods.REGISTRY
 
 

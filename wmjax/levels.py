@@ -10,6 +10,7 @@ LEVELS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("analysis: metrics, claims, report, figures", ("wmjax.analysis",)),
     ("continual loop: schedule, plan, core, shell", ("wmjax.continual",)),
     ("controller C: A2C, distillation, env loop", ("wmjax.controller",)),
+    ("methods: what each continual-learning method declares", ("wmjax.methods",)),
     ("world model: V and M training, rehearsal generator", ("wmjax.world_model",)),
     ("data: envs, collection, store, sampling, latents", ("wmjax.data",)),
     ("models: flax networks and pure losses", ("wmjax.models",)),

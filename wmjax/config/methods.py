@@ -15,21 +15,59 @@ PAPER_METHODS = ("with_rehearsal", "without_rehearsal")
 """The paper's paired conditions: every run has both (every metric pairs against them)."""
 
 
-def check_methods(methods: tuple[str, ...]) -> None:
-    """`methods` must name known methods (`wmjax.methods`), each once, both of the paper's
-    among them."""
-    others = [m for m in methods if m not in PAPER_METHODS]
-    if others:  # the registry imports JAX: a config of the paper's two alone loads without it
-        from wmjax.methods import REGISTRY, is_known  # (and the methods import config)
+BUILTIN_METHODS: dict[str, bool] = {
+    "with_rehearsal": False,
+    "without_rehearsal": False,
+    "real_replay": False,
+    "noise_rehearsal": False,
+    "ewc": True,
+    "l2_snapshot": True,
+    "si": True,
+    "mas": True,
+    "joint": False,
+}
+"""Every built-in method of `wmjax.methods` (one module each, in the order reports list them)
+and whether it has a penalty, so a name may set its strength (`ewc@λ`); `wmjax.methods` checks
+that its registry holds exactly these."""
 
-        penalties = [name for name, method in REGISTRY.items() if method.penalty is not None]
-        _check(
-            all(is_known(m) for m in others),
-            "methods",
-            f"names among {' | '.join(REGISTRY)} (a penalty method also as "
-            f"{', '.join(f'{m}@λ' for m in penalties)})",
-            methods,
-        )
+_REGISTERED: dict[str, bool] = {}
+"""Methods defined outside `wmjax.methods` (`wmjax.methods.register` adds them)."""
+
+
+def declare_method(name: str, has_penalty: bool) -> None:
+    """Make a method of one's own known to configs (`wmjax.methods.register` calls it)."""
+    _REGISTERED[name] = has_penalty
+
+
+def known_methods() -> dict[str, bool]:
+    """Every method a config may name, and whether it has a penalty."""
+    return BUILTIN_METHODS | _REGISTERED
+
+
+def is_known(name: str) -> bool:
+    """`name` is a known method's, or a penalty method's with a strength λ >= 0 (`ewc@1000`)."""
+    known = known_methods()
+    base, at, value = name.partition("@")
+    if not at:
+        return base in known
+    try:
+        return known.get(base, False) and float(value) >= 0
+    except ValueError:
+        return False
+
+
+def check_methods(methods: tuple[str, ...]) -> None:
+    """`methods` must name known methods (`known_methods`), each once, both of the paper's
+    among them."""
+    known = known_methods()
+    penalties = [name for name, has_penalty in known.items() if has_penalty]
+    _check(
+        all(is_known(m) for m in methods),
+        "methods",
+        f"names among {' | '.join(known)} (a penalty method also as "
+        f"{', '.join(f'{m}@λ' for m in penalties)})",
+        methods,
+    )
     _check(len(set(methods)) == len(methods), "methods", "each method at most once", methods)
     missing = [m for m in PAPER_METHODS if m not in methods]
     _check(

@@ -22,6 +22,7 @@ hold several strengths side by side (the λ sweep, docs/methods.md).
 
 from __future__ import annotations
 
+from wmjax.config.methods import BUILTIN_METHODS, declare_method, is_known
 from wmjax.methods import (
     ewc,
     finetune,
@@ -51,6 +52,9 @@ REGISTRY: dict[str, Method] = {
 }
 """Every method wmjax knows, by name, in the order reports list them."""
 
+if {name: m.penalty is not None for name, m in REGISTRY.items()} != BUILTIN_METHODS:
+    raise ImportError("wmjax.config.methods.BUILTIN_METHODS must list every method module here")
+
 METHODS = tuple(REGISTRY)
 """Every built-in method's name, in the order reports list them (`make methods` runs them all)."""
 
@@ -68,6 +72,7 @@ def register(method: Method) -> Method:
     if not method.name.isidentifier():
         raise ValueError(f"method name {method.name!r} is invalid: allowed a Python identifier")
     REGISTRY[method.name] = method
+    declare_method(method.name, method.penalty is not None)
     return method
 
 
@@ -88,17 +93,6 @@ def method_strength(name: str, baselines) -> float:
         return float(value)
     method = REGISTRY[base]
     return 0.0 if method.strength is None else float(method.strength(baselines))
-
-
-def is_known(name: str) -> bool:
-    """`name` is a method's, or a penalty method's with a strength λ >= 0 (`ewc@1000`)."""
-    base, at, value = name.partition("@")
-    if not at:
-        return base in REGISTRY
-    try:
-        return base in REGISTRY and REGISTRY[base].penalty is not None and float(value) >= 0
-    except ValueError:
-        return False
 
 
 __all__ = [
