@@ -124,11 +124,8 @@ def _controller_penalty(
     others: in every exposure where the penalty `accumulates_from_start` (EWC's Fisher of C's
     loss, SI's path integral, MAS's sensitivities gather from the first on, and are 0 until the
     first boundary, as M's), else (L2) once C* is a trained C (as M's)."""
-    method = member.spec
-    if method.penalty is None:
-        return None
-    penalty = method.penalty(programs.config.baselines)
-    if not (plan.remembers or penalty.accumulates_from_start):
+    penalty = member.spec.penalty_for(programs.config.baselines)
+    if penalty is None or not (plan.remembers or penalty.accumulates_from_start):
         return None
     strength = method_strength(member.method, programs.config.baselines)
     anchor = member_slice(state.controller_snapshot, index)

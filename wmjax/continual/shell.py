@@ -302,7 +302,7 @@ def _begin_epoch(
     programs, placement = loop.programs, loop.placement
     freezes = member_mask(plans, "freezes")
     method = members[0].spec  # one penalty method per group (`ExperimentConfig` checks it)
-    penalty = None if method.penalty is None else method.penalty(loop.config.baselines)
+    penalty = method.penalty_for(loop.config.baselines)
     state = programs.begin_epoch(  # elementwise: one call over every device
         state, jnp.asarray(freezes), jnp.asarray(member_mask(plans, "new_exposure")), penalty
     )

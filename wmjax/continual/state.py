@@ -94,7 +94,7 @@ def _group_penalty(programs: LoopPrograms, members: Sequence[Member]) -> Any:
     if not methods:
         return None
     (method,) = methods.values()
-    return method.penalty(programs.config.baselines)
+    return method.penalty_for(programs.config.baselines)
 
 
 def _initial_memory(programs: LoopPrograms, members: Sequence[Member], params: Any) -> Memory:

@@ -106,6 +106,10 @@ class Method:
         if (self.penalty is None) != (self.strength is None):
             raise ValueError(f"method {self.name}: a penalty needs a strength, and only one")
 
+    def penalty_for(self, baselines: Any) -> Penalty | None:
+        """Its penalty with the settings of `baselines` (`BaselinesConfig`), None without one."""
+        return None if self.penalty is None else self.penalty(baselines)
+
     @property
     def rehearses(self) -> bool:
         """Its batches get extra rows after the first exposure."""

@@ -41,7 +41,7 @@ def epoch_variant(methods: Sequence[Method], remembers: np.ndarray, baselines: A
             f"members of one device follow one method, got {sorted({m.name for m in methods})}"
         )
     method, on = methods[0], bool(np.any(remembers))
-    penalty = None if method.penalty is None else method.penalty(baselines)
+    penalty = method.penalty_for(baselines)
     if penalty is not None and not (on or penalty.accumulates_from_start):
         penalty = None
     return Variant(
