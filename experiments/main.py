@@ -32,7 +32,7 @@ def analyze(run: FinishedRun) -> Figures:
             run.config, run.out, run.programs, run.vae_params, run.log
         )
 
-    return run.timed("figures", make)
+    return run.figures(make)
 
 
 def run(config: ExperimentConfig, *, log=print, progress: bool = True) -> dict:

@@ -65,7 +65,7 @@ def analyze(run: FinishedRun) -> Figures:
             ),
         ]
 
-    return run.timed("figures", make)
+    return run.figures(make)
 
 
 def run(config: ExperimentConfig, *, log=print, progress: bool = True) -> dict:

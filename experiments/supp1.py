@@ -60,9 +60,7 @@ def config(preset_name: str) -> ExperimentConfig:
 def analyze(run: FinishedRun) -> Figures:
     """The supplements' figures, then supplement 1's labelling and correlation (added to the
     metrics as `supp1`) and the scorecard (`scorecard`)."""
-    made = run.timed(
-        "figures", lambda: supplementary.supp_figures(run.config, run.out, run.metrics)
-    )
+    made = run.figures(lambda: supplementary.supp_figures(run.config, run.out, run.metrics))
     entry, analysis_figures = run.timed(
         "analysis",
         lambda: supplementary.supp1_analysis(

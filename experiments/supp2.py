@@ -47,9 +47,7 @@ def analyze(run: FinishedRun) -> Figures:
     """The supplements' figures (the decompositions are in the metrics already) and the
     scorecard (`metrics["scorecard"]`)."""
     run.metrics["scorecard"] = claims.supp2_claims(run.metrics, run.config)
-    return run.timed(
-        "figures", lambda: supplementary.supp_figures(run.config, run.out, run.metrics)
-    )
+    return run.figures(lambda: supplementary.supp_figures(run.config, run.out, run.metrics))
 
 
 def run(config: ExperimentConfig, *, log=print, progress: bool = True) -> dict:

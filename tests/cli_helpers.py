@@ -37,10 +37,13 @@ def run_cli(
     popen: bool = False,
     capture: bool = False,
     env: dict | None = None,
+    figures: bool = True,
 ) -> subprocess.CompletedProcess | subprocess.Popen:
     """`python -m wmjax.run --preset smoke --out OUT --data-dir DATA EXTRA...`: waited for
     (output captured), or with `popen` started and returned (output discarded unless
-    `capture`, then piped); `env` adds environment variables."""
+    `capture`, then piped); `env` adds environment variables. `figures=False` adds
+    `--figures.no-enabled`, for the tests that compare metrics only (the figures are about a
+    fifth of a smoke run)."""
     argv = [
         sys.executable,
         "-m",
@@ -52,6 +55,7 @@ def run_cli(
         "--data-dir",
         str(data),
         *extra,
+        *(() if figures else ("--figures.no-enabled",)),
     ]
     env = dict(os.environ, TQDM_DISABLE="1", **(env or {}))
     if popen:

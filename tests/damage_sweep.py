@@ -120,16 +120,19 @@ class Outcome:
         return self.result in ("same metrics", "one error line")
 
 
-def run_case(reference: Path, work: Path, kind: FileKind, how: str, expected: str) -> Outcome:
+def run_case(
+    reference: Path, work: Path, kind: FileKind, how: str, expected: str, *, figures: bool = True
+) -> Outcome:
     """Copy `reference` (a root with run/ and data/ of a finished smoke run) to `work`, damage
-    one file of `kind`, run the same command again and classify what happened."""
+    one file of `kind`, run the same command again (`figures=False`: without drawing the
+    figures) and classify what happened."""
     shutil.rmtree(work, ignore_errors=True)
     shutil.copytree(reference, work)
     (work / "run" / ".lock").unlink(missing_ok=True)
     target = kind.pick(work)
     damage(target, how)
     started = time.perf_counter()
-    done = run_cli(work / "run", work / "data")
+    done = run_cli(work / "run", work / "data", figures=figures)
     seconds = time.perf_counter() - started
     stderr = [line for line in done.stderr.splitlines() if line.strip()]
     if "Traceback" in done.stderr:

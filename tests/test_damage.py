@@ -40,14 +40,14 @@ def test_a_full_disk_ends_with_one_line_and_resumes_once_it_grows(smoke_run, tmp
         print(f"skipped: {reason}")
         pytest.skip(reason)
     try:
-        full = run_cli(disk / "run", smoke_run / "data")
+        full = run_cli(disk / "run", smoke_run / "data", figures=False)
         lines = [line for line in full.stderr.splitlines() if line.strip()]
         assert full.returncode == 1, full.stderr[-2000:]
         assert len(lines) == 1, full.stderr[-3000:]
         assert lines[0].startswith(f"error: cannot write {disk / 'run'}")
         assert "No space left on device (ENOSPC)" in lines[0]
         subprocess.run(["mount", "-o", "remount,size=400m", str(disk)], check=True)
-        resumed = run_cli(disk / "run", smoke_run / "data")
+        resumed = run_cli(disk / "run", smoke_run / "data", figures=False)
         assert resumed.returncode == 0, resumed.stderr[-2000:]
         assert metrics_digest(disk / "run") == metrics_digest(smoke_run / "run")
     finally:
@@ -104,6 +104,11 @@ SUITE_CASES = [
 @pytest.mark.parametrize(("kind", "how"), SUITE_CASES, ids=[f"{k}-{h}" for k, h in SUITE_CASES])
 def test_a_damaged_file_gives_the_same_metrics_or_one_line(smoke_run, tmp_path, kind, how) -> None:
     outcome = run_case(
-        smoke_run, tmp_path / "case", BY_NAME[kind], how, metrics_digest(smoke_run / "run")
+        smoke_run,
+        tmp_path / "case",
+        BY_NAME[kind],
+        how,
+        metrics_digest(smoke_run / "run"),
+        figures=False,  # none of these cases is a figure's
     )
     assert outcome.ok, (outcome.result, outcome.detail)

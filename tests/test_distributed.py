@@ -1,6 +1,6 @@
-"""Several processes in one run (`wmjax.infra.distributed`): two real processes on localhost, one
-CPU device each, train their own groups of members and checkpoint them; process 0 writes the
-metrics, which equal the single-process run's."""
+"""Several processes in one run (`wmjax.infra.distributed`): two real processes on localhost, two
+CPU devices each (as two machines of two cores), train their own groups of members and
+checkpoint them; process 0 writes the metrics, which equal the single-process run's."""
 
 from __future__ import annotations
 
@@ -25,7 +25,6 @@ def test_two_processes_on_localhost_equal_one_process(smoke_run, tmp_path):
     reference = json.loads((smoke_run / "run" / "metrics.json").read_text())
     out = before_the_loop(smoke_run, tmp_path / "run")
     port = free_port()
-    one_device = {"XLA_FLAGS": "--xla_force_host_platform_device_count=1"}
     processes = [
         run_cli(
             out,
@@ -38,7 +37,7 @@ def test_two_processes_on_localhost_equal_one_process(smoke_run, tmp_path):
             str(k),
             popen=True,
             capture=True,
-            env=one_device,
+            figures=False,  # the metrics are what this test compares
         )
         for k in (0, 1)
     ]
@@ -48,8 +47,10 @@ def test_two_processes_on_localhost_equal_one_process(smoke_run, tmp_path):
     assert "2 processes" in outputs[0].splitlines()[0]
     assert "process 1: its members are done" in outputs[1]
     layout = json.loads((out / "layout.json").read_text())
-    assert (layout["processes"], layout["devices"], len(layout["groups"])) == (2, 1, 4)
-    # groups 1 and 3 are process 1's: their checkpoints are its own (not orbax's collective)
+    # each process's two devices train one group (the reference's, so its programs are
+    # the reference run's, from the session's compilation cache on process 0)
+    assert (layout["processes"], layout["devices"], len(layout["groups"])) == (2, 2, 2)
+    # group 1 is process 1's: its checkpoints are its own (not orbax's collective)
     assert list((out / "checkpoints" / "group1").glob("*/state.npz"))
     assert list((out / "checkpoints" / "group0").glob("*/state.npz"))
     assert (out / "tensorboard" / "process1").is_dir()

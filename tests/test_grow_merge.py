@@ -61,11 +61,16 @@ def runs(smoke_run, tmp_path_factory):
     (first / ".lock").unlink(missing_ok=True)
     before = {n: _digests(first / n) for n in ("checkpoints", "exposure_params", "vae")}
     before["log"] = (first / "log.jsonl").read_text()
-    result = run_cli(first, data, "--replications", "4", "--replication-range", "0:2")
+    # the slices draw no figures (a sweep's slices need none): the merged run draws them
+    result = run_cli(
+        first, data, "--replications", "4", "--replication-range", "0:2", figures=False
+    )
     assert result.returncode == 0, result.stderr[-3000:]
     assert "growing" in result.stdout and "only the analysis runs again" in result.stdout
     second = _copy_v(smoke_run, root / "slice1")
-    result = run_cli(second, data, "--replications", "4", "--replication-range", "2:4")
+    result = run_cli(
+        second, data, "--replications", "4", "--replication-range", "2:4", figures=False
+    )
     assert result.returncode == 0, result.stderr[-3000:]
     merged = root / "merged"
     result = _merge(merged, second, first, "--data-dir", data, "--no-progress")
@@ -102,6 +107,7 @@ def test_two_slices_merged_are_one_run_metric_for_metric(runs, smoke_run):
     assert csv == first_csv + second_csv[1:]  # the slice names its replications: 2, 3
     report = (runs["merged"] / "report.md").read_text()
     assert "loss_curves_rep3" in report and "4 replications" in report
+    assert not (runs["slice1"] / "figures").exists()  # drawn by the merge alone
     layout = json.loads((runs["merged"] / "layout.json").read_text())
     assert [m for g in layout["groups"] for m in g if m.startswith("rep2.")]
 

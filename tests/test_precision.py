@@ -110,8 +110,8 @@ def test_mdn_loss_gradient_and_train_step_in_bfloat16_stay_close() -> None:
         model = MDNRNN(compute_dtype=dtype)
         loss_fn = functools.partial(mdn_loss, model=model)
         args = (batch.mu, batch.actions, batch.rewards, batch.dones, batch.mask)
-        losses[dtype] = jax.jit(loss_fn)(state.params, *args)[0]
-        grads[dtype] = jax.jit(jax.grad(lambda p, f=loss_fn, a=args: f(p, *a)[0]))(state.params)
+        loss_and_grad = jax.value_and_grad(lambda p, f=loss_fn, a=args: f(p, *a)[0])
+        losses[dtype], grads[dtype] = jax.jit(loss_and_grad)(state.params)  # one compile
         steps[dtype] = make_mdn_train_step(model, optimizer)(state, batch, KEY)[0].params
     assert _relative(losses["float32"], losses["bfloat16"]) < 5e-3
     # the gradient of the recurrent kernel goes through the hand-written VJP's bf16 matmuls

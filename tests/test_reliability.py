@@ -73,10 +73,10 @@ def test_one_writer_sigterm_at_a_safe_point_and_a_damaged_checkpoint_passed_over
     the newest checkpoint is passed over on resume. The metrics equal an uninterrupted run's."""
     out = before_the_loop(smoke_run, tmp_path / "run")
     data = smoke_run / "data"
-    process = run_cli(out, data, popen=True, capture=True)
+    process = run_cli(out, data, popen=True, capture=True, figures=False)
     lock = out / ".lock"
     wait_for(lambda: lock.exists() and lock.read_text().strip() == str(process.pid), process)
-    second = run_cli(out, data)
+    second = run_cli(out, data, figures=False)
     assert second.returncode == 2
     (line,) = error_lines(second.stderr)
     assert line.startswith("error:") and str(out) in line and f"PID {process.pid}" in line
@@ -93,7 +93,7 @@ def test_one_writer_sigterm_at_a_safe_point_and_a_damaged_checkpoint_passed_over
     data_bytes = bytearray(damaged.read_bytes())
     data_bytes[len(data_bytes) // 2] ^= 0xFF
     damaged.write_bytes(bytes(data_bytes))
-    result = run_cli(out, data)
+    result = run_cli(out, data, figures=False)
     assert result.returncode == 0, result.stderr[-3000:]
     output = (result.stdout + result.stderr).splitlines()
     warnings = [line for line in output if "warning:" in line]

@@ -317,17 +317,7 @@ def test_sigkill_in_the_loop_then_resume_writes_each_point_once(smoke_run, tmp_p
     for name in ("log.jsonl", "rewards.jsonl", "metrics.json", "metrics.csv", "config.json"):
         (out / name).unlink(missing_ok=True)
     (out / ".lock").unlink(missing_ok=True)
-    experiment = tmp_path / "no_figures.py"  # the stages without the figures' 15 s
-    experiment.write_text(
-        "import dataclasses\n"
-        "from wmjax.config.presets import preset\n"
-        "from wmjax.pipeline.stages import run_experiment\n"
-        "def config(name):\n"
-        "    return dataclasses.replace(preset(name), experiment=__file__)\n"
-        "def run(config, **kwargs):\n"
-        "    return run_experiment(config, lambda finished: [], **kwargs)\n"
-    )
-    small = ("--experiment", str(experiment), "--replications", "1")
+    small = ("--figures.no-enabled", "--replications", "1")
     small += ("--schedule.epochs-per-task", "1", "--schedule.exposures-per-task", "1")
     process = run_cli(out, smoke_run / "data", *small, popen=True)
     events = out / EVENTS_DIR
@@ -343,6 +333,8 @@ def test_sigkill_in_the_loop_then_resume_writes_each_point_once(smoke_run, tmp_p
     process.wait()
     result = run_cli(out, smoke_run / "data", *small)
     assert result.returncode == 0, result.stderr[-3000:]
+    assert "[figures] none drawn" in result.stdout and not (out / "figures").exists()
+    assert "![" not in (out / "report.md").read_text()
 
     found = points(out / EVENTS_DIR)
     for tag, values in found.items():

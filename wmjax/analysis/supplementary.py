@@ -161,9 +161,12 @@ def supp1_analysis(
     first = analysed[0]  # the figures show the run's first replication
     schedule = schedules[first.replication]
     made: Figures = []
-    add = plots.run_figure_recorder(out, config.figures.format, made)
-    _label_figures(add, config, schedule, labeller, first.pseudo, first.labels, first.proportions)
-    _loss_figures(add, tasks, first.losses)
+    if config.figures.enabled:
+        add = plots.run_figure_recorder(out, config.figures.format, made)
+        _label_figures(
+            add, config, schedule, labeller, first.pseudo, first.labels, first.proportions
+        )
+        _loss_figures(add, tasks, first.losses)
     entry = _supp1_entry(config, schedule, labeller, first)
     entry["over_replications"] = _over_replications(analysed)
     return entry, made

@@ -437,8 +437,14 @@ class FiguresConfig:
     format: Literal["png", "pdf"] = "png"
     """File format of every figure: `png` (raster, 200 dpi) or `pdf` (vector, for a paper)."""
 
+    enabled: bool = True
+    """Draw the figures (`--figures.no-enabled`: metrics, scorecard and report only, e.g. for
+    the slices or seeds of a sweep whose merged run draws them; the same command with the
+    figures on draws them afterwards from the finished run)."""
+
     def __post_init__(self) -> None:
         _check(self.format in ("png", "pdf"), "figures.format", "'png' or 'pdf'", self.format)
+        _check(isinstance(self.enabled, bool), "figures.enabled", "true or false", self.enabled)
 
 
 @dataclass(frozen=True)

@@ -18,6 +18,7 @@ every group; each run's TensorBoard events under `tensorboard/merged<i>/`. It is
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 from collections.abc import Sequence
@@ -155,6 +156,8 @@ def merge_runs(
     if data_dir is not None:
         overrides["data_dir"] = str(data_dir)
     config = ExperimentConfig.from_dict({**slices[0].recorded, **overrides})
+    # the joined run draws the figures, also where the slices were run without them
+    config = dataclasses.replace(config, figures=dataclasses.replace(config.figures, enabled=True))
     if _merged_from(out) == sources:  # joined before (an analysis that was stopped): resume it
         log(f"[merge] {out} already joins these runs: analysing it again")
         return config

@@ -20,6 +20,7 @@ LOCATION_FIELDS = (
     "out",
     "data_dir",
     "figures.format",
+    "figures.enabled",
     "progress",
     "track",
     "devices",

@@ -295,6 +295,14 @@ class FinishedRun:
         check_stop()
         return value
 
+    def figures(self, make: Callable[[], Figures]) -> Figures:
+        """`make()`'s figures as stage `figures` (`timed`), or none where `figures.enabled`
+        is off."""
+        if not self.config.figures.enabled:
+            self.log("[figures] none drawn (figures.enabled is off)")
+            return []
+        return self.timed("figures", make)
+
 
 def run_experiment(
     config: ExperimentConfig,
