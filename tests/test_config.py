@@ -164,3 +164,15 @@ def test_methods_sweep_definition(name):
     defaults = BaselinesConfig()
     assert defaults.ewc_lambda in sweep.EWC_LAMBDAS and defaults.l2_lambda in sweep.L2_LAMBDAS
     assert defaults.si_lambda in sweep.SI_LAMBDAS and defaults.mas_lambda in sweep.MAS_LAMBDAS
+
+
+def test_figures_can_be_switched_off_and_a_resume_may_switch_them():
+    from wmjax.config.sections import FiguresConfig
+    from wmjax.pipeline.rundir import LOCATION_FIELDS
+
+    config = parse_experiment(["--preset", "smoke", "--figures.no-enabled"])
+    assert not config.figures.enabled and config.figures.format == "png"
+    assert parse_experiment(["--preset", "smoke"]).figures.enabled
+    assert "figures.enabled" in LOCATION_FIELDS  # presentation: never changes a number
+    with pytest.raises(ConfigError, match="figures.enabled"):
+        FiguresConfig(enabled="yes")
