@@ -439,8 +439,8 @@ class FiguresConfig:
 
     enabled: bool = True
     """Draw the figures (`--figures.no-enabled`: metrics, scorecard and report only, e.g. for
-    the slices or seeds of a sweep whose merged run draws them; the same command with the
-    figures on draws them afterwards from the finished run)."""
+    the slices of a run that `wmjax.merge` joins and draws; the same command with the figures
+    on draws them afterwards from the finished run)."""
 
     def __post_init__(self) -> None:
         _check(self.format in ("png", "pdf"), "figures.format", "'png' or 'pdf'", self.format)
