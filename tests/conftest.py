@@ -26,13 +26,24 @@ else:
     _CACHE = tempfile.mkdtemp(prefix="wmjax-jax-cache-")
     os.environ[_CACHE_OF_SESSION] = _CACHE  # inherited by the xdist workers
     atexit.register(shutil.rmtree, _CACHE, ignore_errors=True)
+    atexit.register(shutil.rmtree, f"{_CACHE}-O0", ignore_errors=True)
 os.environ["JAX_COMPILATION_CACHE_DIR"] = _CACHE  # inherited by the CLI subprocesses
 os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
-os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
+_FLAGS = os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
+# This process's own programs compile at LLVM's -O0: the in-process tests' programs are small
+# and run for seconds, so compiling them is most of their time (-O0 took a sixth off five of
+# these files on the AMD Zen 3). The CLI subprocesses keep the production flags, and
+# with them the golden numbers, which -O0 moves in the fifth digit. The backend reads
+# XLA_FLAGS once, when it starts (here); the compilation cache keys on XLA_FLAGS as it reads
+# them later, so this process's executables go to a cache of their own.
+os.environ["XLA_FLAGS"] = f"{_FLAGS} --xla_backend_optimization_level=0"
 
 import jax  # noqa: E402
 
-jax.config.update("jax_compilation_cache_dir", _CACHE)  # in case jax was imported earlier
+jax.devices()
+os.environ["XLA_FLAGS"] = _FLAGS  # what the CLI subprocesses inherit
+os.makedirs(f"{_CACHE}-O0", exist_ok=True)
+jax.config.update("jax_compilation_cache_dir", f"{_CACHE}-O0")
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 
 import numpy as np  # noqa: E402
