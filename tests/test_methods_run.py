@@ -19,6 +19,14 @@ from wmjax.methods import METHODS
 TASK_METRICS = (*field_metrics.TASK_METRICS, "gap_closed")
 
 
+def _unchanged(a, b) -> bool:
+    """Whether a parameter leaf of the run equals the one this process initialises, to the
+    rounding of the compiler's level: the run's programs compile at XLA's default level, this
+    process's at -O0 (conftest.py), and the two inits differ in the last bits (6e-8 seen). A
+    trained leaf moves by far more than 1e-6."""
+    return np.allclose(np.asarray(a), np.asarray(b), rtol=0.0, atol=1e-6)
+
+
 @pytest.fixture(scope="module")
 def methods_run(smoke_run, tmp_path_factory):
     """The methods experiment on the reference run's data and V, with C on (`--a2c.enabled`;
@@ -269,7 +277,7 @@ def test_each_group_kept_what_its_method_says(methods_run):
 
     start, noise = final["noise_rehearsal"]
     for a, b in zip(jax.tree.leaves(start.snapshot), jax.tree.leaves(noise.snapshot), strict=True):
-        np.testing.assert_array_equal(a, b)  # M* never left the untrained initial M
+        assert _unchanged(a, b)  # M* never left the untrained initial M
     for method, importances in [
         ("ewc", final["ewc"][1].penalty_state.total),  # the Fisher
         ("mas", final["mas"][1].penalty_state.total),  # the output sensitivities
@@ -280,7 +288,7 @@ def test_each_group_kept_what_its_method_says(methods_run):
         assert method == "si" or np.all(total >= 0), method
     start, paper = final["with_rehearsal"]
     pairs = zip(jax.tree.leaves(start.snapshot), jax.tree.leaves(paper.snapshot), strict=True)
-    assert any(np.any(np.asarray(a) != np.asarray(b)) for a, b in pairs)
+    assert not all(_unchanged(a, b) for a, b in pairs)
 
 
 def test_every_method_with_c_keeps_c_star_its_own_way(methods_run):
@@ -339,7 +347,7 @@ def test_every_method_with_c_keeps_c_star_its_own_way(methods_run):
             jax.tree.leaves(final.controller_snapshot),
             strict=True,
         )
-        same = [np.array_equal(a, b) for a, b in pairs]
+        same = [_unchanged(a, b) for a, b in pairs]
         if members[0].method == "noise_rehearsal":
             assert all(same)  # C* never left the untrained initial C
         else:
@@ -349,7 +357,7 @@ def test_every_method_with_c_keeps_c_star_its_own_way(methods_run):
             jax.tree.leaves(final.controller.params),
             strict=True,
         )
-        assert any(np.any(np.asarray(a) != np.asarray(b)) for a, b in moved)  # C trained
+        assert not all(_unchanged(a, b) for a, b in moved)  # C trained
         kept = final.controller.penalty_state
         if members[0].method in ("ewc", "mas"):  # C's own importances, consolidated, >= 0
             total = np.concatenate([np.ravel(x) for x in jax.tree.leaves(kept.total)])
