@@ -40,11 +40,14 @@ os.environ["XLA_FLAGS"] = f"{_FLAGS} --xla_backend_optimization_level=0"
 
 import jax  # noqa: E402
 
+from wmjax.infra.runtime import share_compiles_across_host_devices  # noqa: E402
+
 jax.devices()
 os.environ["XLA_FLAGS"] = _FLAGS  # what the CLI subprocesses inherit
 os.makedirs(f"{_CACHE}-O0", exist_ok=True)
 jax.config.update("jax_compilation_cache_dir", f"{_CACHE}-O0")
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+share_compiles_across_host_devices()  # as the CLI runs do: one compile for both host devices
 
 import numpy as np  # noqa: E402
 from cli_helpers import run_cli  # noqa: E402

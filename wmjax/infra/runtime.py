@@ -1,7 +1,8 @@
 """The JAX runtime of a run, set up once by the entry point before anything compiles: one XLA
 host device per core on a CPU (`host_devices_flag`, so the members of a group train on
 separate cores), the persistent compilation cache (so a resumed or repeated run loads its
-programs instead of compiling them again) and a one-line description of the devices. JAX is
+programs instead of compiling them again, and a program compiles once for all host devices,
+`share_compiles_across_host_devices`) and a one-line description of the devices. JAX is
 imported only inside the functions: the entry point imports this module before JAX starts."""
 
 from __future__ import annotations
@@ -50,7 +51,41 @@ def enable_compilation_cache() -> str | None:
     import jax
 
     jax.config.update("jax_compilation_cache_dir", directory)
+    share_compiles_across_host_devices()
     return directory
+
+
+def share_compiles_across_host_devices() -> None:
+    """Key the persistent cache's CPU programs without their device assignment, as JAX does
+    for GPUs: a group's members run the same program on each host device
+    (`wmjax.continual.placement`), which JAX otherwise compiles once per device. The second
+    device then loads the first one's executable, deserialised for its own device (JAX passes
+    the current compile options to the load). A CPU executable does not depend on which host
+    device runs it: the smoke run's metrics.json is the same bit for bit either way. Idempotent;
+    other platforms keep JAX's keys. This wraps `jax._src.cache_key.get`, a private function
+    (JAX is pinned in constraints.txt; `tests/test_runtime.py` fails if the wrap stops
+    working)."""
+    import copy
+
+    import numpy as np
+    from jax._src import cache_key
+    from jax._src.lib import xla_client
+
+    if getattr(cache_key.get, "shares_host_devices", False):
+        return
+    keyed = cache_key.get
+
+    def get(module, devices, compile_options, backend, *args, **kwargs):
+        assignment = compile_options.device_assignment
+        if backend.platform == "cpu" and assignment is not None:
+            shape = (assignment.replica_count(), assignment.computation_count())
+            compile_options = copy.deepcopy(compile_options)
+            canonical = np.arange(shape[0] * shape[1]).reshape(shape)
+            compile_options.device_assignment = xla_client.DeviceAssignment.create(canonical)
+        return keyed(module, devices, compile_options, backend, *args, **kwargs)
+
+    get.shares_host_devices = True
+    cache_key.get = get
 
 
 def describe_devices() -> str:
