@@ -106,7 +106,7 @@ def test_from_dict_defaults_sections_a_run_predates():
     config = ExperimentConfig.from_dict(upgrade_recorded(recorded))
     assert config.a2c.env_groups == 1  # stepped its envs in lockstep
     assert config.vae.patch_products is False  # trained V with XLA's convolutions
-    assert ExperimentConfig().vae.patch_products is True
+    assert ExperimentConfig().vae.patch_products == "auto"  # the CPU's faster form, resolved
     assert config.figures.format == "png" and config.progress and not config.track
     assert config.tasks == ExperimentConfig().tasks and isinstance(config.tasks, tuple)
     assert config.data.seed == 3  # collected with the master seed before data.seed existed

@@ -115,6 +115,13 @@ def flag_of(field: str, root: type = ExperimentConfig) -> str:
     `flag_of("data.rollouts_per_game") == "--data.rollouts-per-game"`. A ValueError where
     `root` has no such field, so a renamed field fails where its flag is derived instead of
     naming a flag that no longer exists."""
+    field_type(field, root)
+    return "--" + field.replace("_", "-")
+
+
+def field_type(field: str, root: type = ExperimentConfig) -> object:
+    """The annotation of the field `field` (a dotted path through sections) of `root`; a
+    ValueError where there is no such field."""
     section: object = root
     for name in field.split("."):
         if not dataclasses.is_dataclass(section) or name not in {
@@ -122,7 +129,7 @@ def flag_of(field: str, root: type = ExperimentConfig) -> str:
         }:
             raise ValueError(f"{field!r} is not a field of {root.__name__}")
         section = typing.get_type_hints(section)[name]
-    return "--" + field.replace("_", "-")
+    return section
 
 
 def peek(argv: Sequence[str], flag: str, default: str, allowed: Sequence[str] | None = None) -> str:

@@ -94,6 +94,7 @@ def _smoke() -> ExperimentConfig:
             test_samples=32,
             encode_batch=64,
             test_batch=64,
+            patch_products=True,  # one form on every CPU: the golden numbers are this one's
         ),
         mdn=_replace(
             base.mdn,

@@ -122,10 +122,12 @@ class VAEConfig:
     """KL floor per latent dim when kl_tolerance is on."""
     formulation: Literal["fast", "plain"] = "fast"
     """Conv formulation: `fast` (space-to-depth / phase convs, same parameters) or `plain` flax."""
-    patch_products: bool = True
+    patch_products: bool | Literal["auto"] = "auto"
     """The fast formulation's stride-1 convs as patch matrix products in training too (false:
-    XLA's convolutions there; forward-only encoding uses the products either way). Faster on
-    the AMD EPYC (Zen 1) measured in docs/timings.md; the choice changes V's rounding only."""
+    XLA's convolutions there; forward-only encoding uses the products either way). "auto":
+    the form measured faster on this CPU (`wmjax.infra.hardware.resolve_patch_products`:
+    XLA's convolutions on AMD's family 19h, the products elsewhere; docs/timings.md), and a
+    resumed run keeps the form it started with. The choice changes V's rounding only."""
     test_samples: int = 10_000
     """Test frames scored after every V epoch (a fixed subset)."""
     encode_batch: int = 256
@@ -161,9 +163,9 @@ class VAEConfig:
             self.formulation,
         )
         _check(
-            isinstance(self.patch_products, bool),
+            isinstance(self.patch_products, bool) or self.patch_products == "auto",
             "vae.patch_products",
-            "true or false",
+            "true, false or 'auto'",
             self.patch_products,
         )
         _check_positive_ints(self, "vae", ("test_samples", "encode_batch", "test_batch"))

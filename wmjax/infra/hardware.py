@@ -27,6 +27,8 @@ class CpuInfo(NamedTuple):
     model: str
     cores: int  # the cores this process may run on
     flags: frozenset[str]
+    vendor: str = ""  # /proc/cpuinfo's vendor_id: "AuthenticAMD", "GenuineIntel"
+    family: int | None = None  # its "cpu family": 23 (17h) Zen 1 and 2, 25 (19h) Zen 3 and 4
 
     @property
     def extensions(self) -> list[str]:
@@ -37,7 +39,13 @@ class CpuInfo(NamedTuple):
         return f"{self.model}, {self.cores} cores, {' '.join(self.extensions) or 'no AVX2'}"
 
     def to_dict(self) -> dict:
-        return {"model": self.model, "cores": self.cores, "extensions": self.extensions}
+        return {
+            "model": self.model,
+            "cores": self.cores,
+            "extensions": self.extensions,
+            "vendor": self.vendor,
+            "family": self.family,
+        }
 
 
 def parse_cpuinfo(text: str, cores: int) -> CpuInfo:
@@ -47,7 +55,14 @@ def parse_cpuinfo(text: str, cores: int) -> CpuInfo:
         key, _, value = line.partition(":")
         fields.setdefault(key.strip(), value.strip())
     model = fields.get("model name") or platform.processor() or "unknown CPU"
-    return CpuInfo(model, cores, frozenset(fields.get("flags", "").split()))
+    family = fields.get("cpu family", "")
+    return CpuInfo(
+        model,
+        cores,
+        frozenset(fields.get("flags", "").split()),
+        fields.get("vendor_id", ""),
+        int(family) if family.isdigit() else None,
+    )
 
 
 def cpu_info() -> CpuInfo:
@@ -73,6 +88,24 @@ def resolve_compute_dtype(requested: str, backend: str, cpu: CpuInfo) -> tuple[s
     return "float32", "auto: this CPU has no native bfloat16 (no AMX-BF16 or AVX512-BF16)"
 
 
+ZEN3_FAMILY = 25
+"""AMD's family 19h (Zen 3 and Zen 4): the CPUs where XLA's convolutions run V's train step
+faster than the patch products (0.83× the other way on a Zen 3; docs/timings.md)."""
+
+
+def resolve_patch_products(requested: bool | str, backend: str, cpu: CpuInfo) -> tuple[bool, str]:
+    """(patch products or not, why) for `vae.patch_products = requested`: "auto" picks, per
+    CPU, the form of V's train step measured faster there (docs/timings.md): XLA's
+    convolutions on AMD's family 19h (Zen 3: the products at 0.83× of them), the patch
+    products elsewhere (Zen 1: 1.38× of the convolutions; the form every other machine has
+    run, GPUs included)."""
+    if requested != "auto":
+        return bool(requested), "set explicitly"
+    if backend == "cpu" and cpu.vendor == "AuthenticAMD" and cpu.family == ZEN3_FAMILY:
+        return False, "auto: XLA's convolutions, faster on AMD's family 19h"
+    return True, "auto: patch products"
+
+
 def concrete_compute_dtype(requested: str) -> str:
     """`requested`, or what "auto" means on this process's default JAX backend and CPU."""
     if requested != "auto":
@@ -80,3 +113,12 @@ def concrete_compute_dtype(requested: str) -> str:
     import jax
 
     return resolve_compute_dtype(requested, jax.default_backend(), cpu_info())[0]
+
+
+def concrete_patch_products(requested: bool | str) -> bool:
+    """`requested`, or what "auto" means on this process's default JAX backend and CPU."""
+    if requested != "auto":
+        return bool(requested)
+    import jax
+
+    return resolve_patch_products(requested, jax.default_backend(), cpu_info())[0]

@@ -1,6 +1,6 @@
-"""What a run computes on: `resolve_precision` makes the config's `auto` dtype concrete (the
-dtype the run directory started with, else what this device computes natively) and
-`machine_record` is what timings.json says the times were measured on."""
+"""What a run computes on: `resolve_for_machine` makes the config's `auto` choices concrete (the
+dtype and V's form the run directory started with, else what this machine computes natively
+or fastest) and `machine_record` is what timings.json says the times were measured on."""
 
 from __future__ import annotations
 
@@ -9,32 +9,46 @@ import json
 from pathlib import Path
 
 from wmjax.config import ExperimentConfig
-from wmjax.infra.hardware import cpu_info, resolve_compute_dtype
+from wmjax.config.experiment import upgrade_recorded
+from wmjax.infra.hardware import cpu_info, resolve_compute_dtype, resolve_patch_products
 from wmjax.infra.progress import Log
 
 
-def resolve_precision(config: ExperimentConfig, log: Log = print) -> ExperimentConfig:
-    """`config` with `precision.compute_dtype` concrete: "auto" becomes the dtype a run in
-    `config.run_dir` started with (its config.json), or else what this device computes
-    natively (`wmjax.infra.hardware`); one log line names the dtype, why, and the CPU."""
+def resolve_for_machine(config: ExperimentConfig, log: Log = print) -> ExperimentConfig:
+    """`config` with `precision.compute_dtype` and `vae.patch_products` concrete: "auto"
+    becomes what a run in `config.run_dir` started with (its config.json), or else what this
+    device computes natively (the dtype) or measured fastest (V's form; both by
+    `wmjax.infra.hardware`); a log line each names the choice, why, and (the dtype's) the
+    CPU."""
     import jax
 
-    requested, cpu = config.precision.compute_dtype, cpu_info()
-    recorded = _recorded(config).get("precision", {}).get("compute_dtype")
-    if requested == "auto" and recorded in ("float32", "bfloat16"):
-        dtype, why = recorded, "auto: the dtype this run directory started with"
+    backend, cpu, recorded = jax.default_backend(), cpu_info(), _recorded(config)
+    requested = config.precision.compute_dtype
+    started = recorded.get("precision", {}).get("compute_dtype")
+    if requested == "auto" and started in ("float32", "bfloat16"):
+        dtype, why = started, "auto: the dtype this run directory started with"
     else:
-        dtype, why = resolve_compute_dtype(requested, jax.default_backend(), cpu)
+        dtype, why = resolve_compute_dtype(requested, backend, cpu)
     log(f"[run] computing in {dtype} ({why}); CPU: {cpu.describe()}")
+    requested = config.vae.patch_products
+    started = recorded.get("vae", {}).get("patch_products")
+    if requested == "auto" and isinstance(started, bool):
+        products, why = started, "auto: the form this run directory started with"
+    else:
+        products, why = resolve_patch_products(requested, backend, cpu)
+    form = "patch products" if products else "XLA's convolutions"
+    log(f"[run] V trains its stride-1 convolutions as {form} ({why})")
     return dataclasses.replace(
-        config, precision=dataclasses.replace(config.precision, compute_dtype=dtype)
+        config,
+        precision=dataclasses.replace(config.precision, compute_dtype=dtype),
+        vae=dataclasses.replace(config.vae, patch_products=products),
     )
 
 
 def _recorded(config: ExperimentConfig) -> dict:
     path = Path(config.run_dir).absolute() / "config.json"
     try:
-        return json.loads(path.read_text())
+        return upgrade_recorded(json.loads(path.read_text()))
     except (OSError, ValueError):
         return {}  # no run there yet (a damaged one is reported by prepare_run_dir)
 

@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from wmjax.config import ConfigError, ExperimentConfig, upgrade_recorded
-from wmjax.config.cli import flag_of
+from wmjax.config.cli import field_type, flag_of
 from wmjax.config.experiment import parse_replication_range
 from wmjax.infra.io import DamagedFile, write_json_atomic
 from wmjax.infra.progress import Log
@@ -140,8 +140,9 @@ def growth_command(config: ExperimentConfig, replications: int) -> str:
     recorded = json.loads(json.dumps(config.to_dict()))
     skip = {"experiment", "preset", "seed", "replications", "replication_range"}
     skip |= {f for f in LOCATION_FIELDS if f not in ("out", "data_dir", "devices")}
-    if _nested(default, "precision.compute_dtype") == "auto":
-        skip.add("precision.compute_dtype")
+    for field in ("precision.compute_dtype", "vae.patch_products"):
+        if _nested(default, field) == "auto":  # the run directory keeps what it resolved to
+            skip.add(field)
     for field in _changed_fields(json.loads(json.dumps(default)), recorded):
         if field not in skip:
             words += _flag_words(field, _nested(recorded, field))
@@ -158,7 +159,7 @@ def _nested(tree: dict, field: str) -> Any:
 def _flag_words(field: str, value: Any) -> list[str]:
     """The command-line words that set `field` to `value` (tyro's forms)."""
     flag = flag_of(field)
-    if isinstance(value, bool):
+    if isinstance(value, bool) and field_type(field) is bool:  # tyro's pair of flags
         if value:
             return [flag]
         head, _, name = flag.removeprefix("--").rpartition(".")

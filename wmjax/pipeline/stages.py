@@ -52,7 +52,7 @@ from wmjax.infra.progress import Log, progress_iter
 from wmjax.infra.rng import Domain, VaeStream, named_rng
 from wmjax.infra.tracking import Tracker, open_tracker, summary_scalars
 from wmjax.pipeline import provenance
-from wmjax.pipeline.machine import machine_record, resolve_precision
+from wmjax.pipeline.machine import machine_record, resolve_for_machine
 from wmjax.pipeline.rundir import (  # noqa: F401 (LOCATION_FIELDS, prepare_run_dir: re-exported)
     LOCATION_FIELDS,
     prepare_run_dir,
@@ -315,7 +315,7 @@ def run_experiment(
     `analyze` (the experiment's figures and analysis: (caption, relative path) figures), and
     the report, holding the run directory's lock throughout (a second process is refused).
     Returns the metrics."""
-    config = resolve_precision(config, log)
+    config = resolve_for_machine(config, log)
     if not distributed.current().is_main:
         return _run_member_process(config, log=log, progress=progress and config.progress)
     with exclusive(config.run_dir, what="a run"):

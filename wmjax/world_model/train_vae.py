@@ -25,6 +25,7 @@ import optax
 
 from wmjax.infra.checkpoint import restore_latest_verified, save_checkpoint
 from wmjax.infra.guards import Diverged, all_finite, check_stop
+from wmjax.infra.hardware import concrete_patch_products
 from wmjax.infra.progress import progress_bar, progress_write
 from wmjax.infra.rng import Domain, VaeStream, named_key, named_rng
 from wmjax.infra.tracking import Tracker, vae_epoch_scalars
@@ -76,7 +77,7 @@ def make_vae(cfg: Any, compute_dtype: str = "float32") -> VAE:
         latent_dim=cfg.latent_dim,
         formulation=cfg.formulation,
         compute_dtype=compute_dtype,
-        patches=cfg.patch_products,
+        patches=concrete_patch_products(cfg.patch_products),
     )
 
 
