@@ -1,10 +1,13 @@
 """V's training step at B = 32 on this machine: the fast formulation against the plain flax one
 (same parameters), and against a PyTorch reference of the same network and step.
 
+"fast" is the fast formulation in the form a run trains it on this machine
+(`vae.patch_products = auto`: XLA's convolutions on AMD's family 19h, patch products elsewhere).
+
 Metrics: compile_s_{fast,plain} (first call: trace + compile + one step), train_images_per_s_
-{fast,plain} (median step), speedup_fast_vs_plain (target >= 3), train_images_per_s_xla_conv
-and patches_vs_xla_conv (the fast formulation with `vae.patch_products=false`: its stride-1
-convs left to XLA's convolution under the gradient), train_gflops_fast (V's own FLOPs per image,
+{fast,plain} (median step), speedup_fast_vs_plain (target >= 3), train_images_per_s_patches,
+train_images_per_s_xla_conv and patches_vs_xla_conv (the fast formulation's stride-1 convs as
+patch products, and left to XLA's convolution under the gradient), train_gflops_fast (V's own FLOPs per image,
 `bench.flops`, at the fast rate), fraction_of_peak (of the cores' float32 FMA peak),
 gemm_gflops (a 2048² float32 matrix product measured in the same run) and fraction_of_gemm
 (the fast step's FLOP rate against it), and, when torch is installed,
@@ -29,6 +32,7 @@ import numpy as np
 
 from bench.common import time_call, torch_available, torch_rates_in_subprocess
 from wmjax.config import VAEConfig
+from wmjax.infra.hardware import concrete_patch_products
 from wmjax.models.losses import KL_TOLERANCE
 from wmjax.models.vae import VAE
 from wmjax.world_model.train_vae import (
@@ -167,20 +171,31 @@ def _fraction_of_peak(report: Callable[[str, float, str], None], images_per_s: f
 
 def run(report: Callable[[str, float, str], None]) -> None:
     print(f"note: load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores at the start")
-    compile_fast, step_fast = _jax_step("fast")
+    # "fast" is the form a run trains V in on this machine (`vae.patch_products = auto`)
+    products = concrete_patch_products("auto")
+    print(f"note: a run on this CPU trains V {'in patch products' if products else 'in XLA convs'}")
+    compile_products, step_products = _jax_step("fast")
     compile_plain, step_plain = _jax_step("plain")
-    _, step_xla_conv = _jax_step("fast", patches=False)
-    _, step_bf16 = _jax_step("fast", "bfloat16")
-    report("compile_s_fast", compile_fast, "s")
+    compile_xla_conv, step_xla_conv = _jax_step("fast", patches=False)
+    _, step_bf16 = _jax_step("fast", "bfloat16", patches=products)
+    step_fast = step_products if products else step_xla_conv
+    report("compile_s_fast", compile_products if products else compile_xla_conv, "s")
     report("compile_s_plain", compile_plain, "s")
-    runs = {"fast": step_fast, "plain": step_plain, "xla_conv": step_xla_conv, "bf16": step_bf16}
+    runs = {
+        "products": step_products,
+        "plain": step_plain,
+        "xla_conv": step_xla_conv,
+        "bf16": step_bf16,
+    }
     medians = _interleaved_medians(runs)
+    medians["fast"] = medians["products" if products else "xla_conv"]
     fast_rate, plain_rate = BATCH / medians["fast"], BATCH / medians["plain"]
     report("train_images_per_s_fast", fast_rate, "images/s")
     report("train_images_per_s_plain", plain_rate, "images/s")
     report("speedup_fast_vs_plain", fast_rate / plain_rate, "x")
     report("train_images_per_s_xla_conv", BATCH / medians["xla_conv"], "images/s")
-    report("patches_vs_xla_conv", medians["xla_conv"] / medians["fast"], "x")
+    report("train_images_per_s_patches", BATCH / medians["products"], "images/s")
+    report("patches_vs_xla_conv", medians["xla_conv"] / medians["products"], "x")
     report("train_images_per_s_bf16", BATCH / medians["bf16"], "images/s")
     report("bf16_vs_f32", medians["fast"] / medians["bf16"], "x")
     _fraction_of_peak(report, fast_rate)
