@@ -174,21 +174,18 @@ def run(report: Callable[[str, float, str], None]) -> None:
     # "fast" is the form a run trains V in on this machine (`vae.patch_products = auto`)
     products = concrete_patch_products("auto")
     print(f"note: a run on this CPU trains V {'in patch products' if products else 'in XLA convs'}")
-    compile_products, step_products = _jax_step("fast")
-    compile_plain, step_plain = _jax_step("plain")
-    compile_xla_conv, step_xla_conv = _jax_step("fast", patches=False)
-    _, step_bf16 = _jax_step("fast", "bfloat16", patches=products)
-    step_fast = step_products if products else step_xla_conv
-    report("compile_s_fast", compile_products if products else compile_xla_conv, "s")
-    report("compile_s_plain", compile_plain, "s")
-    runs = {
-        "products": step_products,
-        "plain": step_plain,
-        "xla_conv": step_xla_conv,
-        "bf16": step_bf16,
+    fast = "products" if products else "xla_conv"
+    steps = {
+        "products": _jax_step("fast"),
+        "plain": _jax_step("plain"),
+        "xla_conv": _jax_step("fast", patches=False),
+        "bf16": _jax_step("fast", "bfloat16", patches=products),
     }
-    medians = _interleaved_medians(runs)
-    medians["fast"] = medians["products" if products else "xla_conv"]
+    compile_fast, step_fast = steps[fast]
+    report("compile_s_fast", compile_fast, "s")
+    report("compile_s_plain", steps["plain"][0], "s")
+    medians = _interleaved_medians({name: step for name, (_, step) in steps.items()})
+    medians["fast"] = medians[fast]
     fast_rate, plain_rate = BATCH / medians["fast"], BATCH / medians["plain"]
     report("train_images_per_s_fast", fast_rate, "images/s")
     report("train_images_per_s_plain", plain_rate, "images/s")
@@ -219,7 +216,7 @@ def run(report: Callable[[str, float, str], None]) -> None:
 
     # both sides in bf16: JAX's fast step with compute_dtype=bfloat16 against torch's autocast
     torch_bf16 = torch_rates_in_subprocess("bench.bench_vae", "torch_images_per_s", True)
-    bf16_again = BATCH / _interleaved_medians({"bf16": step_bf16})["bf16"]
+    bf16_again = BATCH / _interleaved_medians({"bf16": steps["bf16"][1]})["bf16"]
     best_torch_bf16 = max(torch_bf16["default"], torch_bf16["1"])
     report("torch_train_images_per_s_bf16", best_torch_bf16, "images/s")
     report("fast_vs_torch_bf16", bf16_again / best_torch_bf16, "x")

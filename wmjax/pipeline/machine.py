@@ -23,19 +23,21 @@ def resolve_for_machine(config: ExperimentConfig, log: Log = print) -> Experimen
     import jax
 
     backend, cpu, recorded = jax.default_backend(), cpu_info(), _recorded(config)
-    requested = config.precision.compute_dtype
     started = recorded.get("precision", {}).get("compute_dtype")
-    if requested == "auto" and started in ("float32", "bfloat16"):
-        dtype, why = started, "auto: the dtype this run directory started with"
-    else:
-        dtype, why = resolve_compute_dtype(requested, backend, cpu)
+    dtype, why = _kept_or_resolved(
+        config.precision.compute_dtype,
+        started if started in ("float32", "bfloat16") else None,
+        "dtype",
+        lambda requested: resolve_compute_dtype(requested, backend, cpu),
+    )
     log(f"[run] computing in {dtype} ({why}); CPU: {cpu.describe()}")
-    requested = config.vae.patch_products
     started = recorded.get("vae", {}).get("patch_products")
-    if requested == "auto" and isinstance(started, bool):
-        products, why = started, "auto: the form this run directory started with"
-    else:
-        products, why = resolve_patch_products(requested, backend, cpu)
+    products, why = _kept_or_resolved(
+        config.vae.patch_products,
+        started if isinstance(started, bool) else None,
+        "form",
+        lambda requested: resolve_patch_products(requested, backend, cpu),
+    )
     form = "patch products" if products else "XLA's convolutions"
     log(f"[run] V trains its stride-1 convolutions as {form} ({why})")
     return dataclasses.replace(
@@ -43,6 +45,14 @@ def resolve_for_machine(config: ExperimentConfig, log: Log = print) -> Experimen
         precision=dataclasses.replace(config.precision, compute_dtype=dtype),
         vae=dataclasses.replace(config.vae, patch_products=products),
     )
+
+
+def _kept_or_resolved(requested, started, what: str, resolve) -> tuple:
+    """(value, why): for "auto", the value a run directory `started` with (None: none
+    recorded), else `resolve(requested)`."""
+    if requested == "auto" and started is not None:
+        return started, f"auto: the {what} this run directory started with"
+    return resolve(requested)
 
 
 def _recorded(config: ExperimentConfig) -> dict:
