@@ -30,7 +30,7 @@ that edge; those edges were measured in a run of the sweep's methods at 1e5..1e8
 0.001, 0.01 (`--methods`)."""
 SI_LAMBDAS = (0.01, 0.1, 1.0, 10.0, 100.0)
 MAS_LAMBDAS = (0.01, 0.1, 1.0, 10.0, 100.0)
-"""Not run yet: four decades around their papers' λ = 1 (SI's c, MAS's λ)."""
+"""Four decades around their papers' λ = 1 (SI's c, MAS's λ); their run is in docs/methods.md."""
 REPLICATIONS = {"smoke": 1, "cpu": 2, "paper": 5}
 
 

@@ -98,12 +98,12 @@ class BaselinesConfig:
     """λ of l2_snapshot's penalty λ/2 · Σ (θ − θ*)²: the best of the same sweep's first run
     (its second could not tell 0.001 from it)."""
     si_lambda: float = 1.0
-    """λ of synaptic intelligence's penalty λ/2 · Σ Ω (θ − θ*)² (not yet swept: the paper's
-    c = 1 order; docs/methods.md)."""
+    """λ of synaptic intelligence's penalty λ/2 · Σ Ω (θ − θ*)²: the best of the SI and MAS
+    sweep in docs/methods.md."""
     si_damping: float = 1e-3
     """ξ of SI's Ω ← Ω + ω / ((Δθ)² + ξ) (Zenke et al.'s 1e-3)."""
-    mas_lambda: float = 1.0
-    """λ of MAS's penalty λ/2 · Σ Ω (θ − θ*)² (not yet swept: Aljundi et al.'s λ = 1)."""
+    mas_lambda: float = 0.1
+    """λ of MAS's penalty λ/2 · Σ Ω (θ − θ*)²: the best of the same sweep."""
     mas_decay: float = 0.9
     """γ of MAS's online importances: Ω ← γ Ω + Ω_exposure (as EWC's)."""
 
