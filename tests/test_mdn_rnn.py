@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from wmjax.models.controller import Controller
-from wmjax.models.mdn_rnn import MDNRNN, FusedLSTM, lstm_recurrence, zero_carry
+from wmjax.models.mdn_rnn import MDNRNN, FusedLSTM, _project, lstm_recurrence, zero_carry
 
 
 def test_fused_lstm_equals_linen_lstm_cell() -> None:
@@ -119,3 +119,21 @@ def test_lstm_recurrence_gradient_equals_autodiff_of_scan() -> None:
     grads = jax.grad(objective(lstm_recurrence), argnums=(0, 1, 2, 3))(*args)
     expected = jax.grad(objective(reference), argnums=(0, 1, 2, 3))(*args)
     chex.assert_trees_all_close(grads, expected, rtol=1e-4, atol=1e-5)
+
+
+def test_input_projection_vjp_equals_autodiff_under_jit() -> None:
+    """The hand-written VJP of the input projection against autodiff of x @ W + b, under
+    `jax.jit`, for x, the kernel and the bias, and a numpy recomputation of the kernel's
+    gradient Σ_{t,b} x_tb ⊗ d_tb."""
+    T, B, L, G = 4, 3, 5, 8
+    keys = jax.random.split(jax.random.key(1), 4)
+    x = jax.random.normal(keys[0], (T, B, L))
+    kernel = jax.random.normal(keys[1], (L, G))
+    bias = jax.random.normal(keys[2], (G,))
+    d_out = jax.random.normal(keys[3], (T, B, G))
+    out, vjp = jax.jit(lambda *a: jax.vjp(_project, *a))(x, kernel, bias)
+    ref_out, ref_vjp = jax.vjp(lambda x, k, b: x @ k + b, x, kernel, bias)
+    chex.assert_trees_all_close(out, ref_out, rtol=1e-5, atol=1e-6)
+    chex.assert_trees_all_close(vjp(d_out), ref_vjp(d_out), rtol=1e-5, atol=1e-5)
+    d_kernel = np.einsum("tbl,tbg->lg", np.asarray(x, np.float64), np.asarray(d_out, np.float64))
+    np.testing.assert_allclose(vjp(d_out)[1], d_kernel, rtol=1e-5, atol=1e-5)

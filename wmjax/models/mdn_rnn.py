@@ -140,6 +140,29 @@ def _lstm_recurrence_bwd(compute_dtype, residuals, cotangents):
 lstm_recurrence.defvjp(_lstm_recurrence_fwd, _lstm_recurrence_bwd)
 
 
+@functools.partial(jax.custom_vjp, nondiff_argnums=(3,))
+def _project(x, kernel, bias, compute_dtype="float32"):
+    """The LSTM's input projection, x (T, B, L) @ kernel (L, 4H) + bias -> (T, B, 4H), with a
+    hand-written VJP: autodiff's kernel gradient reached XLA:CPU as a dot with transposed
+    operands, outside YNNPACK (8.8 GFLOP/s on an AMD Zen 3 core); the einsum below contracts
+    (t, b) as the recurrent kernel's gradient does, which YNNPACK runs (docs/timings.md)."""
+    return precision.matmul(x, kernel, compute_dtype) + bias
+
+
+def _project_fwd(x, kernel, bias, compute_dtype):
+    return _project(x, kernel, bias, compute_dtype), (x, kernel)
+
+
+def _project_bwd(compute_dtype, residuals, d_out):
+    x, kernel = residuals
+    d_kernel = precision.einsum("tbl,tbg->lg", x, d_out, compute_dtype)
+    d_x = precision.matmul(d_out, kernel.T, compute_dtype)
+    return d_x, d_kernel, d_out.sum(axis=(0, 1))
+
+
+_project.defvjp(_project_fwd, _project_bwd)
+
+
 class FusedLSTM(nn.Module):
     """`nn.LSTMCell` with fused parameters: input_kernel (L, 4H), recurrent_kernel (H, 4H) and
     bias (4H,), gate order i, f, g, o; initialisers as `nn.LSTMCell` (lecun-normal input,
@@ -181,8 +204,9 @@ class FusedLSTM(nn.Module):
     def sequence(self, carry: Carry, x: jax.Array) -> tuple[Carry, jax.Array]:
         """x (B, T, L) -> (final carry, h (B, T, H)): every input projected in one matmul, then
         `lstm_recurrence` (one `lax.scan` over time) for the recurrent part."""
-        projected = precision.matmul(x, self.input_kernel, self.compute_dtype) + self.bias
-        projected = jnp.swapaxes(projected, 0, 1)  # (T, B, 4H)
+        projected = _project(
+            jnp.swapaxes(x, 0, 1), self.input_kernel, self.bias, self.compute_dtype
+        )
         h, carry = lstm_recurrence(projected, self.recurrent_kernel, *carry, self.compute_dtype)
         return carry, jnp.swapaxes(h, 0, 1)
 
