@@ -1,9 +1,11 @@
 """docs/methods.md, "Add a method": the worked example, a method defined and registered outside
 `wmjax.methods` in one file that is also an experiment definition, runs through the continual
-loop at the smoke scale; the loop trains it from its declarations alone."""
+loop at the smoke scale; the loop trains it from its declarations alone, and an `ast` walk of the
+loop's modules finds no comparison with a method's name or its rows' source."""
 
 from __future__ import annotations
 
+import ast
 import dataclasses
 import json
 import re
@@ -21,6 +23,7 @@ from wmjax.continual.schedule import member_groups
 from wmjax.continual.state import initial_state, memory_sizes
 from wmjax.infra.checkpoint import restore_latest_verified
 from wmjax.methods import REGISTRY, Method, register
+from wmjax.methods.base import ROWS
 from wmjax.pipeline.experiments import load_experiment
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -89,3 +92,54 @@ def test_register_refuses_a_builtin_name_and_a_config_refuses_an_unregistered_on
     assert "nowhere" not in registry
     with pytest.raises(ConfigError, match="names among"):
         ExperimentConfig(methods=("with_rehearsal", "without_rehearsal", "nowhere"))
+
+
+LOOP_PACKAGES = ("continual", "controller", "world_model", "models", "pipeline")
+"""The loop: what trains a method from its declarations (`wmjax/methods/` holds the methods)."""
+
+
+def compared_tags(source: str) -> list[tuple[int, str]]:
+    """(line, tag) of each comparison in `source` against a method's name or a `Method.rows`
+    source, as a string constant: `x == "ewc"`, `x != "pool"`, `x in ("si", "mas")`."""
+    tags = set(config_methods.BUILTIN_METHODS) | set(ROWS)
+    found = []
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, ast.Compare):
+            for operand in (node.left, *node.comparators):
+                items = (
+                    operand.elts
+                    if isinstance(operand, (ast.Tuple, ast.List, ast.Set))
+                    else [operand]
+                )
+                found += [
+                    (node.lineno, item.value)
+                    for item in items
+                    if isinstance(item, ast.Constant) and item.value in tags
+                ]
+    return found
+
+
+def test_the_loop_compares_no_method_name_or_tag() -> None:
+    files = [
+        p for package in LOOP_PACKAGES for p in sorted((ROOT / "wmjax" / package).rglob("*.py"))
+    ]
+    assert len(files) > 30  # the walk saw the loop's modules
+    found = [
+        f"{path.relative_to(ROOT)}:{line} compares {tag!r}"
+        for path in files
+        for line, tag in compared_tags(path.read_text(encoding="utf-8"))
+    ]
+    assert found == []
+
+
+@pytest.mark.parametrize(
+    ("source", "expected"),
+    [
+        ("if method == 'ewc':\n    pass\n", [(1, "ewc")]),
+        ('ok = spec.rows != "pool"\n', [(1, "pool")]),
+        ("x = name in ('si', 'other', 'joint')\n", [(1, "si"), (1, "joint")]),
+        ("y = penalty is None and rows == ROWS[0]\n", []),
+    ],
+)
+def test_a_planted_comparison_is_found(source: str, expected: list) -> None:
+    assert compared_tags(source) == expected
