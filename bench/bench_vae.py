@@ -39,6 +39,7 @@ from wmjax.world_model.train_vae import (
     init_vae_train_state,
     make_vae_optimizer,
     make_vae_train_step,
+    training_state,
 )
 
 BATCH = 32
@@ -66,7 +67,7 @@ def _jax_step(
     )
     optimizer = make_vae_optimizer(cfg.learning_rate)
     step = make_vae_train_step(model, optimizer, KL_TOLERANCE)
-    state = init_vae_train_state(model, optimizer, jax.random.PRNGKey(0))
+    state = training_state(model, init_vae_train_state(model, optimizer, jax.random.PRNGKey(0)))
     frames = _frames()
     holder = {"state": state}
 

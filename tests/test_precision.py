@@ -26,6 +26,8 @@ from wmjax.world_model.train_vae import (
     init_vae_train_state,
     make_vae_optimizer,
     make_vae_train_step,
+    stored_state,
+    training_state,
 )
 
 KEY = jax.random.key(0)
@@ -136,8 +138,9 @@ def test_vae_loss_and_train_step_in_bfloat16_stay_close() -> None:
         model = VAE(compute_dtype=dtype)
         state = init_vae_train_state(model, optimizer, jax.random.PRNGKey(3))
         initial = jax.tree.map(np.array, state.params)
-        new, metrics = make_vae_train_step(model, optimizer, 16.0)(state, frames)
-        updates[dtype] = optax.tree.sub(new.params, initial)
+        step = make_vae_train_step(model, optimizer, 16.0)
+        new, metrics = step(training_state(model, state), frames)
+        updates[dtype] = optax.tree.sub(stored_state(model, new).params, initial)
         losses[dtype] = metrics["loss"]
     assert _relative(losses["float32"], losses["bfloat16"]) < 5e-3
     # Adam's first step is about lr·sign(g): near-zero gradients may flip, most agree

@@ -15,12 +15,14 @@ from wmjax.models.losses import KL_TOLERANCE, make_vae_loss
 from wmjax.models.vae import VAE, init_vae_params
 from wmjax.world_model.encode import encode_dataset, make_vae_encoder
 from wmjax.world_model.train_vae import (
+    chained_vae_loss,
     evaluate_vae,
     init_vae_train_state,
     make_vae_eval_step,
     make_vae_train_step,
-    mean_over_chunks,
+    stored_state,
     train_vae,
+    training_state,
 )
 
 FAST, PLAIN = VAE(formulation="fast"), VAE(formulation="plain")
@@ -116,6 +118,31 @@ def test_gemm_conv_equals_lax_conv(size, kernel, channels):
     np.testing.assert_allclose(got, expected, atol=2e-5 * kernel * kernel * channels)
 
 
+@pytest.mark.parametrize("size,kernel,channels", [(17, 3, 4), (9, 2, 6)])
+def test_kernel_grad_gemm_conv_equals_lax_conv_and_its_gradients(size, kernel, channels):
+    x = normal(size, (3, size, size + 1, channels))
+    w = normal(kernel, (kernel, kernel, channels, 5))
+    out_grad = normal(size + kernel, (3, size - kernel + 1, size - kernel + 2, 5))
+
+    def lax_conv(x, w):
+        dims = ("NHWC", "HWIO", "NHWC")
+        return jax.lax.conv_general_dilated(x, w, (1, 1), "VALID", dimension_numbers=dims)
+
+    def product_conv(x, w):
+        return vae_lib.conv_stride1_valid(x, w, kernel_grad_gemm=True)
+
+    def value_and_vjp(conv):
+        out, vjp = jax.vjp(conv, x, w)
+        return (out, *vjp(out_grad))
+
+    expected = jax.jit(lambda: value_and_vjp(lax_conv))()
+    got = jax.jit(lambda: value_and_vjp(product_conv))()
+    # the forward and the input's gradient are XLA's own ops: the same numbers
+    np.testing.assert_array_equal(got[0], expected[0])
+    np.testing.assert_array_equal(got[1], expected[1])
+    np.testing.assert_allclose(got[2], expected[2], atol=2e-5 * got[0].size / 5)
+
+
 def test_encode_frozen_equals_plain_encode(params, images):
     expected = jax.jit(lambda p, x: PLAIN.apply(p, x, method=VAE.encode))(params, images)
     frozen = jax.jit(lambda p, x: FAST.apply(p, x, method=VAE.encode_frozen))(params, images)
@@ -182,7 +209,7 @@ def test_train_step_reduces_loss_and_compiles_once():
     frames = synthetic_frames(8, seed=0)
     optimizer = optax.adam(1e-3)
     step = make_vae_train_step(FAST, optimizer, KL_TOLERANCE)
-    state = init_vae_train_state(FAST, optimizer, jax.random.PRNGKey(0))
+    state = training_state(FAST, init_vae_train_state(FAST, optimizer, jax.random.PRNGKey(0)))
     losses = []
     for _ in range(6):
         state, metrics = step(state, frames)
@@ -190,27 +217,81 @@ def test_train_step_reduces_loss_and_compiles_once():
     assert set(metrics) == {"loss", "reconstruction", "kl"}
     assert int(state.step) == 6
     assert losses[-1] < 0.8 * losses[0], losses
-    other = init_vae_train_state(FAST, optimizer, jax.random.PRNGKey(1))  # a new run, same shapes
+    other = training_state(FAST, init_vae_train_state(FAST, optimizer, jax.random.PRNGKey(1)))
     step(other, synthetic_frames(8, seed=1))
     assert step._cache_size() == 1
 
 
-def test_mean_over_chunks_equals_the_batch_mean():
-    def loss_fn(params, images, key):  # ignores the key, so chunking must change nothing
-        per_row = jnp.sum(jnp.square(images - params), axis=(1, 2, 3))
-        return jnp.mean(per_row), {"max": jnp.max(per_row), "mean": jnp.mean(per_row)}
-
-    images, params = normal(0, (8, 4, 4, 3)), normal(1, (4, 4, 3))
-    key = jax.random.PRNGKey(0)
-    whole, whole_aux = loss_fn(params, images, key)
-    for chunks in (1, 2, 4, 3):  # 3 does not divide 8: one chunk
-        loss, aux = mean_over_chunks(loss_fn, params, images, key, chunks)
-        np.testing.assert_allclose(loss, whole, rtol=1e-6)
-        np.testing.assert_allclose(aux["mean"], whole_aux["mean"], rtol=1e-6)
-    grad = jax.grad(lambda p: mean_over_chunks(loss_fn, p, images, key, 2)[0])(params)
-    np.testing.assert_allclose(
-        grad, jax.grad(lambda p: loss_fn(p, images, key)[0])(params), rtol=1e-5
+@pytest.mark.parametrize("fast", [FAST, FAST_XLA_CONV], ids=["patches", "xla_conv"])
+def test_training_layout_gives_ha_layouts_numbers_bit_for_bit(params, fast):
+    assert jax.tree.all(
+        jax.tree.map(
+            np.array_equal, vae_lib.from_training_layout(vae_lib.to_training_layout(params)), params
+        )
     )
+    images, key = synthetic_frames(4, seed=2), jax.random.PRNGKey(6)
+    training = fast.clone(training_layout=True)
+    moved = vae_lib.to_training_layout(params)
+    assert moved["params"]["decoder_deconvs_0"]["kernel"].shape == (1024, 25 * 128)
+    forward = jax.jit(lambda m, p: m.apply(p, images / 255.0, key), static_argnums=0)
+    assert tree_max_abs_diff(forward(training, moved), forward(fast, params)) == 0.0
+
+    optimizer = optax.adam(1e-3)
+
+    def reference_step(state, frames):  # Ha's layout throughout, computed here
+        key, sample_key = jax.random.split(state.key)
+        images = vae_lib.to_unit_float(frames)
+
+        def loss(p):
+            return chained_vae_loss(fast, KL_TOLERANCE, p, images, sample_key, 2)[0]
+
+        grads = jax.grad(loss)(state.params)
+        updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
+        return state._replace(
+            params=optax.apply_updates(state.params, updates),
+            opt_state=opt_state,
+            step=state.step + 1,
+            key=key,
+        )
+
+    state = init_vae_train_state(fast, optimizer, jax.random.PRNGKey(2))
+    expected = jax.jit(reference_step)(jax.jit(reference_step)(state, images), images)
+    step = make_vae_train_step(fast, optimizer, KL_TOLERANCE)
+    got = training_state(fast, state)
+    for _ in range(2):
+        got, _ = step(got, images)
+    got = stored_state(fast, got)
+    pairs = zip(jax.tree.leaves(got), jax.tree.leaves(expected), strict=True)
+    assert all(np.array_equal(a, b) for a, b in pairs)
+
+
+def test_chained_loss_equals_the_mean_of_the_slices_losses(params):
+    images = synthetic_frames(8, seed=3).astype(np.float32) / 255.0
+    key = jax.random.PRNGKey(5)
+    loss_fn = make_vae_loss(FAST, KL_TOLERANCE)
+
+    def reference(p, chunks):  # slice i with fold_in(key, i), one vae_loss each
+        parts = [
+            loss_fn(p, part, jax.random.fold_in(key, i))
+            for i, part in enumerate(np.split(images, chunks))
+        ]
+        return jax.tree.map(lambda *values: sum(values) / chunks, *parts)
+
+    def chained(p, chunks):
+        return chained_vae_loss(FAST, KL_TOLERANCE, p, images, key, chunks)
+
+    for chunks in (2, 4):
+        got, expected = (
+            jax.jit(chained, static_argnums=1)(params, chunks),
+            reference(params, chunks),
+        )
+        assert tree_max_abs_diff(got, expected) <= 1e-5 * float(expected[0])
+        got_grad = jax.jit(jax.grad(lambda p, c=chunks: chained(p, c)[0]))(params)
+        expected_grad = jax.jit(jax.grad(lambda p, c=chunks: reference(p, c)[0]))(params)
+        for g, e in zip(jax.tree.leaves(got_grad), jax.tree.leaves(expected_grad), strict=True):
+            np.testing.assert_allclose(g, e, atol=1e-4 * float(np.max(np.abs(e))))
+    # 3 does not divide 8: one chain, the whole batch's own loss
+    assert tree_max_abs_diff(chained(params, 3), loss_fn(params, images, key)) == 0.0
 
 
 def test_evaluate_is_deterministic_and_pads(params):

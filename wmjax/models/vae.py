@@ -15,7 +15,8 @@ network either way):
   layout. Both are exact reformulations (equal up to float rounding). Its stride-1 convs are
   patch matrix products (`conv_stride1_valid(gemm=True)`): everywhere by default, and only
   where V runs forward (`VAE.encode_frozen`) with `patches=False`, which leaves them to XLA's
-  convolution under the gradient (docs/timings.md: which is faster depends on the CPU).
+  convolution under the gradient (docs/timings.md: which is faster depends on the CPU), but
+  for the third deconvolution's kernel gradient.
 
 Inputs are float images in [0, 1], NHWC. Shape legend: B batch, L latent dims, H×W×C images.
 """
@@ -24,7 +25,8 @@ from __future__ import annotations
 
 import functools
 import math
-from typing import Literal
+from collections.abc import Callable
+from typing import Any, Literal
 
 import flax.linen as nn
 import jax
@@ -38,6 +40,7 @@ IMAGE_SHAPE = (64, 64, 3)
 ENCODER_FILTERS = (32, 64, 128, 256)
 ENCODER_KERNEL = 4
 DECODER_LAYERS = ((128, 5), (64, 5), (32, 6), (3, 6))  # (filters, kernel)
+KERNEL_GRAD_GEMM_LAYER = (32, 6)  # the decoder layer whose kernel gradient is one product
 STRIDE = 2
 
 _kernel_init = nn.initializers.lecun_normal()  # flax's default for Conv and ConvTranspose
@@ -65,24 +68,14 @@ def depth_to_space(x: jax.Array) -> jax.Array:
 _DIMENSIONS = ("NHWC", "HWIO", "NHWC")
 
 
-def conv_stride1_valid(
-    x: jax.Array, kernel: jax.Array, compute_dtype: str = "float32", gemm: bool = False
-) -> jax.Array:
-    """Stride-1 VALID cross-correlation, NHWC input and HWIO kernel.
+def _patch_matrix(x: jax.Array, kh: int, kw: int) -> jax.Array:
+    """The kh×kw VALID patches of NHWC `x` as a (B·H'·W', kh·kw·C) matrix, (row, col, c) order."""
+    b, out_h, out_w = x.shape[0], x.shape[1] - kh + 1, x.shape[2] - kw + 1
+    taps = [x[:, r : r + out_h, s : s + out_w] for r in range(kh) for s in range(kw)]
+    return jnp.concatenate(taps, axis=-1).reshape(b * out_h * out_w, kh * kw * x.shape[-1])
 
-    With `gemm`, as one matrix product of the input's k×k patches, (B·H'·W', k·k·C) in (row,
-    col, c) order, with the kernel as a (k·k·C, O) matrix: the same sums in another order. Its
-    gradient is then matrix products too (the kernel's: patchesᵀ × output gradient, one
-    product with the batch's positions as its contraction), which XLA:CPU runs faster than a
-    convolution's kernel gradient on the CPUs measured (docs/timings.md).
-    """
-    if gemm:
-        kh, kw, c, o = kernel.shape
-        b, out_h, out_w = x.shape[0], x.shape[1] - kh + 1, x.shape[2] - kw + 1
-        taps = [x[:, r : r + out_h, s : s + out_w] for r in range(kh) for s in range(kw)]
-        patches = jnp.concatenate(taps, axis=-1).reshape(b * out_h * out_w, kh * kw * c)
-        out = precision.matmul(patches, kernel.reshape(kh * kw * c, o), compute_dtype)
-        return out.reshape(b, out_h, out_w, o)
+
+def _xla_conv(x: jax.Array, kernel: jax.Array, compute_dtype: str) -> jax.Array:
     return precision.conv(
         x,
         kernel,
@@ -91,6 +84,58 @@ def conv_stride1_valid(
         padding="VALID",
         dimension_numbers=_DIMENSIONS,
     )
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
+def _conv_with_product_kernel_grad(x: jax.Array, kernel: jax.Array, compute_dtype: str):
+    """XLA's stride-1 VALID convolution whose kernel gradient is one patch product."""
+    return _xla_conv(x, kernel, compute_dtype)
+
+
+def _conv_product_fwd(x: jax.Array, kernel: jax.Array, compute_dtype: str):
+    return _xla_conv(x, kernel, compute_dtype), (x, kernel)
+
+
+def _conv_product_bwd(compute_dtype: str, residuals: tuple, out_grad: jax.Array):
+    x, kernel = residuals
+    _, input_vjp = jax.vjp(lambda x_: _xla_conv(x_, kernel, compute_dtype), x)
+    (x_grad,) = input_vjp(out_grad)
+    kh, kw, _, o = kernel.shape
+    patches = _patch_matrix(x, kh, kw)
+    kernel_grad = precision.matmul(patches.T, out_grad.reshape(-1, o), compute_dtype)
+    return x_grad, kernel_grad.reshape(kernel.shape)
+
+
+_conv_with_product_kernel_grad.defvjp(_conv_product_fwd, _conv_product_bwd)
+
+
+def conv_stride1_valid(
+    x: jax.Array,
+    kernel: jax.Array,
+    compute_dtype: str = "float32",
+    gemm: bool = False,
+    kernel_grad_gemm: bool = False,
+) -> jax.Array:
+    """Stride-1 VALID cross-correlation, NHWC input and HWIO kernel.
+
+    With `gemm`, as one matrix product of the input's k×k patches, (B·H'·W', k·k·C) in (row,
+    col, c) order, with the kernel as a (k·k·C, O) matrix: the same sums in another order. Its
+    gradient is then matrix products too (the kernel's: patchesᵀ × output gradient, one
+    product with the batch's positions as its contraction), which XLA:CPU runs faster than a
+    convolution's kernel gradient on the CPUs measured (docs/timings.md).
+
+    With `kernel_grad_gemm` (and not `gemm`): XLA's convolution forward and for the input's
+    gradient, and that one product for the kernel's gradient only.
+    """
+    if gemm:
+        kh, kw, c, o = kernel.shape
+        b, out_h, out_w = x.shape[0], x.shape[1] - kh + 1, x.shape[2] - kw + 1
+        patches = _patch_matrix(x, kh, kw)
+        out = precision.matmul(patches, kernel.reshape(kh * kw * c, o), compute_dtype)
+        return out.reshape(b, out_h, out_w, o)
+    if kernel_grad_gemm:
+        return _conv_with_product_kernel_grad(x, kernel, compute_dtype)
+    return _xla_conv(x, kernel, compute_dtype)
 
 
 def conv_stride2_via_space_to_depth(
@@ -119,7 +164,11 @@ def _pad_front_to_even(kernel: jax.Array) -> jax.Array:
 
 
 def conv_transpose_stride2_via_phases(
-    x: jax.Array, kernel: jax.Array, compute_dtype: str = "float32", gemm: bool = False
+    x: jax.Array,
+    kernel: jax.Array,
+    compute_dtype: str = "float32",
+    gemm: bool = False,
+    kernel_grad_gemm: bool = False,
 ) -> jax.Array:
     """Flax `nn.ConvTranspose(strides=2, padding="VALID")` (kernel not flipped) as one stride-1
     conv producing the 4 output phases, then depth-to-space; output (B, 2H+k-2, 2W+k-2, O).
@@ -127,6 +176,7 @@ def conv_transpose_stride2_via_phases(
     Flax's op is a correlation of the 2-dilated, (k-1)-padded input with the kernel w, i.e. the
     scatter y[2i + m] += x[i]·w[k-1-m]. Padding w at the front to k̃ = 2K' and splitting
     m = 2j + r gives phase r as a full K'-tap correlation with taps w̃[2t + 1 - r].
+    `gemm` and `kernel_grad_gemm` as in `conv_stride1_valid`.
     """
     kh, kw, c, o = kernel.shape
     out_h = 2 * (x.shape[1] - 1) + kh
@@ -136,7 +186,7 @@ def conv_transpose_stride2_via_phases(
     kernel = kernel.reshape(half_h, 2, half_w, 2, c, o)[:, ::-1, :, ::-1]  # (t, 1-r, t', 1-r')
     kernel = kernel.transpose(0, 2, 4, 1, 3, 5).reshape(half_h, half_w, c, 4 * o)
     x = jnp.pad(x, ((0, 0), (half_h - 1, half_h - 1), (half_w - 1, half_w - 1), (0, 0)))
-    phases = conv_stride1_valid(x, kernel, compute_dtype, gemm)
+    phases = conv_stride1_valid(x, kernel, compute_dtype, gemm, kernel_grad_gemm)
     return depth_to_space(phases)[:, :out_h, :out_w]
 
 
@@ -148,9 +198,30 @@ def conv_transpose_of_1x1_as_dense(
     With one input pixel the output is y[m] = x·w[k-1-m]: the flipped kernel as a C×(k·k·O) matrix.
     """
     kh, kw, c, o = kernel.shape
-    matrix = kernel[::-1, ::-1].transpose(2, 0, 1, 3).reshape(c, kh * kw * o)
-    out = precision.matmul(x.reshape(x.shape[0], c), matrix, compute_dtype)
-    return out.reshape(x.shape[0], kh, kw, o)
+    return dense_matrix_product(x, dense_matrix_of(kernel), kh, compute_dtype)
+
+
+def dense_matrix_of(kernel: jax.Array) -> jax.Array:
+    """A transposed conv's (k, k, C, O) kernel as the (C, k·k·O) matrix of its 1×1-input
+    product, flipped: `conv_transpose_of_1x1_as_dense`'s matrix (a permutation of the kernel)."""
+    kh, kw, c, o = kernel.shape
+    return kernel[::-1, ::-1].transpose(2, 0, 1, 3).reshape(c, kh * kw * o)
+
+
+def kernel_of_dense_matrix(matrix: jax.Array, kernel_size: int) -> jax.Array:
+    """The inverse of `dense_matrix_of`: (C, k·k·O) → (k, k, C, O)."""
+    c, columns = matrix.shape
+    o = columns // (kernel_size * kernel_size)
+    kernel = matrix.reshape(c, kernel_size, kernel_size, o).transpose(1, 2, 0, 3)
+    return kernel[::-1, ::-1]
+
+
+def dense_matrix_product(
+    x: jax.Array, matrix: jax.Array, kernel_size: int, compute_dtype: str = "float32"
+) -> jax.Array:
+    """(B, 1, 1, C) @ `dense_matrix_of`'s (C, k·k·O) matrix → (B, k, k, O)."""
+    out = precision.matmul(x.reshape(x.shape[0], matrix.shape[0]), matrix, compute_dtype)
+    return out.reshape(x.shape[0], kernel_size, kernel_size, -1)
 
 
 # ---- layers -------------------------------------------------------------------------------------
@@ -181,16 +252,30 @@ class FastConvTranspose(nn.Module):
     compute_dtype: str = "float32"
     gemm: bool = True
     """As in `conv_stride1_valid`."""
+    kernel_grad_gemm: bool = False
+    """As in `conv_stride1_valid`."""
+    dense_matrix: bool = False
+    """For a 1×1 input only: the kernel parameter held as `dense_matrix_of(kernel)`, the
+    (C, k·k·O) matrix the product reads (V's training layout, `to_training_layout`)."""
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         """(B, H, W, C) → (B, 2H+k-2, 2W+k-2, features)."""
-        shape = (self.kernel_size, self.kernel_size, x.shape[-1], self.features)
-        kernel = self.param("kernel", _kernel_init, shape)
-        bias = self.param("bias", _bias_init, (self.features,))
+        k = self.kernel_size
+        bias_shape = (self.features,)
+        if self.dense_matrix:
+            if x.shape[1] != 1 or x.shape[2] != 1:
+                raise ValueError(f"dense_matrix needs a 1×1 input, got {x.shape[1:3]}")
+            matrix = self.param("kernel", _kernel_init, (x.shape[-1], k * k * self.features))
+            bias = self.param("bias", _bias_init, bias_shape)
+            return dense_matrix_product(x, matrix, k, self.compute_dtype) + bias
+        kernel = self.param("kernel", _kernel_init, (k, k, x.shape[-1], self.features))
+        bias = self.param("bias", _bias_init, bias_shape)
         if x.shape[1] == x.shape[2] == 1:
             return conv_transpose_of_1x1_as_dense(x, kernel, self.compute_dtype) + bias
-        phases = conv_transpose_stride2_via_phases(x, kernel, self.compute_dtype, self.gemm)
+        phases = conv_transpose_stride2_via_phases(
+            x, kernel, self.compute_dtype, self.gemm, self.kernel_grad_gemm
+        )
         return phases + bias
 
 
@@ -202,12 +287,48 @@ def _conv(formulation: Formulation, features: int, compute_dtype: str) -> nn.Mod
 
 
 def _conv_transpose(
-    formulation: Formulation, features: int, kernel_size: int, compute_dtype: str, gemm: bool
+    formulation: Formulation,
+    features: int,
+    kernel_size: int,
+    compute_dtype: str,
+    gemm: bool,
+    dense_matrix: bool = False,
 ) -> nn.Module:
     if formulation == "plain":
         k = kernel_size
         return nn.ConvTranspose(features, (k, k), (STRIDE, STRIDE), padding="VALID")
-    return FastConvTranspose(features, kernel_size, compute_dtype, gemm)
+    # without patches, XLA's convolutions except one product for the third deconvolution's
+    # kernel gradient: 1.05× V's step on the Zen 3, the other layers' no faster (docs/timings.md)
+    kernel_grad_gemm = not gemm and (features, kernel_size) == KERNEL_GRAD_GEMM_LAYER
+    return FastConvTranspose(
+        features, kernel_size, compute_dtype, gemm, kernel_grad_gemm, dense_matrix
+    )
+
+
+FIRST_DECONV = "decoder_deconvs_0"
+"""The parameter scope of the decoder's first transposed conv (its 1×1 input: a dense layer)."""
+
+
+def _map_first_deconv_kernel(tree: Any, fn: Callable[[Any], Any]) -> Any:
+    def visit(path: tuple, leaf: Any) -> Any:
+        names = [getattr(entry, "key", None) for entry in path]
+        return fn(leaf) if names[-2:] == [FIRST_DECONV, "kernel"] else leaf
+
+    return jax.tree_util.tree_map_with_path(visit, tree)
+
+
+def to_training_layout(tree: Any) -> Any:
+    """A pytree holding the fast formulation's parameters (the parameters themselves, or an
+    optimizer state with their moments) with the first transposed conv's kernel as its dense
+    matrix (`dense_matrix_of`), the layout of `VAE(training_layout=True)`. A permutation: Adam's
+    steps in either layout give the same numbers, and V's step skips a 13 MB transpose."""
+    return _map_first_deconv_kernel(tree, dense_matrix_of)
+
+
+def from_training_layout(tree: Any) -> Any:
+    """The inverse of `to_training_layout`: Ha's HWIO kernel back (what checkpoints hold)."""
+    kernel_size = DECODER_LAYERS[0][1]
+    return _map_first_deconv_kernel(tree, lambda m: kernel_of_dense_matrix(m, kernel_size))
 
 
 def to_unit_float(images: jax.Array) -> jax.Array:
@@ -227,7 +348,8 @@ class VAE(nn.Module):
     """Ha & Schmidhuber's conv VAE; `formulation` picks the computation, never the parameters.
 
     Methods (via `model.apply(params, ..., method=...)`): `encode(x) -> (mu, logvar)`,
-    `decode(z) -> images`, and `__call__(x, key) -> (reconstruction, mu, logvar)`.
+    `decode(z) -> images` (`decode_convs(decode_dense(z))`), and `__call__(x, key) ->
+    (reconstruction, mu, logvar)`.
     """
 
     latent_dim: int = 32
@@ -236,6 +358,9 @@ class VAE(nn.Module):
     patches: bool = True
     """The fast formulation's stride-1 convs as patch matrix products in `encode` and `decode`
     (False: XLA's convolutions there); `encode_frozen` uses the products either way."""
+    training_layout: bool = False
+    """The fast formulation only: parameters in `to_training_layout`'s layout (V's train step);
+    False: Ha's, which checkpoints and every other user hold."""
 
     def setup(self) -> None:
         if self.formulation not in ("fast", "plain"):
@@ -244,13 +369,18 @@ class VAE(nn.Module):
         precision.check_compute_dtype(dtype)
         if self.formulation == "plain" and dtype != "float32":
             raise ValueError("the plain formulation (the reference) computes in float32 only")
+        if self.formulation == "plain" and self.training_layout:
+            raise ValueError("the plain formulation (the reference) has Ha's layout only")
         self.encoder_convs = [_conv(self.formulation, f, dtype) for f in ENCODER_FILTERS]
         dense = precision.dense_kwargs(dtype)
         self.encoder_mu = nn.Dense(self.latent_dim, **dense)
         self.encoder_logvar = nn.Dense(self.latent_dim, **dense)
         self.decoder_dense = nn.Dense(4 * ENCODER_FILTERS[-1], **dense)
         self.decoder_deconvs = [
-            _conv_transpose(self.formulation, f, k, dtype, self.patches) for f, k in DECODER_LAYERS
+            _conv_transpose(
+                self.formulation, f, k, dtype, self.patches, self.training_layout and i == 0
+            )
+            for i, (f, k) in enumerate(DECODER_LAYERS)
         ]
 
     def encode(self, x: jax.Array, gemm: bool | None = None) -> tuple[jax.Array, jax.Array]:
@@ -273,9 +403,19 @@ class VAE(nn.Module):
 
     def decode(self, z: jax.Array) -> jax.Array:
         """Latents (B, L) → images (B, 64, 64, 3) in (0, 1)."""
+        return self.decode_convs(self.decode_dense(z))
+
+    def decode_dense(self, z: jax.Array) -> jax.Array:
+        """The decoder's first part: latents (B, L) → the first transposed conv's output
+        (B, 5, 5, 128) before its ReLU. With a 1×1 input every layer of it is a dense one."""
         h = self.decoder_dense(z).reshape(z.shape[0], 1, 1, -1)
+        return self.decoder_deconvs[0](h)
+
+    def decode_convs(self, h: jax.Array) -> jax.Array:
+        """The decoder's rest: `decode_dense`'s output → images (B, 64, 64, 3) in (0, 1)."""
+        h = nn.relu(h)
         last = len(self.decoder_deconvs) - 1
-        for index, deconv in enumerate(self.decoder_deconvs):
+        for index, deconv in enumerate(self.decoder_deconvs[1:], start=1):
             h = deconv(h)
             h = nn.sigmoid(h) if index == last else nn.relu(h)
         return h
@@ -293,8 +433,11 @@ def init_vae_params(model: VAE, key: jax.Array) -> dict:
 
     All kernels come from one draw (XLA's CPU compile time grows with every separate random
     op: flax's per-layer `init` takes several seconds to compile), so the values differ from
-    `model.init`'s, not their distribution. Compiled once per distinct module.
+    `model.init`'s, not their distribution. Compiled once per distinct module. A model in the
+    training layout gets the same numbers, in that layout.
     """
+    if model.training_layout:
+        return to_training_layout(init_vae_params(model.clone(training_layout=False), key))
     images = jax.ShapeDtypeStruct((1, *IMAGE_SHAPE), jnp.float32)
     abstract = jax.eval_shape(lambda: model.lazy_init(jax.random.PRNGKey(0), images, key))
     leaves, treedef = jax.tree_util.tree_flatten_with_path(abstract)

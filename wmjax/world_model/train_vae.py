@@ -29,8 +29,15 @@ from wmjax.infra.hardware import concrete_patch_products
 from wmjax.infra.progress import progress_bar, progress_write
 from wmjax.infra.rng import Domain, VaeStream, named_key, named_rng
 from wmjax.infra.tracking import Tracker, vae_epoch_scalars
-from wmjax.models.losses import make_vae_loss
-from wmjax.models.vae import VAE, init_vae_params, to_unit_float
+from wmjax.models.losses import make_vae_loss, vae_loss, vae_loss_from_outputs
+from wmjax.models.vae import (
+    VAE,
+    from_training_layout,
+    init_vae_params,
+    sample_latent,
+    to_training_layout,
+    to_unit_float,
+)
 from wmjax.world_model.encode import make_vae_encoder
 
 CHECKPOINT_SUBDIR = "vae"
@@ -89,24 +96,68 @@ def make_vae_optimizer(learning_rate: float = 1e-4) -> optax.GradientTransformat
 def init_vae_train_state(
     model: VAE, optimizer: optax.GradientTransformation, key: jax.Array
 ) -> VAETrainState:
-    """Fresh parameters and optimizer state; `key` (a raw uint32 PRNGKey) seeds both."""
+    """Fresh parameters and optimizer state in Ha's layout (what checkpoints hold; the train
+    step takes `training_state` of it); `key` (a raw uint32 PRNGKey) seeds both."""
     init_key, train_key = jax.random.split(key)
     params = init_vae_params(model, init_key)
     opt_state = jax.jit(optimizer.init)(params)  # one compile, not one per leaf shape
     return VAETrainState(params, opt_state, jnp.zeros((), jnp.int32), train_key)
 
 
-def mean_over_chunks(
-    loss_fn: Callable, params: Any, images: jax.Array, key: jax.Array, chunks: int
+def _training_model(model: VAE) -> VAE:
+    """The module V's train step applies: the fast formulation in its training layout."""
+    return model.clone(training_layout=True) if model.formulation == "fast" else model
+
+
+def _relayout(model: VAE, tree: Any, fn: Callable[[Any], Any]) -> Any:
+    return fn(tree) if model.formulation == "fast" else tree
+
+
+def training_state(model: VAE, state: VAETrainState) -> VAETrainState:
+    """`state` (Ha's layout) with its parameters and Adam's moments in the layout the train
+    step reads (`wmjax.models.vae.to_training_layout`; the plain formulation keeps Ha's)."""
+    return _relayout(model, state, to_training_layout)
+
+
+def stored_state(model: VAE, state: VAETrainState) -> VAETrainState:
+    """The inverse of `training_state`: Ha's layout, as checkpoints and V's users hold it."""
+    return _relayout(model, state, from_training_layout)
+
+
+def chained_vae_loss(
+    model: VAE,
+    kl_tolerance: float | None,
+    params: Any,
+    images: jax.Array,
+    key: jax.Array,
+    chunks: int,
 ) -> tuple[jax.Array, dict[str, jax.Array]]:
-    """`loss_fn(params, images, key) -> (loss, aux)`, a batch mean, as the mean over `chunks`
-    equal slices of the batch (chunk i draws from fold_in(key, i)): the same loss and gradient,
-    computed as independent chains. Falls back to one chunk when B is not divisible."""
+    """`vae_loss`, a batch mean, as the mean over `chunks` equal slices of the batch (slice i
+    draws ε from fold_in(key, i)): the same loss and gradient up to rounding. The convolutions
+    run as independent chains, one per slice (XLA's CPU runtime runs them concurrently, and
+    their activations stay in cache); the decoder's dense layers (`VAE.decode_dense`: 3.3 M of
+    V's 4.3 M parameters) run once over the whole batch, so their kernels are read once. One
+    chain when B is not divisible by `chunks`."""
     if chunks <= 1 or images.shape[0] % chunks:
-        return loss_fn(params, images, key)
+        return vae_loss(params, images, key, model=model, kl_tolerance=kl_tolerance)
+    slices = jnp.split(images, chunks)
+    encoded = [model.apply(params, part, method=VAE.encode) for part in slices]
+    z = jnp.concatenate(
+        [
+            sample_latent(jax.random.fold_in(key, index), mu, logvar)
+            for index, (mu, logvar) in enumerate(encoded)
+        ]
+    )
+    hidden = jnp.split(model.apply(params, z, method=VAE.decode_dense), chunks)
     parts = [
-        loss_fn(params, part, jax.random.fold_in(key, index))
-        for index, part in enumerate(jnp.split(images, chunks))
+        vae_loss_from_outputs(
+            part,
+            model.apply(params, h, method=VAE.decode_convs),
+            mu,
+            logvar,
+            kl_tolerance=kl_tolerance,
+        )
+        for part, h, (mu, logvar) in zip(slices, hidden, encoded, strict=True)
     ]
     return jax.tree.map(lambda *values: sum(values) / chunks, *parts)
 
@@ -119,19 +170,19 @@ def make_vae_train_step(
     batch_chunks: int = 2,
 ) -> Callable[[VAETrainState, jax.Array], tuple[VAETrainState, dict[str, jax.Array]]]:
     """`jax.jit`ted `(state, frames (B, 64, 64, 3) uint8) -> (state, {"loss", "reconstruction",
-    "kl"})`: one Adam step on `vae_loss` with ε drawn from a split of `state.key`.
+    "kl"})`: one Adam step on `vae_loss` with ε drawn from a split of `state.key`. The state is
+    in the training layout (`training_state`); the numbers are those of Ha's layout.
 
-    The batch loss is computed as `batch_chunks` independent half/quarter-batch chains
-    (`mean_over_chunks`; same loss and gradient): XLA's CPU runtime runs them concurrently and
-    their activations stay in cache.
+    The batch loss is computed in `batch_chunks` half/quarter-batch chains
+    (`chained_vae_loss`; the same loss and gradient).
     The input state is donated: do not use it after the call.
     """
-    loss_fn = make_vae_loss(model, kl_tolerance)
+    model = _training_model(model)
 
     def chunked_loss(
         params: Any, images: jax.Array, key: jax.Array
     ) -> tuple[jax.Array, dict[str, jax.Array]]:
-        return mean_over_chunks(loss_fn, params, images, key, batch_chunks)
+        return chained_vae_loss(model, kl_tolerance, params, images, key, batch_chunks)
 
     def step(state: VAETrainState, frames: jax.Array) -> tuple[VAETrainState, dict[str, jax.Array]]:
         key, sample_key = jax.random.split(state.key)
@@ -266,8 +317,8 @@ def _fresh_record() -> dict:
 def _start_or_resume(
     programs: VAEPrograms, checkpoint_dir: Path, seed: int
 ) -> tuple[VAETrainState, Any, dict]:
-    """(train state, best parameters, record): fresh from `seed`, or from the last checkpoint
-    in `checkpoint_dir` that verifies."""
+    """(train state in the training layout, best parameters, record): fresh from `seed`, or
+    from the last checkpoint in `checkpoint_dir` that verifies."""
     key = named_key(seed, Domain.VAE, VaeStream.INIT)
     state = init_vae_train_state(programs.model, programs.optimizer, key)
     best_params = _host_copy(state.params)
@@ -281,6 +332,7 @@ def _start_or_resume(
         record["best_test_loss"] = float(record["best_test_loss"])
     # restored arrays are committed to a device, fresh ones are not: commit both alike so the
     # train step compiles once either way
+    state = training_state(programs.model, state)
     state = jax.device_put(state, jax.sharding.SingleDeviceSharding(jax.local_devices()[0]))
     return state, best_params, record
 
@@ -385,7 +437,8 @@ def _run_epoch(
         progress=progress,
     )
     test_key = named_key(seed, Domain.VAE, VaeStream.TEST_NOISE)
-    test = evaluate_vae(programs.eval_step, state.params, test_frames, test_key, cfg.test_batch)
+    params = _relayout(programs.model, state.params, from_training_layout)
+    test = evaluate_vae(programs.eval_step, params, test_frames, test_key, cfg.test_batch)
     train_loss = float(np.mean(jax.device_get(train_losses)))
     _check_finite(epoch, train_loss, test["loss"], state.params)
     return state, _record_epoch(cfg, record, epoch, train_loss, test, images_per_s)
@@ -443,13 +496,14 @@ def train_vae(
         state, improved = _run_epoch(
             cfg, programs, state, record, frames_source, test_frames, seed=seed, progress=progress
         )
+        stored = _host_copy(stored_state(programs.model, state))
         if improved:
-            best_params = _host_copy(state.params)
+            best_params = stored.params
         _report_epoch(record, improved, progress=progress, tracker=tracker)
         save_checkpoint(
             checkpoint_dir,
             record["epoch"],
-            {"state": state, "best_params": best_params},
+            {"state": stored, "best_params": best_params},
             {**record, "config": _config_record(cfg)},
             max_to_keep=2,
         )
