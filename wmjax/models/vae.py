@@ -18,6 +18,11 @@ network either way):
   convolution under the gradient (docs/timings.md: which is faster depends on the CPU), but
   for the third deconvolution's kernel gradient.
 
+V's train step holds the fast formulation's parameters in a training layout
+(`VAE.training_layout`, `to_training_layout`): the first transposed conv's kernel as the
+(1024, 3200) matrix its dense product reads, a permutation of Ha's HWIO kernel that checkpoints
+and every other user keep.
+
 Inputs are float images in [0, 1], NHWC. Shape legend: B batch, L latent dims, H×W×C images.
 """
 
