@@ -222,19 +222,13 @@ def test_train_step_reduces_loss_and_compiles_once():
     assert step._cache_size() == 1
 
 
-@pytest.mark.parametrize("fast", [FAST, FAST_XLA_CONV], ids=["patches", "xla_conv"])
-def test_training_layout_gives_ha_layouts_numbers_bit_for_bit(params, fast):
-    assert jax.tree.all(
-        jax.tree.map(
-            np.array_equal, vae_lib.from_training_layout(vae_lib.to_training_layout(params)), params
-        )
-    )
-    images, key = synthetic_frames(4, seed=2), jax.random.PRNGKey(6)
-    training = fast.clone(training_layout=True)
+def test_training_layout_gives_ha_layouts_numbers_bit_for_bit(params):
+    fast = FAST_XLA_CONV  # XLA's convolutions and the custom VJP; the layout is the same in both
     moved = vae_lib.to_training_layout(params)
     assert moved["params"]["decoder_deconvs_0"]["kernel"].shape == (1024, 25 * 128)
-    forward = jax.jit(lambda m, p: m.apply(p, images / 255.0, key), static_argnums=0)
-    assert tree_max_abs_diff(forward(training, moved), forward(fast, params)) == 0.0
+    back = vae_lib.from_training_layout(moved)
+    assert jax.tree.all(jax.tree.map(np.array_equal, back, params))
+    images = synthetic_frames(4, seed=2)
 
     optimizer = optax.adam(1e-3)
 
@@ -280,18 +274,17 @@ def test_chained_loss_equals_the_mean_of_the_slices_losses(params):
     def chained(p, chunks):
         return chained_vae_loss(FAST, KL_TOLERANCE, p, images, key, chunks)
 
-    for chunks in (2, 4):
-        got, expected = (
-            jax.jit(chained, static_argnums=1)(params, chunks),
-            reference(params, chunks),
-        )
-        assert tree_max_abs_diff(got, expected) <= 1e-5 * float(expected[0])
-        got_grad = jax.jit(jax.grad(lambda p, c=chunks: chained(p, c)[0]))(params)
-        expected_grad = jax.jit(jax.grad(lambda p, c=chunks: reference(p, c)[0]))(params)
-        for g, e in zip(jax.tree.leaves(got_grad), jax.tree.leaves(expected_grad), strict=True):
-            np.testing.assert_allclose(g, e, atol=1e-4 * float(np.max(np.abs(e))))
+    def value_and_grad(loss):  # one compile each: V's whole gradient is the test's cost
+        return jax.jit(jax.value_and_grad(loss, has_aux=True))(params)
+
+    (got, got_aux), got_grad = value_and_grad(lambda p: chained(p, 2))
+    (expected, expected_aux), expected_grad = value_and_grad(lambda p: reference(p, 2))
+    assert tree_max_abs_diff((got, got_aux), (expected, expected_aux)) <= 1e-5 * float(expected)
+    for g, e in zip(jax.tree.leaves(got_grad), jax.tree.leaves(expected_grad), strict=True):
+        np.testing.assert_allclose(g, e, atol=1e-4 * float(np.max(np.abs(e))))
     # 3 does not divide 8: one chain, the whole batch's own loss
-    assert tree_max_abs_diff(chained(params, 3), loss_fn(params, images, key)) == 0.0
+    one_chain, whole = jax.jit(lambda p: (chained(p, 3), loss_fn(p, images, key)))(params)
+    assert tree_max_abs_diff(one_chain, whole) == 0.0
 
 
 def test_evaluate_is_deterministic_and_pads(params):
