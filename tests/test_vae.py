@@ -11,11 +11,10 @@ import pytest
 
 from wmjax.config import VAEConfig
 from wmjax.models import vae as vae_lib
-from wmjax.models.losses import KL_TOLERANCE, make_vae_loss
+from wmjax.models.losses import KL_TOLERANCE, chained_vae_loss, make_vae_loss
 from wmjax.models.vae import VAE, init_vae_params
 from wmjax.world_model.encode import encode_dataset, make_vae_encoder
 from wmjax.world_model.train_vae import (
-    chained_vae_loss,
     evaluate_vae,
     init_vae_train_state,
     make_vae_eval_step,

@@ -13,6 +13,8 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
+from wmjax.models.vae import sample_latent
+
 # ---- V: variational auto-encoder losses --------------------------------------------------------
 
 KL_TOLERANCE = 0.5 * 32  # Ha's floor: kl_tolerance_per_dim (0.5) · L (32)
@@ -72,6 +74,44 @@ def vae_loss(
     return vae_loss_from_outputs(
         images, reconstruction, mu, logvar, kl_tolerance=kl_tolerance, weights=weights
     )
+
+
+def chained_vae_loss(
+    model: Any,
+    kl_tolerance: float | None,
+    params: Any,
+    images: jax.Array,
+    key: jax.Array,
+    chunks: int,
+) -> tuple[jax.Array, dict[str, jax.Array]]:
+    """`vae_loss`, a batch mean, as the mean over `chunks` equal slices of the batch (slice i
+    draws ε from fold_in(key, i)): the same loss and gradient up to rounding. The convolutions
+    run as independent chains, one per slice (XLA's CPU runtime runs them concurrently, and
+    their activations stay in cache); the decoder's dense layers (`VAE.decode_dense`: 3.3 M of
+    V's 4.3 M parameters) run once over the whole batch, so their kernels are read once. One
+    chain when B is not divisible by `chunks`."""
+    if chunks <= 1 or images.shape[0] % chunks:
+        return vae_loss(params, images, key, model=model, kl_tolerance=kl_tolerance)
+    slices = jnp.split(images, chunks)
+    encoded = [model.apply(params, part, method="encode") for part in slices]
+    z = jnp.concatenate(
+        [
+            sample_latent(jax.random.fold_in(key, index), mu, logvar)
+            for index, (mu, logvar) in enumerate(encoded)
+        ]
+    )
+    hidden = jnp.split(model.apply(params, z, method="decode_dense"), chunks)
+    parts = [
+        vae_loss_from_outputs(
+            part,
+            model.apply(params, h, method="decode_convs"),
+            mu,
+            logvar,
+            kl_tolerance=kl_tolerance,
+        )
+        for part, h, (mu, logvar) in zip(slices, hidden, encoded, strict=True)
+    ]
+    return jax.tree.map(lambda *values: sum(values) / chunks, *parts)
 
 
 def make_vae_loss(

@@ -29,12 +29,11 @@ from wmjax.infra.hardware import concrete_patch_products
 from wmjax.infra.progress import progress_bar, progress_write
 from wmjax.infra.rng import Domain, VaeStream, named_key, named_rng
 from wmjax.infra.tracking import Tracker, vae_epoch_scalars
-from wmjax.models.losses import make_vae_loss, vae_loss, vae_loss_from_outputs
+from wmjax.models.losses import chained_vae_loss, make_vae_loss
 from wmjax.models.vae import (
     VAE,
     from_training_layout,
     init_vae_params,
-    sample_latent,
     to_training_layout,
     to_unit_float,
 )
@@ -124,44 +123,6 @@ def stored_state(model: VAE, state: VAETrainState) -> VAETrainState:
     return _relayout(model, state, from_training_layout)
 
 
-def chained_vae_loss(
-    model: VAE,
-    kl_tolerance: float | None,
-    params: Any,
-    images: jax.Array,
-    key: jax.Array,
-    chunks: int,
-) -> tuple[jax.Array, dict[str, jax.Array]]:
-    """`vae_loss`, a batch mean, as the mean over `chunks` equal slices of the batch (slice i
-    draws ε from fold_in(key, i)): the same loss and gradient up to rounding. The convolutions
-    run as independent chains, one per slice (XLA's CPU runtime runs them concurrently, and
-    their activations stay in cache); the decoder's dense layers (`VAE.decode_dense`: 3.3 M of
-    V's 4.3 M parameters) run once over the whole batch, so their kernels are read once. One
-    chain when B is not divisible by `chunks`."""
-    if chunks <= 1 or images.shape[0] % chunks:
-        return vae_loss(params, images, key, model=model, kl_tolerance=kl_tolerance)
-    slices = jnp.split(images, chunks)
-    encoded = [model.apply(params, part, method=VAE.encode) for part in slices]
-    z = jnp.concatenate(
-        [
-            sample_latent(jax.random.fold_in(key, index), mu, logvar)
-            for index, (mu, logvar) in enumerate(encoded)
-        ]
-    )
-    hidden = jnp.split(model.apply(params, z, method=VAE.decode_dense), chunks)
-    parts = [
-        vae_loss_from_outputs(
-            part,
-            model.apply(params, h, method=VAE.decode_convs),
-            mu,
-            logvar,
-            kl_tolerance=kl_tolerance,
-        )
-        for part, h, (mu, logvar) in zip(slices, hidden, encoded, strict=True)
-    ]
-    return jax.tree.map(lambda *values: sum(values) / chunks, *parts)
-
-
 def make_vae_train_step(
     model: VAE,
     optimizer: optax.GradientTransformation,
@@ -174,7 +135,7 @@ def make_vae_train_step(
     in the training layout (`training_state`); the numbers are those of Ha's layout.
 
     The batch loss is computed in `batch_chunks` half/quarter-batch chains
-    (`chained_vae_loss`; the same loss and gradient).
+    (`wmjax.models.losses.chained_vae_loss`; the same loss and gradient).
     The input state is donated: do not use it after the call.
     """
     model = _training_model(model)
