@@ -5,14 +5,13 @@ against torch in bf16 autocast (`vs_torch_bf16_B16`)."""
 
 from __future__ import annotations
 
-import subprocess
 import time
 from collections.abc import Callable
 
 import jax
 import numpy as np
 
-from bench.common import time_call, torch_available, torch_rates_in_subprocess
+from bench.common import TorchChild, interleaved_against_torch, time_call, torch_available
 from wmjax.models.mdn_rnn import MDNRNN
 from wmjax.world_model.batches import MDNBatch
 from wmjax.world_model.train_mdn import init_mdn_state, make_mdn_optimizer, make_mdn_train_step
@@ -33,8 +32,9 @@ def _batch(batch_size: int, seed: int = 0) -> MDNBatch:
     )
 
 
-def _jax_steps_per_s(batch_size: int, compute_dtype: str = "float32") -> tuple[float, float]:
-    """(compile seconds, steps per second) of the jitted train step."""
+def _jax_unit(batch_size: int, compute_dtype: str = "float32") -> tuple[float, Callable[[], None]]:
+    """(compile seconds, a callable running STEPS_PER_CALL blocking train steps) of the jitted
+    train step."""
     model = MDNRNN(
         latent_dim=L, hidden_size=H, n_mixtures=G, n_actions=A, compute_dtype=compute_dtype
     )
@@ -54,6 +54,12 @@ def _jax_steps_per_s(batch_size: int, compute_dtype: str = "float32") -> tuple[f
             state, metrics = train_step(state, batch, key)
         jax.block_until_ready(metrics)
 
+    return compile_s, run
+
+
+def _jax_steps_per_s(batch_size: int, compute_dtype: str = "float32") -> tuple[float, float]:
+    """(compile seconds, steps per second) of the jitted train step."""
+    compile_s, run = _jax_unit(batch_size, compute_dtype)
     _, median = time_call(run, repeats=7, warmup=2)
     return compile_s, STEPS_PER_CALL / median
 
@@ -107,53 +113,62 @@ def _torch_step_factory(batch_size: int, bf16: bool = False) -> Callable[[], Non
     return step
 
 
-def torch_steps_per_s(threads: int | None, batch_size: int, bf16: bool = False) -> float:
-    """Torch's train steps/s at `threads` (None: its default), in bf16 autocast with `bf16`;
-    runs in a child process."""
-    import torch
-
-    if threads is not None:
-        torch.set_num_threads(threads)
+def torch_unit(batch_size: int, bf16: bool = False) -> Callable[[], None]:
+    """STEPS_PER_CALL of torch's train steps, in bf16 autocast with `bf16`; built in
+    `TorchChild`'s process."""
     torch_step = _torch_step_factory(batch_size, bf16)
 
     def run_torch() -> None:
         for _ in range(STEPS_PER_CALL):
             torch_step()
 
-    _, median = time_call(run_torch, repeats=7, warmup=2)
-    return STEPS_PER_CALL / median
+    return run_torch
+
+
+def _against_torch(jax_unit: Callable[[], None], batch_size: int, bf16: bool = False) -> dict:
+    """Torch's steps (its default threads, then 1) and JAX's, timed block by block in turn."""
+    with TorchChild("bench.bench_mdn", "torch_unit", batch_size, bf16) as child:
+        timed = interleaved_against_torch(jax_unit, child, rounds=5, repeats=5)
+    print(
+        f"note: B = {batch_size}{' bf16' if bf16 else ''}: torch in a child process with "
+        f"{child.threads} threads and with 1, in turn with JAX ({STEPS_PER_CALL / timed['jax']:.1f}"
+        f" steps/s in those rounds); per-round ratios "
+        f"{', '.join(f'{r:.2f}' for r in timed['ratios'])}"
+    )
+    return timed
 
 
 def run(report) -> None:
-    """JAX and PyTorch are timed back to back per batch size, so load from other processes on
-    the machine affects both sides of each ratio alike. Torch runs in a child process with its
-    default threads and with 1; the ratio is against the better."""
+    """Torch runs in a child process with its default threads and with 1, timed block by block
+    in turn with JAX, so the machine's drift hits both sides of each ratio alike; the ratio is
+    the median over rounds of JAX's rate against torch's better setting that round."""
     for batch_size in (16, 32):
-        compile_s, steps_per_s = _jax_steps_per_s(batch_size)
-        report(f"train_steps_per_s_B{batch_size}", steps_per_s, "steps/s")
+        compile_s, unit = _jax_unit(batch_size)
+        _, median = time_call(unit, repeats=7, warmup=2)
+        report(f"train_steps_per_s_B{batch_size}", STEPS_PER_CALL / median, "steps/s")
         if batch_size == 16:
             report("compile_s", compile_s, "s")
         if not torch_available():
             print("note: torch is not installed; skipping the PyTorch reference (vs_torch_*)")
             continue
-        rates = torch_rates_in_subprocess("bench.bench_mdn", "torch_steps_per_s", batch_size)
-        report(f"torch_train_steps_per_s_B{batch_size}", rates["default"], "steps/s")
-        report(f"torch_train_steps_per_s_1thread_B{batch_size}", rates["1"], "steps/s")
-        print(f"note: torch ran in a child process with {rates['threads']} threads and with 1")
-        report(f"vs_torch_B{batch_size}", steps_per_s / max(rates["default"], rates["1"]), "x")
+        timed = _against_torch(unit, batch_size)
+        rate = STEPS_PER_CALL / timed["torch_default"]
+        report(f"torch_train_steps_per_s_B{batch_size}", rate, "steps/s")
+        rate = STEPS_PER_CALL / timed["torch_1"]
+        report(f"torch_train_steps_per_s_1thread_B{batch_size}", rate, "steps/s")
+        report(f"vs_torch_B{batch_size}", timed["ratio"], "x")
     # precision.compute_dtype=bfloat16 against float32 at B = 16, timed back to back
     _, bf16 = _jax_steps_per_s(16, "bfloat16")
     _, f32 = _jax_steps_per_s(16)
     report("train_steps_per_s_bf16_B16", bf16, "steps/s")
     report("bf16_vs_f32", bf16 / f32, "x")
     if torch_available():  # both sides in bf16 (torch under CPU autocast), B = 16
+        _, unit = _jax_unit(16, "bfloat16")
         try:
-            rates = torch_rates_in_subprocess("bench.bench_mdn", "torch_steps_per_s", 16, True)
-        except subprocess.CalledProcessError as error:  # oneDNN's bf16 LSTM needs AVX-512
-            last = (error.stderr or "").strip().splitlines()[-1:] or ["no message"]
-            print(f"note: torch's bf16 LSTM did not run on this CPU ({last[0]})")
+            timed = _against_torch(unit, 16, bf16=True)
+        except RuntimeError as error:  # oneDNN's bf16 LSTM needs AVX-512
+            print(f"note: torch's bf16 LSTM did not run on this CPU ({error})")
             return
-        _, bf16 = _jax_steps_per_s(16, "bfloat16")
-        best = max(rates["default"], rates["1"])
-        report("torch_train_steps_per_s_bf16_B16", best, "steps/s")
-        report("vs_torch_bf16_B16", bf16 / best, "x")
+        best = min(timed["torch_default"], timed["torch_1"])
+        report("torch_train_steps_per_s_bf16_B16", STEPS_PER_CALL / best, "steps/s")
+        report("vs_torch_bf16_B16", timed["ratio"], "x")

@@ -12,10 +12,11 @@ patch products, and left to XLA's convolution under the gradient), train_gflops_
 gemm_gflops (a 2048² float32 matrix product measured in the same run) and fraction_of_gemm
 (the fast step's FLOP rate against it), and, when torch is installed,
 torch_train_images_per_s (default threads), torch_train_images_per_s_1thread, fast_vs_torch
-(target >= 1.5, against the better of torch's two thread settings), train_images_per_s_bf16
+(target >= 1.5, against the better of torch's two thread settings; torch's blocks and the fast
+JAX step's are timed in turn, and the ratio is the median of the rounds' ratios), train_images_per_s_bf16
 and bf16_vs_f32 (the fast step with `precision.compute_dtype=bfloat16` against float32), and
 torch_train_images_per_s_bf16 / fast_vs_torch_bf16 (both sides in bf16: torch under CPU autocast,
-the better of its two thread settings). The JAX steps are
+the better of its two thread settings, timed in turn the same way). The JAX steps are
 timed interleaved, so background load hits both alike; torch runs in a child process, so its
 idle-spinning OpenMP threads do not slow the JAX timings.
 """
@@ -30,7 +31,7 @@ from collections.abc import Callable
 import jax
 import numpy as np
 
-from bench.common import time_call, torch_available, torch_rates_in_subprocess
+from bench.common import TorchChild, interleaved_against_torch, time_call, torch_available
 from wmjax.config import VAEConfig
 from wmjax.infra.hardware import concrete_patch_products
 from wmjax.models.losses import KL_TOLERANCE
@@ -45,6 +46,7 @@ from wmjax.world_model.train_vae import (
 BATCH = 32
 REPEATS = 7  # timed steps per formulation (per round, see _interleaved_medians)
 ROUNDS = 3
+TORCH_ROUNDS = 5  # rounds of torch's and JAX's blocks in turn (interleaved_against_torch)
 
 
 def _frames(seed: int = 0) -> np.ndarray:
@@ -90,15 +92,14 @@ def _interleaved_medians(runs: dict[str, Callable[[], None]]) -> dict[str, float
     return {name: statistics.median(values) for name, values in durations.items()}
 
 
-def torch_images_per_s(threads: int | None, bf16: bool = False) -> float:
-    """Images/s of the same VAE training step (Adam, Ha's loss with KL floor) in PyTorch; with
-    `bf16` the forward pass runs under CPU autocast (convs and linears in bfloat16, float32
-    parameters and Adam state) and the loss in float32, like `precision.compute_dtype`."""
+def torch_vae_step(bf16: bool = False) -> Callable[[], None]:
+    """One step of the same VAE training (Adam, Ha's loss with KL floor) in PyTorch, on the
+    same batch; with `bf16` the forward pass runs under CPU autocast (convs and linears in
+    bfloat16, float32 parameters and Adam state) and the loss in float32, like
+    `precision.compute_dtype`. Built in `TorchChild`'s process."""
     import torch
     from torch import nn
 
-    if threads is not None:
-        torch.set_num_threads(threads)
     torch.manual_seed(0)
 
     class TorchVAE(nn.Module):
@@ -141,8 +142,7 @@ def torch_images_per_s(threads: int | None, bf16: bool = False) -> float:
         loss.backward()
         optimizer.step()
 
-    _, median = time_call(run, repeats=ROUNDS * REPEATS, warmup=3)
-    return BATCH / median
+    return run
 
 
 def _fraction_of_peak(report: Callable[[str, float, str], None], images_per_s: float) -> None:
@@ -201,23 +201,24 @@ def run(report: Callable[[str, float, str], None]) -> None:
     if not torch_available():
         print("note: torch is not installed; skipping the PyTorch reference (pip install torch)")
         return
-    torch_rates = torch_rates_in_subprocess("bench.bench_vae", "torch_images_per_s")
-    # the fast JAX step again once torch's process (and its spinning OpenMP threads) is gone
-    fast_again = BATCH / _interleaved_medians({"fast": step_fast})["fast"]
-    report("torch_train_images_per_s", torch_rates["default"], "images/s")
-    report("torch_train_images_per_s_1thread", torch_rates["1"], "images/s")
+    # torch's step and the fast JAX step timed block by block in turn (bench.common)
+    with TorchChild("bench.bench_vae", "torch_vae_step") as child:
+        timed = interleaved_against_torch(step_fast, child, rounds=TORCH_ROUNDS, repeats=REPEATS)
+    report("torch_train_images_per_s", BATCH / timed["torch_default"], "images/s")
+    report("torch_train_images_per_s_1thread", BATCH / timed["torch_1"], "images/s")
     print(
-        f"note: torch ran in a subprocess with {torch_rates['threads']} threads (its default) "
-        f"and with 1; fast JAX re-timed after it at {fast_again:.0f} images/s; "
-        f"load average {os.getloadavg()[0]:.1f} (the machine has {os.cpu_count()} cores)"
+        f"note: torch ran in a child process with {child.threads} threads (its default) and "
+        f"with 1, in turn with the fast JAX step ({BATCH / timed['jax']:.0f} images/s in those "
+        f"rounds); per-round ratios {', '.join(f'{r:.2f}' for r in timed['ratios'])}; load "
+        f"average {os.getloadavg()[0]:.1f} (the machine has {os.cpu_count()} cores)"
     )
     # against torch's better setting: under background load its 2 OpenMP threads can collapse
-    best_torch = max(torch_rates["default"], torch_rates["1"])
-    report("fast_vs_torch", fast_again / best_torch, "x")
+    report("fast_vs_torch", timed["ratio"], "x")
 
     # both sides in bf16: JAX's fast step with compute_dtype=bfloat16 against torch's autocast
-    torch_bf16 = torch_rates_in_subprocess("bench.bench_vae", "torch_images_per_s", True)
-    bf16_again = BATCH / _interleaved_medians({"bf16": steps["bf16"][1]})["bf16"]
-    best_torch_bf16 = max(torch_bf16["default"], torch_bf16["1"])
-    report("torch_train_images_per_s_bf16", best_torch_bf16, "images/s")
-    report("fast_vs_torch_bf16", bf16_again / best_torch_bf16, "x")
+    with TorchChild("bench.bench_vae", "torch_vae_step", True) as child:
+        # fewer: torch's bf16 step is 20x slower than float32 on a CPU without native bf16
+        timed = interleaved_against_torch(steps["bf16"][1], child, rounds=3, repeats=3)
+    best_torch_bf16 = min(timed["torch_default"], timed["torch_1"])
+    report("torch_train_images_per_s_bf16", BATCH / best_torch_bf16, "images/s")
+    report("fast_vs_torch_bf16", timed["ratio"], "x")

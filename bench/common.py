@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import statistics
+import tempfile
 import time
 from collections.abc import Callable
 
@@ -61,3 +62,103 @@ def torch_rates_in_subprocess(module: str, function: str, *args: object) -> dict
         check=True,
     )
     return json.loads(result.stdout.strip().splitlines()[-1])
+
+
+class TorchChild:
+    """Torch's step in a child process that times blocks of it on request, so a bench can time
+    torch and JAX in turn, block by block, in one stretch: the machine's speed drifts by a
+    quarter between minutes here, and two sides timed one after the other read that drift as a
+    ratio. `module.factory(*args)` returns a callable running one blocking unit of torch's work.
+    A child keeps torch's OpenMP threads, which spin after each op, off the cores while JAX runs;
+    `block` sleeps `settle_s` after torch's block so they have stopped spinning."""
+
+    def __init__(self, module: str, factory: str, *args: object, warmup: int = 3) -> None:
+        import json
+        import subprocess
+        import sys
+        from pathlib import Path
+
+        code = (
+            "import importlib, json, sys, time, torch\n"
+            f"unit = getattr(importlib.import_module({module!r}), {factory!r})"
+            "(*json.loads(sys.argv[1]))\n"
+            "default = torch.get_num_threads()\n"
+            f"for _ in range({warmup}):\n"
+            "    unit()\n"
+            "print(json.dumps({'threads': default}), flush=True)\n"
+            "for line in sys.stdin:\n"
+            "    threads, repeats = json.loads(line)\n"
+            "    torch.set_num_threads(threads or default)\n"
+            "    unit()  # one untimed unit at this thread count\n"
+            "    durations = []\n"
+            "    for _ in range(repeats):\n"
+            "        start = time.perf_counter()\n"
+            "        unit()\n"
+            "        durations.append(time.perf_counter() - start)\n"
+            "    print(json.dumps(durations), flush=True)\n"
+        )
+        root = Path(__file__).resolve().parents[1]
+        self._stderr = tempfile.TemporaryFile(mode="w+")  # a file: a pipe could fill and block
+        self._process = subprocess.Popen(
+            [sys.executable, "-c", code, json.dumps(list(args))],
+            cwd=root,
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            stderr=self._stderr,
+            text=True,
+        )
+        self.threads: int = self._read()["threads"]
+
+    def _read(self):
+        import json
+
+        line = self._process.stdout.readline()
+        if not line:
+            code = self._process.wait()
+            self._stderr.seek(0)
+            last = (self._stderr.read().strip().splitlines() or ["no message"])[-1]
+            raise RuntimeError(f"torch's child process ended (exit {code}): {last}")
+        return json.loads(line)
+
+    def block(self, threads: int | None, repeats: int, settle_s: float = 0.3) -> float:
+        """Median seconds of `repeats` units at `threads` (None: torch's default)."""
+        import json
+
+        self._process.stdin.write(json.dumps([threads or 0, repeats]) + "\n")
+        self._process.stdin.flush()
+        durations = self._read()
+        time.sleep(settle_s)
+        return statistics.median(durations)
+
+    def close(self) -> None:
+        self._process.stdin.close()
+        self._process.wait(timeout=60)
+        self._stderr.close()
+
+    def __enter__(self) -> TorchChild:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def interleaved_against_torch(
+    jax_unit: Callable[[], object], torch: TorchChild, *, rounds: int = 5, repeats: int = 5
+) -> dict:
+    """JAX's unit and torch's (default threads, then 1 thread), timed block by block in turn for
+    `rounds` rounds of `repeats` units each. Returns the median seconds per unit of each side
+    over all rounds ("jax", "torch_default", "torch_1") and "ratio": the median over rounds of
+    torch's better time that round over JAX's (> 1: JAX is faster). The per-round ratio pairs
+    blocks a few seconds apart, so drift between minutes cancels out of it."""
+    times: dict[str, list[float]] = {"jax": [], "torch_default": [], "torch_1": []}
+    ratios = []
+    jax_unit()  # warm
+    for _ in range(rounds):
+        times["torch_default"].append(torch.block(None, repeats))
+        times["torch_1"].append(torch.block(1, repeats))
+        _, jax_median = time_call(jax_unit, repeats=repeats, warmup=1)
+        times["jax"].append(jax_median)
+        best_torch = min(times["torch_default"][-1], times["torch_1"][-1])
+        ratios.append(best_torch / jax_median)
+    medians = {name: statistics.median(values) for name, values in times.items()}
+    return {**medians, "ratio": statistics.median(ratios), "ratios": ratios}
