@@ -161,17 +161,19 @@ def _match_template(template: Any, restored: Any) -> Any:
 # ---- public API --------------------------------------------------------------------------------
 
 
-def _manager(directory: Path, **options: Any) -> ocp.CheckpointManager:
-    """Orbax's manager of `directory`; in a run of several processes (`wmjax.infra.distributed`)
-    one that only this process uses (orbax would otherwise wait for every process)."""
+def _checkpointer() -> ocp.Checkpointer:
+    """Orbax's synchronous checkpointer of a step's two items (`state`, `metadata`). It writes
+    the step folder a `CheckpointManager` writes, with the same files, in less time: no manager
+    scanning the folder's steps, no background thread to join (docs/timings.md). In a run of several
+    processes (`wmjax.infra.distributed`) one that only this process uses (orbax would otherwise
+    wait for every process)."""
     processes = distributed.current()
+    options = {}
     if processes.count > 1:
         options["multiprocessing_options"] = ocp.options.MultiprocessingOptions(
             primary_host=processes.index, active_processes={processes.index}
         )
-    return ocp.CheckpointManager(
-        directory, options=ocp.CheckpointManagerOptions(max_to_keep=None, **options)
-    )
+    return ocp.Checkpointer(ocp.CompositeCheckpointHandler(), **options)
 
 
 # Orbax saves a checkpoint as one collective act of all of a run's processes (numpy arrays are
@@ -304,20 +306,19 @@ def _save_with_orbax(directory: Path, step: int, host_state: Any, metadata_json:
 
 
 def _orbax_save(directory: Path, step: int, host_state: Any, metadata_json: str) -> bool:
-    manager = _manager(directory, create=True)
+    checkpointer = _checkpointer()
     try:
-        saved = manager.save(
-            step,
-            force=True,
+        checkpointer.save(
+            directory / str(step),
             args=ocp.args.Composite(
                 state=ocp.args.StandardSave(host_state),
                 metadata=ocp.args.JsonSave(json.loads(metadata_json)),
             ),
+            force=True,
         )
-        manager.wait_until_finished()
     finally:
-        manager.close()
-    return saved
+        checkpointer.close()
+    return (directory / str(step)).is_dir()
 
 
 STATUS_ERRNO = {
@@ -366,17 +367,17 @@ def _decode_step(directory: Path, step: int, host_template: Any) -> tuple[Any, A
     try:
         if (step_dir / LOCAL_STATE).exists():  # saved by one of several processes
             return _restore_process_local(step_dir, host_template)
-        manager = _manager(directory)
+        checkpointer = _checkpointer()
         try:
-            restored = manager.restore(
-                step,
+            restored = checkpointer.restore(
+                step_dir,
                 args=ocp.args.Composite(
                     state=ocp.args.StandardRestore(_abstract(host_template)),
                     metadata=ocp.args.JsonRestore(),
                 ),
             )
         finally:
-            manager.close()
+            checkpointer.close()
         return restored.state, restored.metadata
     except Exception as error:  # tensorstore/orbax/numpy decoding errors
         raise CheckpointCorruptError(f"cannot decode checkpoint {step_dir}: {error}") from error
