@@ -128,7 +128,7 @@ def torch_unit(batch_size: int, bf16: bool = False) -> Callable[[], None]:
 def _against_torch(jax_unit: Callable[[], None], batch_size: int, bf16: bool = False) -> dict:
     """Torch's steps (its default threads, then 1) and JAX's, timed block by block in turn."""
     with TorchChild("bench.bench_mdn", "torch_unit", batch_size, bf16) as child:
-        timed = interleaved_against_torch(jax_unit, child, rounds=5, repeats=5)
+        timed = interleaved_against_torch(jax_unit, child, rounds=9, repeats=5)
     print(
         f"note: B = {batch_size}{' bf16' if bf16 else ''}: torch in a child process with "
         f"{child.threads} threads and with 1, in turn with JAX ({STEPS_PER_CALL / timed['jax']:.1f}"

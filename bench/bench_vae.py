@@ -46,7 +46,7 @@ from wmjax.world_model.train_vae import (
 BATCH = 32
 REPEATS = 7  # timed steps per formulation (per round, see _interleaved_medians)
 ROUNDS = 3
-TORCH_ROUNDS = 5  # rounds of torch's and JAX's blocks in turn (interleaved_against_torch)
+TORCH_ROUNDS = 11  # rounds of torch's and JAX's blocks in turn (interleaved_against_torch)
 
 
 def _frames(seed: int = 0) -> np.ndarray:
