@@ -15,6 +15,7 @@ from wmjax.models.losses import KL_TOLERANCE, chained_vae_loss, make_vae_loss
 from wmjax.models.vae import VAE, init_vae_params
 from wmjax.world_model.encode import encode_dataset, make_vae_encoder
 from wmjax.world_model.train_vae import (
+    _encoder_chunks,
     evaluate_vae,
     init_vae_train_state,
     make_vae_eval_step,
@@ -270,20 +271,32 @@ def test_chained_loss_equals_the_mean_of_the_slices_losses(params):
         ]
         return jax.tree.map(lambda *values: sum(values) / chunks, *parts)
 
-    def chained(p, chunks):
-        return chained_vae_loss(FAST, KL_TOLERANCE, p, images, key, chunks)
+    def chained(p, chunks, encoder_chunks=None):
+        return chained_vae_loss(FAST, KL_TOLERANCE, p, images, key, chunks, encoder_chunks)
 
     def value_and_grad(loss):  # one compile each: V's whole gradient is the test's cost
         return jax.jit(jax.value_and_grad(loss, has_aux=True))(params)
 
-    (got, got_aux), got_grad = value_and_grad(lambda p: chained(p, 2))
     (expected, expected_aux), expected_grad = value_and_grad(lambda p: reference(p, 2))
-    assert tree_max_abs_diff((got, got_aux), (expected, expected_aux)) <= 1e-5 * float(expected)
-    for g, e in zip(jax.tree.leaves(got_grad), jax.tree.leaves(expected_grad), strict=True):
-        np.testing.assert_allclose(g, e, atol=1e-4 * float(np.max(np.abs(e))))
+    # two chains; two chains with the encoder in four (the same slices' ε)
+    for encoder_chunks in (None, 4):
+        (got, got_aux), got_grad = value_and_grad(lambda p, e=encoder_chunks: chained(p, 2, e))
+        gap = tree_max_abs_diff((got, got_aux), (expected, expected_aux))
+        assert gap <= 1e-5 * float(expected)
+        for g, e in zip(jax.tree.leaves(got_grad), jax.tree.leaves(expected_grad), strict=True):
+            np.testing.assert_allclose(g, e, atol=1e-4 * float(np.max(np.abs(e))))
+    with pytest.raises(ValueError, match="encoder_chunks=3 must be a multiple of chunks=2"):
+        chained(params, 2, 3)
     # 3 does not divide 8: one chain, the whole batch's own loss
     one_chain, whole = jax.jit(lambda p: (chained(p, 3), loss_fn(p, images, key)))(params)
     assert tree_max_abs_diff(one_chain, whole) == 0.0
+
+
+def test_encoder_chains_of_four_images_with_xla_convolutions_only():
+    chains = [_encoder_chunks(FAST_XLA_CONV, b, 2) for b in (32, 16, 24, 8, 12, 6)]
+    assert chains == [8, 4, 6, 2, None, None]
+    assert _encoder_chunks(FAST_XLA_CONV, 32, 1) is None  # one chain: nothing to split
+    assert _encoder_chunks(FAST, 32, 2) is None  # patch products: the decoder's chains
 
 
 def test_evaluate_is_deterministic_and_pads(params):

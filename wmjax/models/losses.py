@@ -83,17 +83,32 @@ def chained_vae_loss(
     images: jax.Array,
     key: jax.Array,
     chunks: int,
+    encoder_chunks: int | None = None,
 ) -> tuple[jax.Array, dict[str, jax.Array]]:
     """`vae_loss`, a batch mean, as the mean over `chunks` equal slices of the batch (slice i
     draws ε from fold_in(key, i)): the same loss and gradient up to rounding. The convolutions
     run as independent chains, one per slice (XLA's CPU runtime runs them concurrently, and
     their activations stay in cache); the decoder's dense layers (`VAE.decode_dense`: 3.3 M of
-    V's 4.3 M parameters) run once over the whole batch, so their kernels are read once. One
-    chain when B is not divisible by `chunks`."""
+    V's 4.3 M parameters) run once over the whole batch, so their kernels are read once. The
+    encoder runs in `encoder_chunks` chains (None: `chunks`; it must divide the batch as
+    `chunks` does, and be a multiple of `chunks`). One chain when B is not divisible by `chunks`."""
     if chunks <= 1 or images.shape[0] % chunks:
         return vae_loss(params, images, key, model=model, kl_tolerance=kl_tolerance)
+    encoder_chunks = encoder_chunks or chunks
+    if encoder_chunks % chunks or images.shape[0] % encoder_chunks:
+        raise ValueError(
+            f"encoder_chunks={encoder_chunks} must be a multiple of chunks={chunks} and divide "
+            f"the batch of {images.shape[0]}"
+        )
     slices = jnp.split(images, chunks)
-    encoded = [model.apply(params, part, method="encode") for part in slices]
+    encoded = [
+        model.apply(params, part, method="encode") for part in jnp.split(images, encoder_chunks)
+    ]
+    per_slice = encoder_chunks // chunks  # encoder chains in each slice, in order
+    encoded = [
+        tuple(jnp.concatenate(parts) for parts in zip(*encoded[i : i + per_slice], strict=True))
+        for i in range(0, encoder_chunks, per_slice)
+    ]
     z = jnp.concatenate(
         [
             sample_latent(jax.random.fold_in(key, index), mu, logvar)

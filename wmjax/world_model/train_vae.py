@@ -123,19 +123,37 @@ def stored_state(model: VAE, state: VAETrainState) -> VAETrainState:
     return _relayout(model, state, from_training_layout)
 
 
+ENCODER_CHAIN_ROWS = 4
+"""Images per encoder chain in V's train step with XLA's convolutions. On the AMD Zen 3, 8 chains
+of 4 were 1.06-1.07× the decoder's 2 chains of 16 (16 and 32 rows 0.91-1.01×); with patch
+products they were not faster (0.98-0.99×), so there the encoder keeps the decoder's chains
+(docs/timings.md)."""
+
+
+def _encoder_chunks(model: VAE, batch: int, batch_chunks: int) -> int | None:
+    """The encoder's chains of V's train step (`chained_vae_loss`; None: the decoder's)."""
+    if model.patches or batch_chunks <= 1 or batch % batch_chunks:
+        return None
+    if (batch // batch_chunks) % ENCODER_CHAIN_ROWS:
+        return None
+    return batch // ENCODER_CHAIN_ROWS
+
+
 def make_vae_train_step(
     model: VAE,
     optimizer: optax.GradientTransformation,
     kl_tolerance: float | None,
     *,
     batch_chunks: int = 2,
+    encoder_chunks: int | None = None,
 ) -> Callable[[VAETrainState, jax.Array], tuple[VAETrainState, dict[str, jax.Array]]]:
     """`jax.jit`ted `(state, frames (B, 64, 64, 3) uint8) -> (state, {"loss", "reconstruction",
     "kl"})`: one Adam step on `vae_loss` with ε drawn from a split of `state.key`. The state is
     in the training layout (`training_state`); the numbers are those of Ha's layout.
 
     The batch loss is computed in `batch_chunks` half/quarter-batch chains
-    (`wmjax.models.losses.chained_vae_loss`; the same loss and gradient).
+    (`wmjax.models.losses.chained_vae_loss`; the same loss and gradient), the encoder in
+    `encoder_chunks` (None: `_encoder_chunks`).
     The input state is donated: do not use it after the call.
     """
     model = _training_model(model)
@@ -143,7 +161,8 @@ def make_vae_train_step(
     def chunked_loss(
         params: Any, images: jax.Array, key: jax.Array
     ) -> tuple[jax.Array, dict[str, jax.Array]]:
-        return chained_vae_loss(model, kl_tolerance, params, images, key, batch_chunks)
+        encoder = encoder_chunks or _encoder_chunks(model, images.shape[0], batch_chunks)
+        return chained_vae_loss(model, kl_tolerance, params, images, key, batch_chunks, encoder)
 
     def step(state: VAETrainState, frames: jax.Array) -> tuple[VAETrainState, dict[str, jax.Array]]:
         key, sample_key = jax.random.split(state.key)
