@@ -124,10 +124,10 @@ def stored_state(model: VAE, state: VAETrainState) -> VAETrainState:
 
 
 ENCODER_CHAIN_ROWS = 4
-"""Images per encoder chain in V's train step with XLA's convolutions. On the AMD Zen 3, 8 chains
-of 4 were 1.06-1.07× the decoder's 2 chains of 16 (16 and 32 rows 0.91-1.01×); with patch
-products they were not faster (0.98-0.99×), so there the encoder keeps the decoder's chains
-(docs/timings.md)."""
+"""Images per encoder chain in V's train step with XLA's convolutions. On the AMD Zen 3 the
+encoder in 8 chains of 4 made the step 1.06-1.07× as fast as in the decoder's 2 chains of 16
+(other chain sizes 0.91-1.03×). With patch products it was not faster (0.98-0.99×), so there
+the encoder keeps the decoder's chains (docs/timings.md)."""
 
 
 def _encoder_chunks(model: VAE, batch: int, batch_chunks: int) -> int | None:
