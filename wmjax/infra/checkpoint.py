@@ -246,11 +246,9 @@ def save_checkpoint(
         _save_process_local(directory / str(step), host_state, metadata_json)
     else:
         try:
-            saved = _save_with_orbax(directory, step, host_state, metadata_json)
+            _save_with_orbax(directory / str(step), host_state, metadata_json)
         except Exception as error:  # tensorstore's status errors are ValueErrors, not OSErrors
             raise as_os_error(error, directory / str(step)) from None
-        if not saved:
-            raise RuntimeError(f"orbax declined to save step {step} in {directory}")
 
     manifest = {
         "format_version": FORMAT_VERSION,
@@ -300,16 +298,17 @@ def _stderr_held() -> Iterator[None]:
             os.close(saved)
 
 
-def _save_with_orbax(directory: Path, step: int, host_state: Any, metadata_json: str) -> bool:
+def _save_with_orbax(step_dir: Path, host_state: Any, metadata_json: str) -> None:
     with _stderr_held():
-        return _orbax_save(directory, step, host_state, metadata_json)
+        _orbax_save(step_dir, host_state, metadata_json)
 
 
-def _orbax_save(directory: Path, step: int, host_state: Any, metadata_json: str) -> bool:
+def _orbax_save(step_dir: Path, host_state: Any, metadata_json: str) -> None:
+    """Write `step_dir` (the checkpointer saves or raises; there is no declined save)."""
     checkpointer = _checkpointer()
     try:
         checkpointer.save(
-            directory / str(step),
+            step_dir,
             args=ocp.args.Composite(
                 state=ocp.args.StandardSave(host_state),
                 metadata=ocp.args.JsonSave(json.loads(metadata_json)),
@@ -318,7 +317,6 @@ def _orbax_save(directory: Path, step: int, host_state: Any, metadata_json: str)
         )
     finally:
         checkpointer.close()
-    return (directory / str(step)).is_dir()
 
 
 STATUS_ERRNO = {
