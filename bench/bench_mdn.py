@@ -1,7 +1,9 @@
 """M training throughput: the jitted MDN-RNN step (z drawn in the step, clipped Adam) at T = 32,
 B = 16 and 32, against the same network and step in PyTorch on the CPU (skipped without torch),
 and the step with `precision.compute_dtype=bfloat16` against float32 (`bf16_vs_f32`, B = 16) and
-against torch in bf16 autocast (`vs_torch_bf16_B16`)."""
+against torch in bf16 autocast (`vs_torch_bf16_B16`). Each `vs_torch_*` ratio comes with
+`vs_torch_*_ci_low` and `_ci_high`: the order-statistic interval of the median of its rounds'
+ratios (`bench.common.median_interval`)."""
 
 from __future__ import annotations
 
@@ -11,7 +13,13 @@ from collections.abc import Callable
 import jax
 import numpy as np
 
-from bench.common import TorchChild, interleaved_against_torch, time_call, torch_available
+from bench.common import (
+    TorchChild,
+    interleaved_against_torch,
+    report_ratio,
+    time_call,
+    torch_available,
+)
 from wmjax.models.mdn_rnn import MDNRNN
 from wmjax.world_model.batches import MDNBatch
 from wmjax.world_model.train_mdn import init_mdn_state, make_mdn_optimizer, make_mdn_train_step
@@ -156,7 +164,7 @@ def run(report) -> None:
         report(f"torch_train_steps_per_s_B{batch_size}", rate, "steps/s")
         rate = STEPS_PER_CALL / timed["torch_1"]
         report(f"torch_train_steps_per_s_1thread_B{batch_size}", rate, "steps/s")
-        report(f"vs_torch_B{batch_size}", timed["ratio"], "x")
+        report_ratio(report, f"vs_torch_B{batch_size}", timed)
     # precision.compute_dtype=bfloat16 against float32 at B = 16, timed back to back
     _, bf16 = _jax_steps_per_s(16, "bfloat16")
     _, f32 = _jax_steps_per_s(16)
@@ -171,4 +179,4 @@ def run(report) -> None:
             return
         best = min(timed["torch_default"], timed["torch_1"])
         report("torch_train_steps_per_s_bf16_B16", STEPS_PER_CALL / best, "steps/s")
-        report("vs_torch_bf16_B16", timed["ratio"], "x")
+        report_ratio(report, "vs_torch_bf16_B16", timed)

@@ -13,7 +13,9 @@ gemm_gflops (a 2048² float32 matrix product measured in the same run) and fract
 (the fast step's FLOP rate against it), and, when torch is installed,
 torch_train_images_per_s (default threads), torch_train_images_per_s_1thread, fast_vs_torch
 (target >= 1.5, against the better of torch's two thread settings; torch's blocks and the fast
-JAX step's are timed in turn, and the ratio is the median of the rounds' ratios), train_images_per_s_bf16
+JAX step's are timed in turn, and the ratio is the median of the rounds' ratios; its
+fast_vs_torch_ci_low / _ci_high are the median's order-statistic interval, `bench.common.
+median_interval`), train_images_per_s_bf16
 and bf16_vs_f32 (the fast step with `precision.compute_dtype=bfloat16` against float32), and
 torch_train_images_per_s_bf16 / fast_vs_torch_bf16 (both sides in bf16: torch under CPU autocast,
 the better of its two thread settings, timed in turn the same way). The JAX steps are
@@ -31,7 +33,13 @@ from collections.abc import Callable
 import jax
 import numpy as np
 
-from bench.common import TorchChild, interleaved_against_torch, time_call, torch_available
+from bench.common import (
+    TorchChild,
+    interleaved_against_torch,
+    report_ratio,
+    time_call,
+    torch_available,
+)
 from wmjax.config import VAEConfig
 from wmjax.infra.hardware import concrete_patch_products
 from wmjax.models.losses import KL_TOLERANCE
@@ -213,7 +221,7 @@ def run(report: Callable[[str, float, str], None]) -> None:
         f"average {os.getloadavg()[0]:.1f} (the machine has {os.cpu_count()} cores)"
     )
     # against torch's better setting: under background load its 2 OpenMP threads can collapse
-    report("fast_vs_torch", timed["ratio"], "x")
+    report_ratio(report, "fast_vs_torch", timed)
 
     # both sides in bf16: JAX's fast step with compute_dtype=bfloat16 against torch's autocast
     with TorchChild("bench.bench_vae", "torch_vae_step", True) as child:
@@ -221,4 +229,4 @@ def run(report: Callable[[str, float, str], None]) -> None:
         timed = interleaved_against_torch(steps["bf16"][1], child, rounds=3, repeats=3)
     best_torch_bf16 = min(timed["torch_default"], timed["torch_1"])
     report("torch_train_images_per_s_bf16", BATCH / best_torch_bf16, "images/s")
-    report("fast_vs_torch_bf16", timed["ratio"], "x")
+    report_ratio(report, "fast_vs_torch_bf16", timed)

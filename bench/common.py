@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import statistics
 import tempfile
 import time
@@ -25,6 +26,25 @@ def time_call(
         fn()
         durations.append(time.perf_counter() - start)
     return first, statistics.median(durations)
+
+
+def median_interval(values: list[float], level: float = 0.95) -> tuple[float, float, float]:
+    """A distribution-free confidence interval for the median of `values`: the order statistics
+    (x_(k), x_(n+1-k)) with the largest k whose coverage 1 - 2·P(Bin(n, 1/2) < k) is at least
+    `level`. Returns (low, high, coverage); with too few values for `level` (n ≤ 5 at 0.95),
+    (min, max) and their coverage 1 - 2/2^n, below `level`."""
+    ordered = sorted(values)
+    n = len(ordered)
+    if n == 0:
+        raise ValueError("median_interval needs at least one value")
+
+    def coverage(k: int) -> float:  # of (x_(k), x_(n+1-k)): 1 - 2·P(Bin(n, 1/2) <= k - 1)
+        return 1.0 - 2.0 * sum(math.comb(n, i) for i in range(k)) / 2**n
+
+    k = 1
+    while k + 1 <= (n + 1) // 2 and coverage(k + 1) >= level:
+        k += 1
+    return ordered[k - 1], ordered[n - k], coverage(k)
 
 
 def torch_available() -> bool:
@@ -148,8 +168,10 @@ def interleaved_against_torch(
     """JAX's unit and torch's (default threads, then 1 thread), timed block by block in turn for
     `rounds` rounds of `repeats` units each. Returns the median seconds per unit of each side
     over all rounds ("jax", "torch_default", "torch_1") and "ratio": the median over rounds of
-    torch's better time that round over JAX's (> 1: JAX is faster). The per-round ratio pairs
-    blocks a few seconds apart, so drift between minutes cancels out of it."""
+    torch's better time that round over JAX's (> 1: JAX is faster), with "ratios" (each
+    round's) and "ratio_interval" (`median_interval` of them: low, high, coverage). The
+    per-round ratio pairs blocks a few seconds apart, so drift between minutes cancels out of
+    it."""
     times: dict[str, list[float]] = {"jax": [], "torch_default": [], "torch_1": []}
     ratios = []
     jax_unit()  # warm
@@ -161,4 +183,23 @@ def interleaved_against_torch(
         best_torch = min(times["torch_default"][-1], times["torch_1"][-1])
         ratios.append(best_torch / jax_median)
     medians = {name: statistics.median(values) for name, values in times.items()}
-    return {**medians, "ratio": statistics.median(ratios), "ratios": ratios}
+    low, high, coverage = median_interval(ratios)
+    return {
+        **medians,
+        "ratio": statistics.median(ratios),
+        "ratios": ratios,
+        "ratio_interval": (low, high, coverage),
+    }
+
+
+def report_ratio(report: Callable[[str, float, str], None], metric: str, timed: dict) -> None:
+    """Report `interleaved_against_torch`'s ratio as `metric` and its median interval as
+    `metric`_ci_low and `metric`_ci_high (the coverage is printed in a note)."""
+    low, high, coverage = timed["ratio_interval"]
+    report(metric, timed["ratio"], "x")
+    report(f"{metric}_ci_low", low, "x")
+    report(f"{metric}_ci_high", high, "x")
+    print(
+        f"note: {metric}: the {len(timed['ratios'])} rounds' median {timed['ratio']:.3f}, "
+        f"[{low:.3f}, {high:.3f}] by order statistics ({coverage:.1%} coverage of the median)"
+    )
