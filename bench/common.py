@@ -183,12 +183,11 @@ def interleaved_against_torch(
         best_torch = min(times["torch_default"][-1], times["torch_1"][-1])
         ratios.append(best_torch / jax_median)
     medians = {name: statistics.median(values) for name, values in times.items()}
-    low, high, coverage = median_interval(ratios)
     return {
         **medians,
         "ratio": statistics.median(ratios),
         "ratios": ratios,
-        "ratio_interval": (low, high, coverage),
+        "ratio_interval": median_interval(ratios),
     }
 
 

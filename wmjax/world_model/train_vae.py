@@ -132,9 +132,7 @@ the encoder keeps the decoder's chains (docs/timings.md)."""
 
 def _encoder_chunks(model: VAE, batch: int, batch_chunks: int) -> int | None:
     """The encoder's chains of V's train step (`chained_vae_loss`; None: the decoder's)."""
-    if model.patches or batch_chunks <= 1 or batch % batch_chunks:
-        return None
-    if (batch // batch_chunks) % ENCODER_CHAIN_ROWS:
+    if model.patches or batch_chunks <= 1 or batch % (batch_chunks * ENCODER_CHAIN_ROWS):
         return None
     return batch // ENCODER_CHAIN_ROWS
 
