@@ -20,14 +20,17 @@ from wmjax.config.cli import parse
 from wmjax.data.collection import COLLECT_FIELDS, COLLECT_FLAGS, collect
 from wmjax.data.envs import VectorAtari
 from wmjax.data.store import DatasetError, load_split
-from wmjax.infra.guards import exclusive
+from wmjax.infra.guards import LOCK_FILE, exclusive
 
 
 def tree_digest(root: Path) -> dict[str, str]:
+    """The digest of every file of the dataset folder `root`, but its lock file, which holds the
+    PID of whichever process collected last (the session's `tiny_dataset` may come from the
+    other xdist worker)."""
     return {
         str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
         for p in sorted(root.rglob("*"))
-        if p.is_file()
+        if p.is_file() and p.name != LOCK_FILE
     }
 
 
