@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import importlib
 import math
+import sys
 import warnings
 from collections.abc import Sequence
 from typing import TYPE_CHECKING
@@ -46,6 +47,38 @@ def _require(module: str):
     except ImportError as err:
         missing = getattr(err, "name", None) or module
         raise MissingAnalysisDeps(f"{missing}: {INSTALL_HINT}") from err
+
+
+def _umap():
+    """umap-learn, its numba functions cached on disk (`cache_umap_compiles`)."""
+    umap = _require("umap")
+    cache_umap_compiles()
+    return umap
+
+
+def cache_umap_compiles() -> int:
+    """Turn on numba's on-disk cache for umap-learn's and pynndescent's jitted functions that
+    do not ask for it (`cache=True`) and are not compiled yet; returns how many. Uncached, a
+    UMAP fit compiles them in every process: a 200-point fit and transform took 19 s on a
+    2-core AMD EPYC (Zen 3, AVX2) in float32, and 0.6 s in a process that found them cached
+    (the same embedding; 2026-12-24). The cache files sit where numba puts those of `cache=True`
+    functions (beside the package's sources, or under NUMBA_CACHE_DIR); numba keys them on
+    the source file, so an upgraded umap-learn compiles afresh."""
+    from numba.core.registry import CPUDispatcher
+
+    turned_on = 0
+    for name, module in list(sys.modules.items()):
+        if module is None or name.partition(".")[0] not in ("umap", "pynndescent"):
+            continue
+        for value in list(vars(module).values()):
+            if (
+                isinstance(value, CPUDispatcher)
+                and value.stats.cache_path is None
+                and not value.overloads
+            ):
+                value.enable_caching()
+                turned_on += 1
+    return turned_on
 
 
 def _check_2d(name: str, array: np.ndarray) -> np.ndarray:
@@ -447,7 +480,7 @@ def umap_embed(
     n = latents.shape[0]
     if n < 3:
         raise ValueError(f"UMAP needs at least 3 samples, got {n}")
-    umap = _require("umap")
+    umap = _umap()
     kwargs = dict(
         n_components=2,
         n_neighbors=max(2, min(n_neighbors, n - 1)),
