@@ -123,21 +123,36 @@ LONG_FILES = (
     "test_reliability.py",  # builds the reference smoke run, then kills and resumes runs
     "test_continual_shell.py",  # needs no smoke run: the other worker's first file
     "test_methods_run.py",
-    "test_grow_merge.py",  # grows the reference run, merges two slices
-    "test_damage.py",
-    "test_distributed.py",
-    "test_tracking.py",
-    "test_run.py",
     "test_supp.py",
+    "test_damage.py",
+    "test_grow_merge.py",  # grows the reference run, merges two slices
+    "test_distributed.py",
+    "test_vae.py",
+    "test_run.py",
+    "test_tracking.py",
+    "test_methods.py",
+    "test_precision.py",
+    "test_controller_loop.py",
     "test_analysis.py",
+    "test_rehearsal.py",
+    "test_docs_examples.py",
+    "test_losses_mdn.py",
+    "test_api.py",
+    "test_data_collection.py",
+    "test_mdn_rnn.py",
+    "test_controller_programs.py",
+    "test_agent_data.py",
+    "test_train_mdn.py",
 )
-"""The files of the end-to-end runs, roughly longest first (from one `make test`'s `--durations`
-on the AMD CPU; a later run measured test_supp.py's fixture at 170 s, the longest setup).
-With two workers and whole files to a worker, a long file started last leaves one worker
-running it alone; xdist's own order (files by their number of tests, `loadscope-reorder`)
-started these few-test files last, so `make test` passes `--no-loadscope-reorder` and this
-hook puts them first. The first two alternate: one builds the smoke run every end-to-end file
-waits for, the other starts on a long file that does not need it."""
+"""The files of 14 s or more, longest first (each file's sum of one `make test`'s `--durations`
+on the AMD CPU); the shorter ones follow in xdist's order. With two workers and whole files to
+a worker, a long file started last leaves one worker running it alone: xdist's own order
+(files by their number of tests, `loadscope-reorder`) started the few-test end-to-end files
+last, and with only those first, the 70 s of test_vae.py, last in name order, ended one worker
+58 s after the other. So `make test` passes `--no-loadscope-reorder` and this hook puts the
+long files first and the short ones last, where they even out the two workers' ends. The
+first two alternate: one builds the smoke run every end-to-end file waits for, the other
+starts on a long file that does not need it."""
 
 
 def pytest_collection_modifyitems(items):

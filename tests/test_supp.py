@@ -2,6 +2,7 @@
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -23,7 +24,19 @@ def run_cli(experiment: str, out: Path, data: Path) -> subprocess.CompletedProce
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
     root = tmp_path_factory.mktemp("supp")
-    for experiment in ("supp1", "supp2"):  # one dataset of the 13 games for both
+    # one dataset of the 13 games for both, and one V: supp2 trains the V supp1 trained (same
+    # games, settings and seed), so it starts from supp1's, as a resumed run would
+    first, second = (load_experiment(e).config("smoke") for e in ("supp1", "supp2"))
+    assert (first.vae, first.vae_games, first.data, first.seed, first.precision) == (
+        second.vae,
+        second.vae_games,
+        second.data,
+        second.seed,
+        second.precision,
+    )
+    for experiment in ("supp1", "supp2"):
+        if experiment == "supp2":
+            shutil.copytree(root / "supp1" / "vae", root / "supp2" / "vae")
         result = run_cli(experiment, root / experiment, root / "data")
         assert result.returncode == 0, result.stderr[-3000:]
     return root
