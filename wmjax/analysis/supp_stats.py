@@ -76,7 +76,10 @@ def cache_umap_compiles() -> int:
                 and value.stats.cache_path is None
                 and not value.overloads
             ):
-                value.enable_caching()
+                try:
+                    value.enable_caching()
+                except RuntimeError:  # numba finds no writable place for this file's cache
+                    continue
                 turned_on += 1
     return turned_on
 
