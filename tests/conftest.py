@@ -145,7 +145,7 @@ LONG_FILES = (
     "test_train_mdn.py",
 )
 """The files of 14 s or more, longest first (each file's sum of one `make test`'s `--durations`
-on the AMD CPU); the shorter ones follow in xdist's order. With two workers and whole files to
+on the AMD CPU); the shorter ones follow in name order. With two workers and whole files to
 a worker, a long file started last leaves one worker running it alone: xdist's own order
 (files by their number of tests, `loadscope-reorder`) started the few-test end-to-end files
 last, and with only those first, the 70 s of test_vae.py, last in name order, ended one worker
