@@ -288,26 +288,16 @@ def test_losses_after_each_task_picks_the_last_epoch_of_each_exposure():
 # UMAP -----------------------------------------------------------------------------------------
 
 
-def _umap_dispatchers():
-    from numba.core.registry import CPUDispatcher
-
-    return {
-        (name, key): value
-        for name, module in list(sys.modules.items())
-        if module is not None and name.partition(".")[0] in ("umap", "pynndescent")
-        for key, value in vars(module).items()
-        if isinstance(value, CPUDispatcher)
-    }
-
-
 def test_umap_is_finite_and_reproducible():
     pytest.importorskip("umap")
     latents, _ = _clusters(50)
-    before = {key for key, d in _umap_dispatchers().items() if d.overloads}
+    from wmjax.analysis.umap_cache import umap_dispatchers
+
+    before = {(m, n) for m, n, d in umap_dispatchers() if d.overloads}
     reducer, embedding = analysis.umap_embed(latents, seed=0)
     # what the fit compiled (not what umap's import compiled eagerly) is cached on disk, so the
     # next process loads it instead of compiling it again
-    compiled = {k: d for k, d in _umap_dispatchers().items() if d.overloads and k not in before}
+    compiled = {(m, n): d for m, n, d in umap_dispatchers() if d.overloads and (m, n) not in before}
     assert compiled and all(d.stats.cache_path for d in compiled.values()), [
         k for k, d in compiled.items() if not d.stats.cache_path
     ]

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import importlib
 import math
-import sys
 import warnings
 from collections.abc import Sequence
 from typing import TYPE_CHECKING
@@ -52,36 +51,10 @@ def _require(module: str):
 def _umap():
     """umap-learn, its numba functions cached on disk (`cache_umap_compiles`)."""
     umap = _require("umap")
+    from wmjax.analysis.umap_cache import cache_umap_compiles
+
     cache_umap_compiles()
     return umap
-
-
-def cache_umap_compiles() -> int:
-    """Turn on numba's on-disk cache for umap-learn's and pynndescent's jitted functions that
-    do not ask for it (`cache=True`) and are not compiled yet; returns how many. Uncached, a
-    UMAP fit compiles them in every process: a 200-point fit and transform took 19 s on a
-    2-core AMD EPYC (Zen 3, AVX2) in float32, and 0.6 s in a process that found them cached
-    (the same embedding; 2026-12-24). The cache files sit where numba puts those of `cache=True`
-    functions (beside the package's sources, or under NUMBA_CACHE_DIR); numba keys them on
-    the source file, so an upgraded umap-learn compiles afresh."""
-    from numba.core.registry import CPUDispatcher
-
-    turned_on = 0
-    for name, module in list(sys.modules.items()):
-        if module is None or name.partition(".")[0] not in ("umap", "pynndescent"):
-            continue
-        for value in list(vars(module).values()):
-            if (
-                isinstance(value, CPUDispatcher)
-                and value.stats.cache_path is None
-                and not value.overloads
-            ):
-                try:
-                    value.enable_caching()
-                except RuntimeError:  # numba finds no writable place for this file's cache
-                    continue
-                turned_on += 1
-    return turned_on
 
 
 def _check_2d(name: str, array: np.ndarray) -> np.ndarray:
