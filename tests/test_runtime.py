@@ -1,12 +1,16 @@
 """The runtime's compilation cache: a program that runs on both host devices compiles once
 (`wmjax.infra.runtime.share_compiles_across_host_devices`), checked in fresh processes with
-caches of their own, against the same program without the sharing."""
+caches of their own, against the same program without the sharing; and the run caches small
+programs too (`enable_compilation_cache`)."""
 
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
+
+from wmjax.infra.runtime import CACHE_ENV, MIN_COMPILE_TIME_ENV
 
 PROBE = """
 import json, sys
@@ -51,3 +55,31 @@ def test_a_program_on_two_host_devices_compiles_once_and_runs_on_each(tmp_path):
     assert shared["out"] == apart["out"]  # the loaded executable computes the same numbers
     error = max(abs(a - b) for a, b in zip(shared["out"], shared["reference"], strict=True))
     assert error < 1e-4
+
+
+SMALL = """
+import jax, jax.numpy as jnp, numpy as np
+from wmjax.infra.runtime import enable_compilation_cache
+enable_compilation_cache()
+print(jax.config.jax_persistent_cache_min_compile_time_secs)
+jax.jit(jnp.sin)(np.arange(3, dtype=np.float32)).block_until_ready()  # one program, ms to compile
+"""
+
+
+def _small_program_entries(cache, **env: str) -> tuple[str, int]:
+    """SMALL in a fresh process with `cache` as the run's cache and JAX's min-compile-time
+    variable only where `env` sets it; its printed setting and the cache's entries."""
+    child = {k: v for k, v in os.environ.items() if k != MIN_COMPILE_TIME_ENV}
+    child |= {CACHE_ENV: str(cache), **env}
+    result = subprocess.run(
+        [sys.executable, "-c", SMALL], capture_output=True, text=True, env=child
+    )
+    assert result.returncode == 0, result.stderr[-2000:]
+    return result.stdout.strip(), sum(p.name.endswith("-cache") for p in cache.iterdir())
+
+
+def test_the_run_caches_small_programs_unless_jax_is_told_otherwise(tmp_path):
+    setting, entries = _small_program_entries(tmp_path / "default")
+    assert (setting, entries) == ("0.0", 1)
+    setting, entries = _small_program_entries(tmp_path / "told", **{MIN_COMPILE_TIME_ENV: "10"})
+    assert (setting, entries) == ("10.0", 0)  # JAX's variable wins: nothing is that slow

@@ -32,6 +32,9 @@ def expose_host_devices(environ: dict | None = None) -> int | None:
 CACHE_ENV = "JAX_COMPILATION_CACHE_DIR"
 """JAX's own variable: where set, the run uses that directory as is."""
 
+MIN_COMPILE_TIME_ENV = "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"
+"""JAX's own variable: where set, the run keeps its value; else every program is cached."""
+
 
 def default_cache_dir() -> Path:
     """`$XDG_CACHE_HOME/wmjax/jax-compilation` (`~/.cache/wmjax/jax-compilation` by default)."""
@@ -42,7 +45,12 @@ def default_cache_dir() -> Path:
 def enable_compilation_cache() -> str | None:
     """Point JAX's persistent compilation cache at `$JAX_COMPILATION_CACHE_DIR` or
     `default_cache_dir()`; returns the directory (None where it cannot be created: the run
-    then compiles as usual)."""
+    then compiles as usual).
+
+    Every program is cached, the small ones too (JAX's default keeps only those that took a
+    second or more to compile; `$JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS` still sets it).
+    A smoke run compiles about 190 small programs (the shell's slices, stacks and casts on
+    device arrays), 7-8 s of a warm run on the AMD Zen 3 (docs/timings.md)."""
     directory = os.environ.get(CACHE_ENV) or str(default_cache_dir())
     try:
         Path(directory).mkdir(parents=True, exist_ok=True)
@@ -51,6 +59,8 @@ def enable_compilation_cache() -> str | None:
     import jax
 
     jax.config.update("jax_compilation_cache_dir", directory)
+    if MIN_COMPILE_TIME_ENV not in os.environ:
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     share_compiles_across_host_devices()
     return directory
 
