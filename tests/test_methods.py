@@ -345,6 +345,17 @@ def test_seconds_per_epoch_is_the_median_and_survives_a_damaged_file(tmp_path):
     assert seconds_per_epoch(tmp_path / "nothing") == {}
 
 
+def test_controller_seconds_are_summed_and_survive_a_damaged_file(tmp_path):
+    from wmjax.continual.results import controller_seconds
+
+    (tmp_path / "controller_seconds0.json").write_text('{"ewc": [0.0, 7.5, 0.0], "joint": [2]}')
+    (tmp_path / "controller_seconds1.json").write_text('{"ewc": [0.5]}')
+    (tmp_path / "controller_seconds2.json").write_text('{"ewc": [1.0, ')  # torn
+    (tmp_path / "epoch_seconds0.json").write_text('{"ewc": [100.0]}')  # the epochs, not C
+    assert controller_seconds(tmp_path) == {"ewc": 8.0, "joint": 2.0}
+    assert controller_seconds(tmp_path / "nothing") == {}
+
+
 def test_ewc_epoch_accumulates_the_squared_gradients_of_its_own_steps():
     """One EWC epoch of the smoke M (memory weight 0: the first exposure): the Fisher's
     exposure sum equals Σ_s g_s² with g_s the loss gradient at step s, re-derived here step by

@@ -232,8 +232,18 @@ def test_memory_is_matched_and_reported(methods_run):
     assert stored["joint"] == train_frames * frame  # the whole encoded training data
     timings = json.loads((methods_run / "timings.json").read_text())
     assert set(timings["seconds_per_group_epoch"]) == set(METHODS)
+    # C's phases are part of the group-epochs: each epoch's within its epoch's time
+    epochs = json.loads((methods_run / "epoch_seconds0.json").read_text())
+    phases = json.loads((methods_run / "controller_seconds0.json").read_text())
+    assert set(phases) == set(timings["controller_seconds"]) == set(METHODS)
+    for method in METHODS:
+        assert len(phases[method]) == len(epochs[method])
+        assert all(0 <= c <= e for c, e in zip(phases[method], epochs[method], strict=True))
+        assert 0 < timings["controller_seconds"][method] == pytest.approx(sum(phases[method]))
+    assert sum(timings["controller_seconds"].values()) < timings["continual"]
     report = (methods_run / "report.md").read_text()
     assert "## Methods compared" in report and "Verdicts against pseudo-rehearsal" in report
+    assert "of the continual stage, C's phases" in report
     for name in ("method_differences.png", "method_curves.png"):
         assert (methods_run / "figures" / name).stat().st_size > 1000
 

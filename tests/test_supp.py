@@ -101,6 +101,8 @@ def test_supp2_outputs(runs):
         s = summary["percent_loss"][game]
         assert s["with_rehearsal"]["mean"] + s["without_rehearsal"]["mean"] == pytest.approx(1.0)
     assert "supp1" not in metrics and "percent_reward" not in summary  # M only
+    assert "controller_seconds" not in json.loads((out / "timings.json").read_text())
+    assert not list(out.glob("controller_seconds*.json"))
     for name in ("task_panels_rep0.png", "percent_loss.png", "decompositions.png"):
         assert (out / "figures" / name).stat().st_size > 1000, name
     _report_figures_exist(out)

@@ -59,18 +59,36 @@ def read_rewards(out_dir: str | os.PathLike) -> dict[tuple[int, str, int], dict]
     return _keyed(Path(out_dir) / REWARDS_LOG, ("replication", "condition", "exposure"))
 
 
-def seconds_per_epoch(out_dir: str | os.PathLike) -> dict[str, float]:
-    """Per method, the median wall seconds of its group-epochs in the last invocation (every
-    process's `epoch_seconds<k>.json`; the median leaves out the epochs that compiled). A
-    timing is not a result: a damaged file only loses its times."""
+EPOCH_SECONDS = "epoch_seconds{process}.json"
+"""Per method, the wall seconds of each group-epoch an invocation trained (process k)."""
+CONTROLLER_SECONDS = "controller_seconds{process}.json"
+"""Per method, the wall seconds of C's phase in each of those group-epochs (C on only)."""
+
+
+def _seconds(out_dir: str | os.PathLike, name: str) -> dict[str, list[float]]:
+    """Per method, the times of every process's file `name` of the last invocation. A timing
+    is not a result: a damaged file only loses its times."""
     times: dict[str, list[float]] = {}
-    for path in sorted(Path(out_dir).glob("epoch_seconds*.json")):
+    for path in sorted(Path(out_dir).glob(name.format(process="*"))):
         try:
             for method, values in json.loads(path.read_text()).items():
                 times.setdefault(method, []).extend(float(v) for v in values)
         except (OSError, ValueError, TypeError, AttributeError):
             continue
-    return {m: float(np.median(v)) for m, v in times.items() if v}
+    return {m: v for m, v in times.items() if v}
+
+
+def seconds_per_epoch(out_dir: str | os.PathLike) -> dict[str, float]:
+    """Per method, the median wall seconds of its group-epochs in the last invocation (every
+    process's `epoch_seconds<k>.json`; the median leaves out the epochs that compiled)."""
+    return {m: float(np.median(v)) for m, v in _seconds(out_dir, EPOCH_SECONDS).items()}
+
+
+def controller_seconds(out_dir: str | os.PathLike) -> dict[str, float]:
+    """Per method, the wall seconds of C's phases in the last invocation, summed over its
+    group-epochs and processes (`controller_seconds<k>.json`): the part of the continual
+    stage that is not M's epochs."""
+    return {m: float(np.sum(v)) for m, v in _seconds(out_dir, CONTROLLER_SECONDS).items()}
 
 
 def read_log(out_dir: str | os.PathLike) -> dict[tuple[int, int], dict]:

@@ -54,7 +54,14 @@ from wmjax.continual.records import (
     epoch_record,
     summarize_exposures,
 )
-from wmjax.continual.results import EPOCH_LOG, REWARDS_LOG, collect_results, exposure_params_dir
+from wmjax.continual.results import (
+    CONTROLLER_SECONDS,
+    EPOCH_LOG,
+    EPOCH_SECONDS,
+    REWARDS_LOG,
+    collect_results,
+    exposure_params_dir,
+)
 from wmjax.continual.schedule import Exposure, Member, schedules_for
 from wmjax.continual.segments import fixed_test_segments, real_epoch_batches
 from wmjax.continual.state import (
@@ -149,11 +156,15 @@ def run_continual(
         tracker=tracker,
     )
     seconds: dict[str, list[float]] = {}
+    controller: dict[str, list[float]] = {}
     for index, members in enumerate(groups):
         if processes.owns(index):
-            times = run_group(loop, index, members, n_groups=len(groups))
+            times, c_times = run_group(loop, index, members, n_groups=len(groups))
             seconds.setdefault(members[0].method, []).extend(times)
+            controller.setdefault(members[0].method, []).extend(c_times)
     _write_epoch_seconds(out, seconds, processes.index)
+    if programs.controller is not None:
+        _write_epoch_seconds(out, controller, processes.index, CONTROLLER_SECONDS)
     distributed.barrier("continual-done")
     if not processes.is_main:
         return None
@@ -164,14 +175,12 @@ def run_continual(
     return results
 
 
-EPOCH_SECONDS = "epoch_seconds{process}.json"
-"""Per method, the wall seconds of each group-epoch this invocation trained (process k)."""
-
-
-def _write_epoch_seconds(out: Path, seconds: dict[str, list[float]], process: int) -> None:
+def _write_epoch_seconds(
+    out: Path, seconds: dict[str, list[float]], process: int, name: str = EPOCH_SECONDS
+) -> None:
     """Record this invocation's group-epoch times (a resumed run only what it did)."""
     if seconds:
-        write_json_atomic(out / EPOCH_SECONDS.format(process=process), seconds)
+        write_json_atomic(out / name.format(process=process), seconds)
 
 
 def _test_segments(config: ExperimentConfig, test_latents: dict[str, Latents]) -> MDNBatch:
@@ -192,9 +201,9 @@ def _test_segments(config: ExperimentConfig, test_latents: dict[str, Latents]) -
 
 def run_group(
     loop: Loop, group_index: int, members: Sequence[Member], *, n_groups: int
-) -> list[float]:
+) -> tuple[list[float], list[float]]:
     """Train `members` through every epoch, resuming from the group's last checkpoint; returns
-    the wall seconds of each epoch it trained (C's phase included)."""
+    the wall seconds of each epoch it trained (C's phase included) and of C's phase in each."""
     config, placement = loop.config, loop.placement
     ckpt_dir = loop.out / "checkpoints" / f"group{group_index}"
     state = initial_state(loop.programs, members)
@@ -204,7 +213,7 @@ def run_group(
         start_epoch, state, _ = restored
         check_logged(loop.out, group_index, start_epoch, ckpt_dir)
     if start_epoch >= loop.total_epochs:
-        return []
+        return [], []
     state = placement.place(state)
     pools = placement.place(empty_pools(config, members))
     on_demand = config.rehearsal.generation == "on_demand"
@@ -215,18 +224,19 @@ def run_group(
         unit="epoch",
         initial=start_epoch,
     )
-    times = []
+    times, c_times = [], []
     try:
         for epoch in range(start_epoch, loop.total_epochs):
             started = time.perf_counter()
             plans = plan_epoch(
                 loop.schedules, members, epoch, first_epoch=start_epoch, on_demand=on_demand
             )
-            state, pools, record = _run_epoch(
+            state, pools, record, c_seconds = _run_epoch(
                 loop, group_index, epoch, members, plans, state, pools
             )
             _checkpoint_epoch(loop, ckpt_dir, epoch, members, state)
             times.append(time.perf_counter() - started)
+            c_times.append(c_seconds)
             check_stop()  # a safe point: this epoch is checkpointed
             bar.update(1)
             shown = record["members"][0]["train_loss"]
@@ -236,7 +246,7 @@ def run_group(
         bar.close()
     for i, member in enumerate(members):  # the final parameters, for the figures
         _save_exposure_params(loop, member, len(loop.schedules[member.replication]) - 1, state, i)
-    return times
+    return times, c_times
 
 
 def _run_epoch(
@@ -247,9 +257,10 @@ def _run_epoch(
     plans: Sequence[MemberPlan],
     state: GroupState,
     pools: Any,
-) -> tuple[GroupState, Any, dict]:
+) -> tuple[GroupState, Any, dict, float]:
     """One global epoch of the group, up to its checkpoint (steps 1 to 4 of the module
-    docstring); returns the state, the pools and the epoch's log record."""
+    docstring); returns the state, the pools, the epoch's log record and the wall seconds of
+    C's phase in it."""
     programs = loop.programs
     state, pools = _begin_epoch(loop, members, plans, state, pools)
     state, record = _train_and_score(loop, group_index, epoch, members, plans, state, pools)
@@ -257,6 +268,7 @@ def _run_epoch(
     append_jsonl(loop.out / EPOCH_LOG, record)
     if loop.tracker is not None:
         loop.tracker.scalars(mdn_epoch_scalars(record, loop.config.tasks), epoch, axis="M/epoch")
+    started = time.perf_counter()
     if programs.controller is not None:
         state = train_controllers(
             programs,
@@ -270,7 +282,7 @@ def _run_epoch(
             progress=loop.progress,
             tracker=loop.tracker,
         )
-    return state, pools, record
+    return state, pools, record, time.perf_counter() - started
 
 
 def _checkpoint_epoch(

@@ -23,6 +23,7 @@ from wmjax.config.cli import flag_of
 from wmjax.continual import LoopPrograms, build_loop_programs, run_continual
 from wmjax.continual.results import (
     METRICS_CSV,
+    controller_seconds,
     metrics_csv_text,
     metrics_rows,
     seconds_per_epoch,
@@ -382,11 +383,13 @@ def _run_stages(
     track_figures(tracker, out, figures)
     write_json_atomic(out / "metrics.json", run.metrics)
     run.timings["total"] = time.perf_counter() - started
+    c_seconds = controller_seconds(out) if config.a2c.enabled else {}
     write_json_atomic(
         out / "timings.json",
         {
             **run.timings,
             "seconds_per_group_epoch": seconds_per_epoch(out),
+            **({"controller_seconds": c_seconds} if c_seconds else {}),
             "machine": machine_record(config),
         },
     )
@@ -399,6 +402,11 @@ def _run_stages(
         ),
         "Stage times of this invocation (s): "
         + ", ".join(f"{k} {v:.0f}" for k, v in run.timings.items())
+        + (
+            f"; of the continual stage, C's phases {sum(c_seconds.values()):.0f}"
+            if c_seconds
+            else ""
+        )
         + " (a resumed run only counts what it did).",
     ]
     report_metrics = with_growth_commands(run.metrics, config)
