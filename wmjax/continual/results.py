@@ -85,9 +85,9 @@ def seconds_per_epoch(out_dir: str | os.PathLike) -> dict[str, float]:
 
 
 def controller_seconds(out_dir: str | os.PathLike) -> dict[str, float]:
-    """Per method, the wall seconds of C's phases in the last invocation, summed over its
-    group-epochs and processes (`controller_seconds<k>.json`): the part of the continual
-    stage that is not M's epochs."""
+    """Per method, the wall seconds of C's phases in the last invocation (C's training at the
+    exposures' ends, `wmjax.continual.phases.train_controllers`), summed over its group-epochs
+    and processes (`controller_seconds<k>.json`)."""
     return {m: float(np.sum(v)) for m, v in _seconds(out_dir, CONTROLLER_SECONDS).items()}
 
 
