@@ -40,8 +40,12 @@ def _probe(cache, mode: str) -> tuple[dict, list]:
         [sys.executable, "-c", PROBE, str(cache), mode], capture_output=True, text=True
     )
     assert result.returncode == 0, result.stderr[-2000:]
-    entries = sorted(p.name for p in cache.iterdir() if p.name.endswith("-cache"))
-    return json.loads(result.stdout), entries
+    return json.loads(result.stdout), _entries(cache)
+
+
+def _entries(cache) -> list[str]:
+    """The compiled programs a cache directory holds."""
+    return sorted(p.name for p in cache.iterdir() if p.name.endswith("-cache"))
 
 
 def test_a_program_on_two_host_devices_compiles_once_and_runs_on_each(tmp_path):
@@ -75,7 +79,7 @@ def _small_program_entries(cache, **env: str) -> tuple[str, int]:
         [sys.executable, "-c", SMALL], capture_output=True, text=True, env=child
     )
     assert result.returncode == 0, result.stderr[-2000:]
-    return result.stdout.strip(), sum(p.name.endswith("-cache") for p in cache.iterdir())
+    return result.stdout.strip(), len(_entries(cache))
 
 
 def test_the_run_caches_small_programs_unless_jax_is_told_otherwise(tmp_path):

@@ -383,6 +383,17 @@ def _run_stages(
     track_figures(tracker, out, figures)
     write_json_atomic(out / "metrics.json", run.metrics)
     run.timings["total"] = time.perf_counter() - started
+    notes = _write_timings(run)
+    report_metrics = with_growth_commands(run.metrics, config)
+    write_report(out, dataclasses.asdict(config), report_metrics, figures, notes)
+    log(f"[run] done in {run.timings['total']:.0f} s: {out / 'report.md'}")
+    return run.metrics
+
+
+def _write_timings(run: FinishedRun) -> list[str]:
+    """Write the finished run's `timings.json` (stage seconds, group-epoch medians, C's
+    phases, the machine); returns the report's notes on C's budget and the stage times."""
+    config, out = run.config, run.out
     c_seconds = controller_seconds(out) if config.a2c.enabled else {}
     write_json_atomic(
         out / "timings.json",
@@ -393,7 +404,7 @@ def _run_stages(
             "machine": machine_record(config),
         },
     )
-    notes = [
+    return [
         (
             f"C trained for {config.a2c.frames_per_exposure:,} frames per exposure "
             f"({config.a2c.n_envs} envs, episodes capped at {config.a2c.max_episode_steps:,} steps)."
@@ -409,7 +420,3 @@ def _run_stages(
         )
         + " (a resumed run only counts what it did).",
     ]
-    report_metrics = with_growth_commands(run.metrics, config)
-    write_report(out, dataclasses.asdict(config), report_metrics, figures, notes)
-    log(f"[run] done in {run.timings['total']:.0f} s: {out / 'report.md'}")
-    return run.metrics
