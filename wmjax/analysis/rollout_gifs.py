@@ -63,8 +63,13 @@ def write_rollout_gif(
     fps: float = 15.0,
 ) -> Path:
     """Write frames (N, T, h, w, 3) uint8 of up to `max_rollouts` rollouts, tiled in a grid, as
-    `directory/m.X.Y.gif`; steps masked out (after a done) are shown black. Returns the path."""
-    import imageio.v3 as iio
+    `directory/m.X.Y.gif`; steps masked out (after a done) are shown black. Returns the path.
+
+    Each frame gets its own 256-colour palette from Pillow's fast octree quantizer. Pillow's
+    default for an RGB frame, median cut, took 23 s for a run's 8 GIFs of 32 frames of
+    256 × 256, about half the `cpu` run's figures stage; the octree takes 0.5 s, for a mean
+    error of 2.5 instead of 2.1 (of 255) per channel (docs/timings.md)."""
+    from PIL import Image
 
     frames = np.asarray(frames)[:max_rollouts]
     if mask is not None:
@@ -81,6 +86,14 @@ def write_rollout_gif(
     path = Path(directory) / rollout_gif_name(iteration, task)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")  # a kill never leaves a torn GIF under its name
-    iio.imwrite(tmp, grid, extension=".gif", duration=1000.0 / fps, loop=0)
+    images = [Image.fromarray(frame).quantize(256, Image.Quantize.FASTOCTREE) for frame in grid]
+    images[0].save(
+        tmp,
+        format="GIF",
+        save_all=True,
+        append_images=images[1:],
+        duration=1000.0 / fps,
+        loop=0,
+    )
     os.replace(tmp, path)
     return path

@@ -150,7 +150,7 @@ class Tracker:
         """The PNG or GIF file `path` as an image (a GIF plays animated in TensorBoard)."""
         if not self._is_new(tag, step):
             return
-        from PIL import Image  # matplotlib's dependency
+        from PIL import Image
         from tensorboardX.proto.summary_pb2 import Summary
 
         path = Path(path)
