@@ -162,9 +162,9 @@ def run_continual(
             times, c_times = run_group(loop, index, members, n_groups=len(groups))
             seconds.setdefault(members[0].method, []).extend(times)
             controller.setdefault(members[0].method, []).extend(c_times)
-    _write_epoch_seconds(out, seconds, processes.index)
+    _write_seconds(out, EPOCH_SECONDS, seconds, processes.index)
     if programs.controller is not None:
-        _write_epoch_seconds(out, controller, processes.index, CONTROLLER_SECONDS)
+        _write_seconds(out, CONTROLLER_SECONDS, controller, processes.index)
     distributed.barrier("continual-done")
     if not processes.is_main:
         return None
@@ -175,10 +175,9 @@ def run_continual(
     return results
 
 
-def _write_epoch_seconds(
-    out: Path, seconds: dict[str, list[float]], process: int, name: str = EPOCH_SECONDS
-) -> None:
-    """Record this invocation's group-epoch times (a resumed run only what it did)."""
+def _write_seconds(out: Path, name: str, seconds: dict[str, list[float]], process: int) -> None:
+    """Record this invocation's per-group-epoch times in file `name` (`EPOCH_SECONDS`,
+    `CONTROLLER_SECONDS`) of process `process` (a resumed run only what it did)."""
     if seconds:
         write_json_atomic(out / name.format(process=process), seconds)
 
