@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from wmjax.models.controller import Controller
-from wmjax.models.mdn_rnn import MDNRNN, FusedLSTM, _project, lstm_recurrence, zero_carry
+from wmjax.models.mdn_rnn import MDNRNN, FusedLSTM, lstm_sequence, zero_carry
 
 
 def test_fused_lstm_equals_linen_lstm_cell() -> None:
@@ -85,25 +85,29 @@ def test_controller_shapes() -> None:
     chex.assert_shape([unbatched.logits, unbatched.value], [(6,), ()])
 
 
-def test_lstm_recurrence_gradient_equals_autodiff_of_scan() -> None:
-    """The hand-written VJP of `lstm_recurrence` against JAX's autodiff of a plain scan of the
-    flax LSTMCell equations, for every input and both carry outputs."""
-    T, B, H = 5, 3, 4
-    keys = jax.random.split(jax.random.key(0), 6)
-    projected = jax.random.normal(keys[0], (T, B, 4 * H))
-    kernel = jax.random.normal(keys[1], (H, 4 * H))
-    c0, h0 = jax.random.normal(keys[2], (B, H)), jax.random.normal(keys[3], (B, H))
-    weights = jax.random.normal(keys[4], (T, B, H))
+def test_lstm_sequence_gradient_equals_autodiff_of_scan_under_jit() -> None:
+    """The hand-written VJP of `lstm_sequence` against JAX's autodiff of a plain scan of the
+    flax LSTMCell equations, under `jax.jit`, for every input and both carry outputs, and a
+    numpy recomputation of the kernels' gradient Σ_t [x_t; h_{t-1}] ⊗ dgates_t."""
+    T, B, L, H = 5, 3, 2, 4
+    keys = jax.random.split(jax.random.key(0), 7)
+    x = jax.random.normal(keys[0], (T, B, L))
+    input_kernel = jax.random.normal(keys[1], (L, 4 * H))
+    kernel = jax.random.normal(keys[2], (H, 4 * H))
+    bias = jax.random.normal(keys[3], (4 * H,))
+    c0, h0 = jax.random.normal(keys[4], (B, H)), jax.random.normal(keys[5], (B, H))
+    weights = jax.random.normal(keys[6], (T, B, H))
 
-    def reference(projected, kernel, c0, h0):
+    def reference(x, input_kernel, kernel, bias, c0, h0):
         def body(carry, x_t):
             c, h = carry
-            i, f, g, o = jnp.split(x_t + h @ kernel, 4, axis=-1)
+            gates = x_t @ input_kernel + bias + h @ kernel
+            i, f, g, o = jnp.split(gates, 4, axis=-1)
             c = jax.nn.sigmoid(f) * c + jax.nn.sigmoid(i) * jnp.tanh(g)
             h = jax.nn.sigmoid(o) * jnp.tanh(c)
-            return (c, h), h
+            return (c, h), (h, gates)
 
-        (c, h), hs = jax.lax.scan(body, (c0, h0), projected)
+        (c, h), (hs, gates) = jax.lax.scan(body, (c0, h0), x)
         return hs, (c, h)
 
     def objective(fn):
@@ -113,27 +117,32 @@ def test_lstm_recurrence_gradient_equals_autodiff_of_scan() -> None:
 
         return scalar
 
-    args = (projected, kernel, c0, h0)
-    ours = lstm_recurrence(*args)
+    args = (x, input_kernel, kernel, bias, c0, h0)
+    ours = jax.jit(lstm_sequence)(*args)
     chex.assert_trees_all_close(ours, reference(*args), rtol=1e-5, atol=1e-6)
-    grads = jax.grad(objective(lstm_recurrence), argnums=(0, 1, 2, 3))(*args)
-    expected = jax.grad(objective(reference), argnums=(0, 1, 2, 3))(*args)
+    argnums = (0, 1, 2, 3, 4, 5)
+    grads = jax.jit(jax.grad(objective(lstm_sequence), argnums=argnums))(*args)
+    expected = jax.grad(objective(reference), argnums=argnums)(*args)
     chex.assert_trees_all_close(grads, expected, rtol=1e-4, atol=1e-5)
 
+    # the kernels' gradient from the pre-activations' gradient, recomputed in numpy
+    def through_gates(gates_delta):
+        def body(carry, inputs):
+            c, h = carry
+            x_t, delta = inputs
+            gates = x_t @ input_kernel + bias + h @ kernel + delta
+            i, f, g, o = jnp.split(gates, 4, axis=-1)
+            c = jax.nn.sigmoid(f) * c + jax.nn.sigmoid(i) * jnp.tanh(g)
+            h = jax.nn.sigmoid(o) * jnp.tanh(c)
+            return (c, h), h
 
-def test_input_projection_vjp_equals_autodiff_under_jit() -> None:
-    """The hand-written VJP of the input projection against autodiff of x @ W + b, under
-    `jax.jit`, for x, the kernel and the bias, and a numpy recomputation of the kernel's
-    gradient Σ_{t,b} x_tb ⊗ d_tb."""
-    T, B, L, G = 4, 3, 5, 8
-    keys = jax.random.split(jax.random.key(1), 4)
-    x = jax.random.normal(keys[0], (T, B, L))
-    kernel = jax.random.normal(keys[1], (L, G))
-    bias = jax.random.normal(keys[2], (G,))
-    d_out = jax.random.normal(keys[3], (T, B, G))
-    out, vjp = jax.jit(lambda *a: jax.vjp(_project, *a))(x, kernel, bias)
-    ref_out, ref_vjp = jax.vjp(lambda x, k, b: x @ k + b, x, kernel, bias)
-    chex.assert_trees_all_close(out, ref_out, rtol=1e-5, atol=1e-6)
-    chex.assert_trees_all_close(vjp(d_out), ref_vjp(d_out), rtol=1e-5, atol=1e-5)
-    d_kernel = np.einsum("tbl,tbg->lg", np.asarray(x, np.float64), np.asarray(d_out, np.float64))
-    np.testing.assert_allclose(vjp(d_out)[1], d_kernel, rtol=1e-5, atol=1e-5)
+        (c, h), hs = jax.lax.scan(body, (c0, h0), (x, gates_delta))
+        return jnp.sum(hs * weights) + jnp.sum(jnp.sin(c)) + jnp.sum(h**2)
+
+    d_gates = np.asarray(jax.grad(through_gates)(jnp.zeros((T, B, 4 * H))), np.float64)
+    hs = np.asarray(reference(*args)[0], np.float64)
+    h_prev = np.concatenate([np.asarray(h0, np.float64)[None], hs[:-1]])
+    inputs = np.concatenate([np.asarray(x, np.float64), h_prev], axis=-1)
+    d_kernels = np.einsum("tbk,tbg->kg", inputs, d_gates)
+    np.testing.assert_allclose(grads[1], d_kernels[:L], rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(grads[2], d_kernels[L:], rtol=1e-4, atol=1e-5)

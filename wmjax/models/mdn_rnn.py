@@ -3,8 +3,8 @@
 Semantics: h_t = LSTM(z_t, h_{t-1}); the head on [h_t, one_hot(a_t)] predicts z_{t+1} (a GMM with G
 components per latent dim), the reward r_t and the done logit d_t. The LSTM follows
 `flax.linen.LSTMCell` exactly (carry (c, h), output h, gates i, f, g, o; tests check it), but keeps
-its input kernel, recurrent kernel and bias as three fused arrays so a sequence projects all inputs
-in one matmul and only the recurrent matmul stays inside the `lax.scan`.
+its input kernel, recurrent kernel and bias as three fused arrays so a sequence runs one product
+per step, [W_in; W_h]^T @ [x_t; h_{t-1}], with the batch as columns (`lstm_sequence`).
 
 Entry points of `MDNRNN` (all share one params tree {"lstm": ..., "head": ...}):
   `lstm_step(carry, z_t) -> carry`, `head(h_t, a_t) -> MDNOutputs`,
@@ -22,6 +22,7 @@ from typing import NamedTuple
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from wmjax.models import precision
 
@@ -62,105 +63,118 @@ def _lstm_update(carry: Carry, gates: jax.Array) -> Carry:
     return c, o * jnp.tanh(c)
 
 
+# the gate block (i, f, g, o) of a (4, H, B) array; numpy, so that importing touches no backend
+_BLOCK = np.arange(4).reshape(4, 1, 1)
+
+
 def _lstm_forward(
-    projected: jax.Array,
-    recurrent_kernel: jax.Array,
+    x_t: jax.Array,
+    kernel_t: jax.Array,
+    bias: jax.Array,
     carry: Carry,
     residuals: bool,
     compute_dtype: str = "float32",
 ):
-    def body(carry: Carry, projected_t: jax.Array):
+    """The LSTM over time with the batch as columns: x_t (T, L, B), kernel_t = [W_in; W_h]^T
+    (4H, L + H), bias (4H, 1), carry (c, h) (H, B). Each step is one product
+    kernel_t @ [x_t; h_{t-1}], whose small operand is the (L + H, B) input: XLA:CPU lays out a
+    product's right-hand operand at every call, 37 KB here where W_h's is 1 MB
+    (docs/timings.md). With `residuals` each step also saves what the backward needs: the
+    gates' derivative factors (4H, B) (blocks g·i(1−i), c_prev·f(1−f), i(1−g²), tanh_c·o(1−o)),
+    o(1−tanh_c²) and f, built with selects so that no concatenate leaves YNNPACK's fusions."""
+    hidden = kernel_t.shape[0] // 4
+    scale = jnp.array([0.5, 0.5, 1.0, 0.5], jnp.float32)[:, None, None]
+    shift = jnp.array([0.5, 0.5, 0.0, 0.5], jnp.float32)[:, None, None]
+
+    def body(carry: Carry, x_step: jax.Array):
         c_prev, h_prev = carry
-        recurrent = precision.matmul(h_prev, recurrent_kernel, compute_dtype)
-        i, f, g, o = _gate_activations(projected_t + recurrent)
+        inputs = jnp.concatenate([x_step, h_prev], axis=0)
+        pre = precision.matmul(kernel_t, inputs, compute_dtype) + bias
+        gates = jnp.tanh(pre.reshape(4, hidden, -1) * scale) * scale + shift  # σ(x) = ½tanh(½x)+½
+        i, f, g, o = gates[0], gates[1], gates[2], gates[3]
         c = f * c_prev + i * g
         tanh_c = jnp.tanh(c)
         h = o * tanh_c
-        return (c, h), ((h, i, f, g, o, c_prev, tanh_c) if residuals else h)
+        if not residuals:
+            return (c, h), h
+        partner = jnp.where(
+            _BLOCK == 0,
+            g[None],
+            jnp.where(_BLOCK == 1, c_prev[None], jnp.where(_BLOCK == 2, i[None], tanh_c[None])),
+        )
+        derivative = jnp.where(_BLOCK == 2, 1.0 - jnp.square(gates), gates * (1.0 - gates))
+        factors = (partner * derivative).reshape(4 * hidden, -1)
+        return (c, h), (h, factors, o * (1.0 - jnp.square(tanh_c)), f)
 
-    return jax.lax.scan(body, carry, projected)
+    return jax.lax.scan(body, carry, x_t)
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(4,))
-def lstm_recurrence(
-    projected: jax.Array,
+@functools.partial(jax.custom_vjp, nondiff_argnums=(6,))
+def lstm_sequence(
+    x: jax.Array,
+    input_kernel: jax.Array,
     recurrent_kernel: jax.Array,
+    bias: jax.Array,
     c0: jax.Array,
     h0: jax.Array,
     compute_dtype: str = "float32",
 ) -> tuple[jax.Array, Carry]:
-    """The LSTM over time from projected inputs: projected (T, B, 4H) (= x_t W_in + b),
-    recurrent_kernel (H, 4H), carry (c0, h0) (B, H) -> (h (T, B, H), final carry); its
-    matmuls (forward and backward) take `compute_dtype` inputs (`wmjax.models.precision`).
+    """The LSTM over a time-major sequence: x (T, B, L), input_kernel (L, 4H), recurrent_kernel
+    (H, 4H), bias (4H,), carry (c0, h0) (B, H) -> (h (T, B, H), final carry), as
+    `nn.LSTMCell` step by step; its products take `compute_dtype` inputs
+    (`wmjax.models.precision`). Inside, the batch is the minor axis (`_lstm_forward`).
 
-    Its hand-written VJP (reverse-mode only) runs one matmul per step backwards (dgates W^T) and
-    forms the recurrent kernel's gradient Σ_t h_{t-1}^T dgates_t as one large matmul after the
-    loop, instead of accumulating it step by step as autodiff of `lax.scan` does."""
+    Its hand-written VJP (reverse-mode only) runs one product per step backwards
+    (W_h @ dgates) and forms both kernels' gradient Σ_t [x_t; h_{t-1}] dgates_t^T as one large
+    product after the loop, instead of accumulating it step by step as autodiff of `lax.scan`
+    does."""
+    kernel_t = jnp.concatenate([input_kernel, recurrent_kernel], axis=0).T
     (c, h), hs = _lstm_forward(
-        projected, recurrent_kernel, (c0, h0), residuals=False, compute_dtype=compute_dtype
+        jnp.swapaxes(x, 1, 2), kernel_t, bias[:, None], (c0.T, h0.T), False, compute_dtype
     )
-    return hs, (c, h)
+    return jnp.swapaxes(hs, 1, 2), (c.T, h.T)
 
 
-def _lstm_recurrence_fwd(projected, recurrent_kernel, c0, h0, compute_dtype):
-    (c, h), saved = _lstm_forward(
-        projected, recurrent_kernel, (c0, h0), residuals=True, compute_dtype=compute_dtype
-    )
+def _lstm_sequence_fwd(x, input_kernel, recurrent_kernel, bias, c0, h0, compute_dtype):
+    kernel = jnp.concatenate([input_kernel, recurrent_kernel], axis=0)
+    x_t = jnp.swapaxes(x, 1, 2)
+    (c, h), saved = _lstm_forward(x_t, kernel.T, bias[:, None], (c0.T, h0.T), True, compute_dtype)
     hs = saved[0]
-    h_prev = jnp.concatenate([h0[None], hs[:-1]], axis=0)
-    return (hs, (c, h)), (recurrent_kernel, h_prev, *saved[1:])
+    h_prev = jnp.concatenate([h0.T[None], hs[:-1]], axis=0)  # (T, H, B)
+    return (jnp.swapaxes(hs, 1, 2), (c.T, h.T)), (kernel, x_t, h_prev, *saved[1:])
 
 
-def _lstm_recurrence_bwd(compute_dtype, residuals, cotangents):
-    recurrent_kernel, h_prev, *saved = residuals
+def _lstm_sequence_bwd(compute_dtype, residuals, cotangents):
+    kernel, x_t, h_prev, factors, c_factors, forget = residuals
     d_hs, (d_c_last, d_h_last) = cotangents
-    kernel_t = recurrent_kernel.T  # transposed once, outside the loop
+    latent = x_t.shape[1]
+    hidden = kernel.shape[1] // 4
+    recurrent_kernel = kernel[latent:]
 
     def body(carry: Carry, inputs):
-        d_c_next, d_h_next = carry  # what step t+1 sends back into c_t and h_t
-        d_h_out, i, f, g, o, c_prev, tanh_c = inputs
+        d_c_next, d_h_next = carry  # what step t+1 sends back into c_t and h_t, (H, B)
+        d_h_out, factor, c_factor, f = inputs
         d_h = d_h_out + d_h_next
-        d_c = d_c_next + d_h * o * (1.0 - jnp.square(tanh_c))
-        d_gates = jnp.concatenate(
-            [
-                d_c * g * i * (1.0 - i),
-                d_c * c_prev * f * (1.0 - f),
-                d_c * i * (1.0 - jnp.square(g)),
-                d_h * tanh_c * o * (1.0 - o),
-            ],
-            axis=-1,
-        )
-        return (d_c * f, precision.matmul(d_gates, kernel_t, compute_dtype)), d_gates
+        d_c = d_c_next + d_h * c_factor
+        upstream = jnp.where(_BLOCK == 3, d_h[None], d_c[None]).reshape(4 * hidden, -1)
+        d_gates = factor * upstream
+        d_h_prev = precision.matmul(recurrent_kernel, d_gates, compute_dtype)
+        return (d_c * f, d_h_prev), d_gates
 
-    (d_c0, d_h0), d_gates = jax.lax.scan(body, (d_c_last, d_h_last), (d_hs, *saved), reverse=True)
-    d_kernel = precision.einsum("tbh,tbg->hg", h_prev, d_gates, compute_dtype)
-    return d_gates, d_kernel, d_c0, d_h0
-
-
-lstm_recurrence.defvjp(_lstm_recurrence_fwd, _lstm_recurrence_bwd)
-
-
-@functools.partial(jax.custom_vjp, nondiff_argnums=(3,))
-def _project(x, kernel, bias, compute_dtype="float32"):
-    """The LSTM's input projection, x (T, B, L) @ kernel (L, 4H) + bias -> (T, B, 4H), with a
-    hand-written VJP: autodiff's kernel gradient reached XLA:CPU as a dot with transposed
-    operands, outside YNNPACK (8.8 GFLOP/s on an AMD Zen 3 core); the einsum below contracts
-    (t, b) as the recurrent kernel's gradient does, which YNNPACK runs (docs/timings.md)."""
-    return precision.matmul(x, kernel, compute_dtype) + bias
+    (d_c0, d_h0), d_gates = jax.lax.scan(
+        body,
+        (d_c_last.T, d_h_last.T),
+        (jnp.swapaxes(d_hs, 1, 2), factors, c_factors, forget),
+        reverse=True,
+    )
+    inputs = jnp.concatenate([x_t, h_prev], axis=1)  # (T, L + H, B)
+    d_kernel = precision.einsum("tkb,tgb->kg", inputs, d_gates, compute_dtype)
+    d_x = precision.einsum("kg,tgb->tbk", kernel[:latent], d_gates, compute_dtype)
+    d_bias = d_gates.sum(axis=(0, 2))
+    return d_x, d_kernel[:latent], d_kernel[latent:], d_bias, d_c0.T, d_h0.T
 
 
-def _project_fwd(x, kernel, bias, compute_dtype):
-    return _project(x, kernel, bias, compute_dtype), (x, kernel)
-
-
-def _project_bwd(compute_dtype, residuals, d_out):
-    x, kernel = residuals
-    d_kernel = precision.einsum("tbl,tbg->lg", x, d_out, compute_dtype)
-    d_x = precision.matmul(d_out, kernel.T, compute_dtype)
-    return d_x, d_kernel, d_out.sum(axis=(0, 1))
-
-
-_project.defvjp(_project_fwd, _project_bwd)
+lstm_sequence.defvjp(_lstm_sequence_fwd, _lstm_sequence_bwd)
 
 
 class FusedLSTM(nn.Module):
@@ -202,12 +216,16 @@ class FusedLSTM(nn.Module):
         return carry, carry[1]
 
     def sequence(self, carry: Carry, x: jax.Array) -> tuple[Carry, jax.Array]:
-        """x (B, T, L) -> (final carry, h (B, T, H)): every input projected in one matmul, then
-        `lstm_recurrence` (one `lax.scan` over time) for the recurrent part."""
-        projected = _project(
-            jnp.swapaxes(x, 0, 1), self.input_kernel, self.bias, self.compute_dtype
+        """x (B, T, L) -> (final carry, h (B, T, H)): `lstm_sequence` (one `lax.scan` over
+        time, one product per step)."""
+        h, carry = lstm_sequence(
+            jnp.swapaxes(x, 0, 1),
+            self.input_kernel,
+            self.recurrent_kernel,
+            self.bias,
+            *carry,
+            self.compute_dtype,
         )
-        h, carry = lstm_recurrence(projected, self.recurrent_kernel, *carry, self.compute_dtype)
         return carry, jnp.swapaxes(h, 0, 1)
 
 
