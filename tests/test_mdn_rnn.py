@@ -105,9 +105,9 @@ def test_lstm_sequence_gradient_equals_autodiff_of_scan_under_jit() -> None:
             i, f, g, o = jnp.split(gates, 4, axis=-1)
             c = jax.nn.sigmoid(f) * c + jax.nn.sigmoid(i) * jnp.tanh(g)
             h = jax.nn.sigmoid(o) * jnp.tanh(c)
-            return (c, h), (h, gates)
+            return (c, h), h
 
-        (c, h), (hs, gates) = jax.lax.scan(body, (c0, h0), x)
+        (c, h), hs = jax.lax.scan(body, (c0, h0), x)
         return hs, (c, h)
 
     def objective(fn):
