@@ -128,19 +128,23 @@ def lstm_sequence(
     (W_h @ dgates) and forms both kernels' gradient Σ_t [x_t; h_{t-1}] dgates_t^T as one large
     product after the loop, instead of accumulating it step by step as autodiff of `lax.scan`
     does."""
-    kernel_t = jnp.concatenate([input_kernel, recurrent_kernel], axis=0).T
-    (c, h), hs = _lstm_forward(
-        jnp.swapaxes(x, 1, 2), kernel_t, bias[:, None], (c0.T, h0.T), False, compute_dtype
-    )
+    x_t, kernel, bias_t, carry = _to_columns(x, input_kernel, recurrent_kernel, bias, c0, h0)
+    (c, h), hs = _lstm_forward(x_t, kernel.T, bias_t, carry, False, compute_dtype)
     return jnp.swapaxes(hs, 1, 2), (c.T, h.T)
 
 
-def _lstm_sequence_fwd(x, input_kernel, recurrent_kernel, bias, c0, h0, compute_dtype):
+def _to_columns(x, input_kernel, recurrent_kernel, bias, c0, h0):
+    """`lstm_sequence`'s arguments in `_lstm_forward`'s layout: x_t (T, L, B), the fused kernel
+    [W_in; W_h] (L + H, 4H), the bias (4H, 1) and the carry (H, B)."""
     kernel = jnp.concatenate([input_kernel, recurrent_kernel], axis=0)
-    x_t = jnp.swapaxes(x, 1, 2)
-    (c, h), saved = _lstm_forward(x_t, kernel.T, bias[:, None], (c0.T, h0.T), True, compute_dtype)
+    return jnp.swapaxes(x, 1, 2), kernel, bias[:, None], (c0.T, h0.T)
+
+
+def _lstm_sequence_fwd(x, input_kernel, recurrent_kernel, bias, c0, h0, compute_dtype):
+    x_t, kernel, bias_t, carry = _to_columns(x, input_kernel, recurrent_kernel, bias, c0, h0)
+    (c, h), saved = _lstm_forward(x_t, kernel.T, bias_t, carry, True, compute_dtype)
     hs = saved[0]
-    h_prev = jnp.concatenate([h0.T[None], hs[:-1]], axis=0)  # (T, H, B)
+    h_prev = jnp.concatenate([carry[1][None], hs[:-1]], axis=0)  # (T, H, B)
     return (jnp.swapaxes(hs, 1, 2), (c.T, h.T)), (kernel, x_t, h_prev, *saved[1:])
 
 
