@@ -143,38 +143,49 @@ def _to_columns(x, input_kernel, recurrent_kernel, bias, c0, h0):
 def _lstm_sequence_fwd(x, input_kernel, recurrent_kernel, bias, c0, h0, compute_dtype):
     x_t, kernel, bias_t, carry = _to_columns(x, input_kernel, recurrent_kernel, bias, c0, h0)
     (c, h), saved = _lstm_forward(x_t, kernel.T, bias_t, carry, True, compute_dtype)
-    hs = saved[0]
-    h_prev = jnp.concatenate([carry[1][None], hs[:-1]], axis=0)  # (T, H, B)
-    return (jnp.swapaxes(hs, 1, 2), (c.T, h.T)), (kernel, x_t, h_prev, *saved[1:])
+    hs = jnp.swapaxes(saved[0], 1, 2)  # (T, B, H), the output
+    # [x_t; h_{t-1}] in rows (T, B, L + H): the kernels' gradient reads it as a (T·B, L + H)
+    # matrix, with no transpose
+    inputs = jnp.concatenate([x, jnp.concatenate([h0[None], hs[:-1]], axis=0)], axis=2)
+    return (hs, (c.T, h.T)), (kernel, inputs, *saved[1:])
 
 
 def _lstm_sequence_bwd(compute_dtype, residuals, cotangents):
-    kernel, x_t, h_prev, factors, c_factors, forget = residuals
+    kernel, inputs, factors, c_factors, forget = residuals
     d_hs, (d_c_last, d_h_last) = cotangents
-    latent = x_t.shape[1]
+    n_steps, batch, width = inputs.shape
     hidden = kernel.shape[1] // 4
+    latent = width - hidden
     recurrent_kernel = kernel[latent:]
 
-    def body(carry: Carry, inputs):
-        d_c_next, d_h_next = carry  # what step t+1 sends back into c_t and h_t, (H, B)
-        d_h_out, factor, c_factor, f = inputs
+    def body(carry: tuple, inputs_t):
+        d_c_next, d_h_next, d_gates_all = carry  # what step t+1 sends back into c_t and h_t
+        t, d_h_out, factor, c_factor, f = inputs_t
         d_h = d_h_out + d_h_next
         d_c = d_c_next + d_h * c_factor
         upstream = jnp.where(_BLOCK == 3, d_h[None], d_c[None]).reshape(4 * hidden, -1)
         d_gates = factor * upstream
+        d_gates_all = jax.lax.dynamic_update_slice_in_dim(d_gates_all, d_gates[:, None], t, 1)
         d_h_prev = precision.matmul(recurrent_kernel, d_gates, compute_dtype)
-        return (d_c * f, d_h_prev), d_gates
+        return (d_c * f, d_h_prev, d_gates_all), None
 
-    (d_c0, d_h0), d_gates = jax.lax.scan(
+    # dgates go into a (4H, T, B) buffer, step t at [:, t]: as a (4H, T·B) matrix it is the
+    # left operand of the kernels' gradient as it stands (docs/timings.md)
+    (d_c0, d_h0, d_gates), _ = jax.lax.scan(
         body,
-        (d_c_last.T, d_h_last.T),
-        (jnp.swapaxes(d_hs, 1, 2), factors, c_factors, forget),
+        (d_c_last.T, d_h_last.T, jnp.zeros((4 * hidden, n_steps, batch), d_hs.dtype)),
+        (jnp.arange(n_steps), jnp.swapaxes(d_hs, 1, 2), factors, c_factors, forget),
         reverse=True,
     )
-    inputs = jnp.concatenate([x_t, h_prev], axis=1)  # (T, L + H, B)
-    d_kernel = precision.einsum("tkb,tgb->kg", inputs, d_gates, compute_dtype)
-    d_x = precision.einsum("kg,tgb->tbk", kernel[:latent], d_gates, compute_dtype)
-    d_bias = d_gates.sum(axis=(0, 2))
+    # Σ_t dgates_t [x_t; h_{t-1}]^T, (4H, L + H); the barrier keeps XLA from folding the
+    # transpose into the product, which would take it out of YNNPACK (and, in bfloat16,
+    # into a dot XLA:CPU does not run)
+    d_kernel_t = precision.matmul(
+        d_gates.reshape(4 * hidden, -1), inputs.reshape(-1, width), compute_dtype
+    )
+    d_kernel = jax.lax.optimization_barrier(d_kernel_t).T
+    d_x = precision.einsum("kg,gtb->tbk", kernel[:latent], d_gates, compute_dtype)
+    d_bias = d_gates.sum(axis=(1, 2))
     return d_x, d_kernel[:latent], d_kernel[latent:], d_bias, d_c0.T, d_h0.T
 
 
